@@ -4,7 +4,122 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from jaxscan import config as config_lib
+
+    if args.print_config:
+        print(config_lib.default_config_toml(), end="")
+        return 0
+    try:
+        config = (
+            config_lib.load_config(args.config) if args.config else config_lib.SimulationConfig()
+        )
+        gains_override = config_lib.gains_from_toml(args.gains) if args.gains else None
+    except ValueError as error:
+        print(f"jaxscan simulate: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+
+    import numpy as np
+
+    from jaxscan import _files, plotting, simulate
+
+    start = time.perf_counter()
+    scenario, gains = config_lib.build(config)
+    if gains_override is not None:
+        import dataclasses
+
+        _, gains = config_lib.build(dataclasses.replace(config, gains=gains_override))
+    print(
+        f"jaxscan simulate: {scenario.n_steps} steps ({scenario.duration:.2f} s simulated), "
+        f"save={config.run.save}",
+        file=sys.stderr,
+    )
+    result = simulate.simulate(
+        scenario,
+        gains,
+        save=config.run.save,
+        save_every=config.run.save_every,
+        progress=not args.no_progress,
+    )
+    result.summary.final_size_error.block_until_ready()
+    wall = time.perf_counter() - start
+    summary = simulate.summary_to_dict(result.summary)
+    summary["steps"] = scenario.n_steps
+    summary["wall_time_s"] = wall
+    arrays = {}
+    figure = None
+    if result.history is not None:
+        history = result.history
+        arrays = {
+            name: np.asarray(getattr(history, name))
+            for name in (
+                "steps",
+                "times",
+                "pose",
+                "twist",
+                "size",
+                "true_pose",
+                "orientation_error",
+                "position_error",
+                "size_error",
+            )
+        }
+        if result.measured is not None:
+            arrays["measured"] = np.asarray(result.measured)
+            arrays["is_target"] = np.asarray(result.is_target)
+        figure = plotting.plot_errors(history, title=f"jaxscan simulate ({scenario.n_steps} steps)")
+    recording = None
+    if args.save_recording:
+        from jaxscan import io
+
+        truth_pose = None
+        if result.history is not None and config.run.save == "full":
+            truth_pose = np.asarray(result.history.true_pose)
+        recording = io.recording_from_scanner(
+            scenario.scanner,
+            np.asarray(simulate.measured_ranges(scenario)),
+            target_pose=truth_pose,
+            target_size=float(scenario.true_size),
+            metadata={"source": "jaxscan simulate", "config": config_lib.config_to_dict(config)},
+        )
+    # Everything is computed before anything is written; each file is renamed into place.
+    out.mkdir(parents=True, exist_ok=True)
+    if recording is not None:
+        io.write_recording(args.save_recording, recording)
+    if arrays:
+        _files.write_npz(out / "result.npz", **arrays)
+    if figure is not None:
+        plotting.save_figure(figure, out / "errors.png")
+    _files.write_json(out / "summary.json", summary)
+    print(
+        f"orientation {summary['final_orientation_error_deg']:.3f} deg, "
+        f"position {1e3 * summary['final_position_error_m']:.3f} mm, "
+        f"size {100 * summary['final_size_error_rel']:+.3f} % "
+        f"(wall {wall:.1f} s) -> {out}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _fit_noise(args: argparse.Namespace) -> int:
+    from jaxscan import calibration
+
+    try:
+        summary = calibration.run_fit_noise(args.input, args.out, walk_step=args.walk_step)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"jaxscan fit-noise: {error}", file=sys.stderr)
+        return 2
+    print(
+        f"fitted {summary['n_samples']} samples in {summary['bins_used']} bins -> {args.out}",
+        file=sys.stderr,
+    )
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,7 +134,46 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument("--version", action="version", version=f"jaxscan {__version__}")
-    parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    simulate = commands.add_parser(
+        "simulate",
+        help="run one scenario (the built-in default without --config)",
+        description=(
+            "Simulate one scenario and write DIR/summary.json, DIR/result.npz (histories) and "
+            "DIR/errors.png. Without --config: stationary 0.1 m cube at 0.5 m, three faces "
+            "visible, Hokuyo UBG-04LX noise, orientation and size corrected through the screw."
+        ),
+    )
+    simulate.add_argument("--config", metavar="FILE.toml", help="TOML configuration")
+    simulate.add_argument("--gains", metavar="FILE.toml", help="TOML file with a [gains] table")
+    simulate.add_argument("--out", metavar="DIR", default="out/simulate", help="output folder")
+    simulate.add_argument(
+        "--print-config", action="store_true", help="print the full default configuration"
+    )
+    simulate.add_argument("--no-progress", action="store_true", help="no progress bar")
+    simulate.add_argument(
+        "--save-recording",
+        metavar="FILE.npz",
+        help="also write the simulated run as a recording (jaxscan.io format)",
+    )
+    simulate.set_defaults(func=_simulate)
+
+    fit_noise = commands.add_parser(
+        "fit-noise",
+        help="fit the chapter-5 range-noise model to calibration measurements",
+        description=(
+            "Read a CSV with columns range, incidence (or incidence_deg) and measured; fit the "
+            "mean and standard-deviation polynomials; write DIR/noise_model.toml and the "
+            "figures mean_error.png and std_error.png."
+        ),
+    )
+    fit_noise.add_argument("--input", required=True, metavar="calibration.csv")
+    fit_noise.add_argument("--out", default="out/fit-noise", metavar="DIR")
+    fit_noise.add_argument(
+        "--walk-step", type=float, default=0.0, help="surface random-walk step to store (m)"
+    )
+    fit_noise.set_defaults(func=_fit_noise)
     return parser
 
 

@@ -1,6 +1,6 @@
+import os
 import subprocess
 import sys
-import time
 
 from jaxscan import cli
 
@@ -14,13 +14,81 @@ def test_help_lists_usage(capsys):
 
 
 def test_import_is_fast_and_compiles_nothing():
-    code = (
-        "import time, jax; t = time.perf_counter(); import jaxscan; "
-        "print(time.perf_counter() - t)"
+    code = "import time; t = time.perf_counter(); import jaxscan; print(time.perf_counter() - t)"
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     )
-    start = time.perf_counter()
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
-    assert time.perf_counter() - start < 10.0
-    assert float(out) < 3.0
+    assert float(done.stdout) < 3.0
+    assert "compil" not in done.stderr.lower()
+
+
+def _short_config(tmp_path, extra=""):
+    path = tmp_path / "short.toml"
+    path.write_text(
+        "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.3\n[noise]\nmodel = 'none'\n" + extra
+    )
+    return path
+
+
+def test_simulate_writes_summary_histories_and_figure(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    out = tmp_path / "run"
+    recording = tmp_path / "run.npz"
+    code = cli.main(
+        [
+            "simulate",
+            "--config",
+            str(_short_config(tmp_path)),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--save-recording",
+            str(recording),
+        ]
+    )
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in (
+        "final_orientation_error_deg",
+        "final_position_error_m",
+        "final_size_error_rel",
+        "settling_time_s",
+        "steps",
+        "wall_time_s",
+    ):
+        assert key in summary
+    assert set(summary["settling_time_s"]) == {"orientation", "position", "size"}
+    with np.load(out / "result.npz") as data:
+        assert data["orientation_error"].shape == (summary["steps"],)
+    assert (out / "errors.png").stat().st_size > 1000
+    assert recording.exists()
+
+
+def test_simulate_bad_config_names_key_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = cli.main(
+        [
+            "simulate",
+            "--config",
+            str(_short_config(tmp_path, "[gains]\nR = -1.0\n")),
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 2
+    assert "[gains] R = -1.0" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_print_config_is_the_full_default(capsys):
+    import tomllib
+
+    from jaxscan import config
+
+    assert cli.main(["simulate", "--print-config"]) == 0
+    parsed = config.config_from_dict(tomllib.loads(capsys.readouterr().out))
+    assert parsed == config.SimulationConfig()

@@ -1,0 +1,312 @@
+"""Ray-casting throughput on the thesis scene: jaxscan against NumPy and Open3D (Embree).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_raycast.py            # full run, writes results
+    .venv/bin/python benchmarks/bench_raycast.py --quick    # 1e3 and 1e5 rays, prints only
+
+Scene: `jaxscan.mesh.thesis_scene()` (0.1 m cube at (0.5, 0, 0) inside a 4 x 4 x 3 m room),
+24 triangles. Rays: from the sensor origin over a Hokuyo-like fan (1024 steps a revolution,
+240 deg field of view, so 683 beams a revolution) panned +-12 deg about y, one revolution
+after another, so every ray hits the cube or the room.
+
+Measured, in one process and one run: `raycast` on the 24 triangles (flat (N, 3) rays and
+as 64 trajectories, a `vmap` over (64, N/64, 3)), `cast_scene` (target posed by a 4x4 pose;
+per-trajectory poses in the batched case), float32 and float64; a float64 NumPy
+Möller–Trumbore (vectorised over triangles and rays, in chunks); Open3D's
+`o3d.t.geometry.RaycastingScene` when importable. Each JAX function is `jit`-ed; the first
+call (compile + run) is reported apart from the steady state, which is the best of several
+repeats (the machine is shared, so the minimum is the least disturbed run), each ending in
+`block_until_ready`. JAX returns the full `Hits` (range, triangle, incidence, point,
+normal, hit); Open3D returns t_hit, geometry and primitive ids, uvs and normals.
+
+Full runs write `benchmarks/results/raycast.json` and `benchmarks/results/raycast.md`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+
+from jaxscan import mesh, raycast  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+N_TRAJ = 64
+
+
+def hokuyo_rays(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) origins (all zero) and unit directions of a panned Hokuyo fan."""
+    steps, fov = 1024, np.deg2rad(240.0)
+    d_theta = 2 * np.pi / steps
+    beams = int(np.floor(fov / d_theta)) + 1  # psi_k = -fov/2 + k d_theta <= fov/2
+    k = np.arange(n)
+    psi = -fov / 2 + (k % beams) * d_theta
+    rev = k // beams
+    period = 36  # revolutions a pan sweep (1 s at 28 ms a revolution)
+    phase = (rev % (2 * period)) / period
+    pan = np.deg2rad(12.0) * np.where(phase < 1, 2 * phase - 1, 3 - 2 * phase)
+    dx, dy = np.cos(psi), -np.sin(psi)
+    d = np.stack([np.cos(pan) * dx, dy, -np.sin(pan) * dx], axis=-1)
+    return np.zeros_like(d), d
+
+
+def numpy_moller_trumbore(o, d, v, f, chunk=16384):
+    """float64 reference: vectorised Algorithm 2 over (chunk, T), nearest hit per ray."""
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    v0 = v[f[:, 0]]
+    e1 = v[f[:, 1]] - v0
+    e2 = v[f[:, 2]] - v0
+    out = np.empty(len(o))
+    idx = np.empty(len(o), dtype=np.int64)
+    for start in range(0, len(o), chunk):
+        oc, dc = o[start : start + chunk], d[start : start + chunk]
+        p = np.cross(dc[:, None, :], e2[None])
+        det = np.einsum("tk,ntk->nt", e1, p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / det
+            a = oc[:, None, :] - v0[None]
+            u = np.einsum("ntk,ntk->nt", a, p) * inv
+            q = np.cross(a, e1[None])
+            w = np.einsum("nk,ntk->nt", dc, q) * inv
+            s = np.einsum("tk,ntk->nt", e2, q) * inv
+        ok = (np.abs(det) > 1e-12) & (u >= 0) & (w >= 0) & (u + w <= 1) & (s > 1e-9)
+        s = np.where(ok, s, np.inf)
+        i = np.argmin(s, axis=1)
+        r = s[np.arange(len(s)), i]
+        out[start : start + chunk] = np.where(np.isfinite(r), r, np.nan)
+        idx[start : start + chunk] = np.where(np.isfinite(r), i, -1)
+    return out, idx
+
+
+def best_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def time_jax(fn, args, repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = best_time(lambda: jax.block_until_ready(fn(*args)), repeats)
+    return first, best
+
+
+def machine_info():
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else None,
+        "numpy": np.__version__,
+        "device": str(jax.devices()[0]),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+    try:
+        import jaxlib
+
+        info["jaxlib"] = jaxlib.__version__
+    except Exception:  # pragma: no cover
+        pass
+    return info
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="1e3 and 1e5 rays, no files")
+    parser.add_argument("--repeats", type=int, default=None, help="steady-state repeats")
+    parser.add_argument("--write", action="store_true", help="write results even if --quick")
+    args = parser.parse_args(argv)
+    sizes = [10**3, 10**5] if args.quick else [10**3, 10**5, 10**6]
+
+    def repeats_for(n):
+        if args.repeats:
+            return args.repeats
+        return {10**3: 50, 10**5: 20}.get(n, 10) if not args.quick else 5
+
+    try:
+        import open3d as o3d
+    except Exception as err:  # optional extra "bench"
+        o3d = None
+        print(f"open3d not importable ({err}); skipping it")
+
+    info = machine_info()
+    if o3d is not None:
+        info["open3d"] = o3d.__version__
+    print(json.dumps(info))
+    records = []
+
+    def record(impl, dtype, layout, n, first, best, repeats, note=""):
+        rec = {
+            "impl": impl,
+            "dtype": dtype,
+            "layout": layout,
+            "n_rays": n,
+            "first_call_s": first,
+            "compile_s": None if first is None else max(first - best, 0.0),
+            "best_s": best,
+            "rays_per_s": n / best,
+            "repeats": repeats,
+            "note": note,
+        }
+        records.append(rec)
+        comp = "" if first is None else f"  first call {first:7.3f} s"
+        print(f"{impl:18s} {dtype:7s} {layout:10s} {n:8d}  {best * 1e3:9.3f} ms  "
+              f"{n / best:10.3e} rays/s{comp}")  # fmt: skip
+
+    scene64 = mesh.thesis_scene(dtype=jnp.float64)
+    world64 = mesh.concatenate(
+        [mesh.transform(scene64.target, scene64.target_pose), *scene64.background], name="world"
+    )
+    v64 = np.asarray(world64.vertices)
+    f32i = np.asarray(world64.triangles)
+
+    cast_flat = jax.jit(raycast.raycast)
+    cast_traj = jax.jit(jax.vmap(raycast.raycast, in_axes=(0, 0, None, None)))
+    scene_flat = jax.jit(raycast.cast_scene)
+    scene_traj = jax.jit(jax.vmap(raycast.cast_scene, in_axes=(None, 0, 0, 0)))
+
+    checks = {}
+    for n_req in sizes:
+        o_np, d_np = hokuyo_rays(n_req)
+        n_t = n_req // N_TRAJ
+        reps = repeats_for(n_req)
+
+        ref_reps = max(1, min(reps, 5 if n_req >= 10**6 else reps))
+        ref = numpy_moller_trumbore(o_np, d_np, v64, f32i)
+        t_np = best_time(lambda o=o_np, d=d_np: numpy_moller_trumbore(o, d, v64, f32i), ref_reps)
+        record("numpy-mt", "float64", "flat", n_req, None, t_np, ref_reps)
+
+        if o3d is not None:
+            o3_scene = o3d.t.geometry.RaycastingScene()
+            for m in (mesh.transform(scene64.target, scene64.target_pose), *scene64.background):
+                o3_scene.add_triangles(
+                    o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                    o3d.core.Tensor(np.asarray(m.triangles, np.uint32)),
+                )
+            rays_t = o3d.core.Tensor(np.concatenate([o_np, d_np], axis=1).astype(np.float32))
+            out = o3_scene.cast_rays(rays_t)  # first call builds the BVH
+            t_o3 = best_time(lambda s=o3_scene, r=rays_t: s.cast_rays(r)["t_hit"].numpy(), reps)
+            record("open3d-embree", "float32", "flat", n_req, None, t_o3, reps)
+            r_o3 = out["t_hit"].numpy()
+            checks[f"open3d_vs_numpy_max_abs_m@{n_req}"] = float(
+                np.nanmax(np.abs(np.where(np.isinf(r_o3), np.nan, r_o3) - ref[0]))
+            )
+
+        for dt in ("float32", "float64"):
+            o = jnp.asarray(o_np, dt)
+            d = jnp.asarray(d_np, dt)
+            v = jnp.asarray(v64, dt)
+            f = jnp.asarray(f32i)
+            first, best = time_jax(cast_flat, (o, d, v, f), reps)
+            record("jax-raycast", dt, "flat", n_req, first, best, reps)
+            hits = cast_flat(o, d, v, f)
+            checks[f"raycast_{dt}_vs_numpy_max_abs_m@{n_req}"] = float(
+                np.nanmax(np.abs(np.asarray(hits.range, np.float64) - ref[0]))
+            )
+            checks[f"raycast_{dt}_triangle_mismatch@{n_req}"] = float(
+                np.mean(np.asarray(hits.triangle) != ref[1])
+            )
+
+            ot = o[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
+            dtr = d[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
+            first, best = time_jax(cast_traj, (ot, dtr, v, f), reps)
+            record("jax-raycast", dt, f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, first, best, reps)
+
+            sc = mesh.thesis_scene(dtype=dt)
+            first, best = time_jax(scene_flat, (sc, o, d, sc.target_pose), reps)
+            record("jax-cast_scene", dt, "flat", n_req, first, best, reps)
+            # One target pose a trajectory: the cube shifted a few mm along y each.
+            poses = np.broadcast_to(np.asarray(sc.target_pose), (N_TRAJ, 4, 4)).copy()
+            poses[:, 1, 3] = np.linspace(-0.01, 0.01, N_TRAJ)
+            poses = jnp.asarray(poses, dt)[:, None]
+            first, best = time_jax(scene_traj, (sc, ot, dtr, poses), reps)
+            record("jax-cast_scene", dt, f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, first, best, reps)
+
+    # Ratios against the references measured in the same run, at the same requested size.
+    def ref_rate(impl, n):
+        for r in records:
+            if r["impl"] == impl and abs(r["n_rays"] - n) <= N_TRAJ:
+                return r["rays_per_s"]
+        return None
+
+    for r in records:
+        if r["impl"].startswith("jax"):
+            n_req = min(sizes, key=lambda s, n=r["n_rays"]: abs(s - n))
+            np_rate = ref_rate("numpy-mt", n_req)
+            o3_rate = ref_rate("open3d-embree", n_req)
+            r["x_numpy"] = r["rays_per_s"] / np_rate if np_rate else None
+            r["x_open3d"] = r["rays_per_s"] / o3_rate if o3_rate else None
+
+    print(json.dumps(checks, indent=1))
+    md = render_markdown(records, info, checks)
+    print(md)
+    if not args.quick or args.write:
+        os.makedirs(RESULTS, exist_ok=True)
+        with open(os.path.join(RESULTS, "raycast.json"), "w") as fh:
+            json.dump({"machine": info, "records": records, "checks": checks}, fh, indent=1)
+        with open(os.path.join(RESULTS, "raycast.md"), "w") as fh:
+            fh.write(md)
+        print(f"wrote {RESULTS}/raycast.json and raycast.md")
+
+
+def render_markdown(records, info, checks):
+    lines = [
+        "# Ray casting throughput: thesis scene (24 triangles)",
+        "",
+        f"Machine: {info['cpu']}, {info['cores']} cores ({info['platform']}); "
+        f"jax {info['jax']}, jaxlib {info.get('jaxlib')}, numpy {info['numpy']}, "
+        f"open3d {info.get('open3d', 'not installed')}; {info['date']}.",
+        "",
+        "Generated by `benchmarks/bench_raycast.py`. Rays from the origin over a panned "
+        "Hokuyo fan. Steady state is the best of `repeats` runs (the machine is shared with "
+        "other jobs); `first call` includes compilation. Ratios are against the NumPy "
+        "float64 Möller–Trumbore and Open3D Embree measured in the same run at the same "
+        "number of rays. JAX returns the full `Hits` (range, triangle, incidence, point, "
+        "normal, hit).",
+        "",
+        "| implementation | dtype | layout | rays | first call (s) | steady (ms) | rays/s "
+        "| x NumPy | x Open3D |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in records:
+        first = "" if r["first_call_s"] is None else f"{r['first_call_s']:.2f}"
+        xn = "" if r.get("x_numpy") is None else f"{r['x_numpy']:.1f}"
+        xo = "" if r.get("x_open3d") is None else f"{r['x_open3d']:.2f}"
+        lines.append(
+            f"| {r['impl']} | {r['dtype']} | {r['layout']} | {r['n_rays']} | {first} | "
+            f"{r['best_s'] * 1e3:.3f} | {r['rays_per_s']:.3e} | {xn} | {xo} |"
+        )
+    lines += ["", "Agreement checks (metres; fraction of rays for mismatches):", ""]
+    lines += [f"- `{k}`: {v:.3g}" for k, v in checks.items()]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,237 @@
+"""Simulation throughput in scenario-steps per second (issue 4's benchmark).
+
+scenario-steps/s = simulated time steps x scenarios / wall-clock seconds, timed as a user runs
+`simulate_batch`: ground-truth cast, noise, separation and observer all included, compile time
+reported apart (first call minus the best steady-state call). Batches of 1, 64 and 1024
+scenarios (different initial errors and noise keys, one ground-truth motion, Hokuyo noise on),
+1 s of simulated time, float32 and float64, summary-only saving; and, in the same run, the
+thesis-style NumPy per-step loop (`tests/observer_reference.py`). Peak memory of summary-only
+runs of 1e4 and 1e5 steps is measured in fresh subprocesses.
+
+    .venv/bin/python benchmarks/bench_simulate.py [--quick]
+
+writes benchmarks/results/simulate.json and benchmarks/results/simulate.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+
+def _scenario(duration: float, dtype: str):
+    import jax.numpy as jnp
+
+    from jaxscan import config as config_lib
+
+    config = config_lib.config_from_dict({"run": {"duration": duration, "dtype": dtype}})
+    scenario, gains = config_lib.build(config)
+    assert scenario.motion.S.dtype == jnp.dtype(dtype)
+    return scenario, gains
+
+
+def _batch_inputs(scenario, batch: int):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxscan.simulate import InitialError
+
+    rng = np.random.default_rng(batch)
+    dtype = scenario.motion.S.dtype
+    axes = rng.normal(size=(batch, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.deg2rad(rng.uniform(5, 25, size=(batch, 1)))
+    errors = InitialError(
+        rotation=jnp.asarray(axes * angles, dtype),
+        position=jnp.zeros((batch, 3), dtype),
+        size=jnp.asarray(rng.uniform(-0.3, 0.3, size=batch), dtype),
+        twist=jnp.zeros((batch, 6), dtype),
+        wrench=jnp.zeros((batch, 6), dtype),
+    )
+    keys = jax.random.split(jax.random.key(batch), batch)
+    return keys, errors
+
+
+def measure_jax(batch: int, dtype: str, duration: float, repeats: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    from jaxscan.simulate import simulate_batch
+
+    scenario, gains = _scenario(duration, dtype)
+    keys, errors = _batch_inputs(scenario, batch)
+
+    def run():
+        result = simulate_batch(scenario, gains, keys=keys, initial_errors=errors)
+        return jax.block_until_ready(result)
+
+    start = time.perf_counter()
+    first = run()
+    first_time = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    best = min(times)
+    steps = scenario.n_steps * batch
+    return {
+        "batch": batch,
+        "dtype": dtype,
+        "steps": scenario.n_steps,
+        "updates_mean": float(first.summary.n_updates.mean()),
+        "first_call_s": first_time,
+        "compile_s": max(first_time - best, 0.0),
+        "best_s": best,
+        "scenario_steps_per_s": steps / best,
+    }
+
+
+def measure_numpy(duration: float, max_steps: int) -> dict:
+    """The thesis-style loop: one Python iteration per time step (float64)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import observer_reference
+
+    from jaxscan import simulate as sim
+
+    scenario, gains = _scenario(duration, "float64")
+    truth, measured, _ = sim._prepare(scenario)
+    estimate0, size0 = sim.initial_estimate(scenario)
+    n = min(max_steps, scenario.n_steps)
+    # Start where the cube is in view, so the loop does its updates.
+    first = int(np.argmax(np.asarray(truth.mesh) == 0))
+    window = slice(max(first - 2 * scenario.scanner.n_scans, 0), None)
+    origins = np.asarray(truth.origins)[window][:n]
+    start = time.perf_counter()
+    observer_reference.run(
+        origins,
+        np.asarray(truth.directions)[window][:n],
+        np.asarray(truth.in_view)[window][:n],
+        np.asarray(measured)[window][:n],
+        np.asarray(estimate0.S),
+        np.asarray(estimate0.T),
+        np.asarray(estimate0.W),
+        float(size0),
+        np.asarray(scenario.observer.target.vertices),
+        np.asarray(scenario.observer.target.triangles),
+        gains.to_dict(),
+        dt=scenario.scanner.dt,
+        n_scans=scenario.scanner.n_scans,
+    )
+    elapsed = time.perf_counter() - start
+    return {"steps": n, "seconds": elapsed, "scenario_steps_per_s": n / elapsed}
+
+
+def peak_memory(steps: int, batch: int) -> float:
+    """Peak resident memory (MB) of a fresh process running one summary-only batch."""
+    code = f"""
+import resource, sys
+sys.path.insert(0, {str(HERE)!r})
+import bench_simulate as b
+import jax
+from jaxscan.simulate import simulate_batch
+scenario, gains = b._scenario({steps} * 0.028 / 1024, "float32")
+keys, errors = b._batch_inputs(scenario, {batch})
+jax.block_until_ready(simulate_batch(scenario, gains, keys=keys, initial_errors=errors))
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small batches, short runs")
+    args = parser.parse_args()
+    duration = 0.25 if args.quick else 1.0
+    batches = (1, 64) if args.quick else (1, 64, 1024)
+    repeats = 2 if args.quick else 3
+
+    rows = []
+    for dtype in ("float32", "float64"):
+        for batch in batches:
+            # One subprocess per dtype would isolate x64; the flag is set before any array.
+            row = _in_subprocess("measure_jax", batch, dtype, duration, repeats)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    numpy_row = _in_subprocess("measure_numpy", duration, 2000 if args.quick else 8000)
+    print(json.dumps(numpy_row), flush=True)
+    memory = {
+        str(steps): peak_memory(steps, 64)
+        for steps in ((10_000, 100_000) if not args.quick else (10_000,))
+    }
+    print(json.dumps({"peak_memory_mb_batch64": memory}), flush=True)
+
+    import jax
+
+    results = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "jax": jax.__version__,
+        "quick": args.quick,
+        "jax_rows": rows,
+        "numpy_loop": numpy_row,
+        "peak_memory_mb_batch64_summary": memory,
+    }
+    out = HERE / "results"
+    out.mkdir(exist_ok=True)
+    (out / "simulate.json").write_text(json.dumps(results, indent=2) + "\n")
+    lines = [
+        "# Simulation throughput (scenario-steps per second)",
+        "",
+        f"{results['date']}, {results['machine']}, jax {results['jax']}"
+        + (" (--quick)" if args.quick else "")
+        + ". `simulate_batch`, summary only, Hokuyo noise, default scene; best of "
+        f"{repeats} after the first call. NumPy: the thesis-style per-step loop "
+        f"({numpy_row['steps']} steps).",
+        "",
+        "| dtype | batch | steps | scenario-steps/s | x NumPy loop | compile (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        ratio = row["scenario_steps_per_s"] / numpy_row["scenario_steps_per_s"]
+        lines.append(
+            f"| {row['dtype']} | {row['batch']} | {row['steps']} | "
+            f"{row['scenario_steps_per_s']:.3g} | {ratio:.0f} | {row['compile_s']:.1f} |"
+        )
+    lines += [
+        f"| numpy float64 loop | 1 | {numpy_row['steps']} | "
+        f"{numpy_row['scenario_steps_per_s']:.3g} | 1 | - |",
+        "",
+        "Peak resident memory, summary only, batch 64, float32: "
+        + ", ".join(f"{k} steps: {v:.0f} MB" for k, v in memory.items()),
+        "",
+    ]
+    (out / "simulate.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+def _in_subprocess(name: str, *args) -> dict:
+    """Run one measurement in a fresh interpreter (clean x64 flag and compile caches)."""
+    code = (
+        f"import sys, json; sys.path.insert(0, {str(HERE)!r}); import bench_simulate as b; "
+        f"print(json.dumps(b.{name}(*{args!r})))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":
+    main()

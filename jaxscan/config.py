@@ -1,0 +1,477 @@
+"""TOML configuration of a simulation: parsed, validated, then turned into Scenario and Gains.
+
+Every section is a frozen dataclass; `load_config`/`config_from_dict` reject an unknown
+section or key, a value of the wrong type and a value out of range with a `ValueError` that
+names it (`[scene] true_size = -1.0: must be > 0`), before any work starts. Angles are in
+degrees in TOML files (`*_deg` keys) and radians everywhere in the library.
+`default_config_toml()` is the full default, what `jaxscan simulate --print-config` prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+
+@dataclass(frozen=True)
+class ScannerSection:
+    """[scanner]: the Hokuyo UBG-04LX preset with overrides."""
+
+    preset: str = "hokuyo_ubg04lx"
+    half_fov_deg: float = 120.0
+    n_scans: int = 1024
+    rev_per_s: float = 1 / 0.028
+    r_min: float = 0.02
+    r_max: float = 5.6
+    pan_half_angle_deg: float = 12.0
+    pan_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    sweep_time: float = 1.0
+
+
+@dataclass(frozen=True)
+class SceneSection:
+    """[scene]: the target (cube, tetrahedron or a mesh file at unit size) and the room."""
+
+    target: str = "cube"
+    true_size: float = 0.1
+    position: tuple[float, float, float] = (0.5, 0.0, 0.0)
+    faces_visible: int = 3
+    orientation_rotvec_deg: tuple[float, float, float] | None = None
+    room_extents: tuple[float, float, float] = (4.0, 4.0, 3.0)
+
+
+@dataclass(frozen=True)
+class MotionSection:
+    """[motion]: the target's true motion; twist/wrench in {B}: (omega rad/s, v m/s)."""
+
+    kind: str = "stationary"
+    twist: tuple[float, ...] = (0.0,) * 6
+    wrench: tuple[float, ...] = (0.0,) * 6
+
+
+@dataclass(frozen=True)
+class NoiseSection:
+    """[noise]: "hokuyo_ubg04lx" (tables 5.1/5.2) or "none"."""
+
+    model: str = "hokuyo_ubg04lx"
+    printed_b01: bool = False
+    walk: bool = True
+
+
+@dataclass(frozen=True)
+class InitialErrorSection:
+    """[initial_error]: rotation by `rotation_deg` about `rotation_axis` ({F}), position
+    offset (m), relative size error, and the estimate's initial twist/wrench (absolute)."""
+
+    rotation_deg: float = 20.0
+    rotation_axis: tuple[float, float, float] = (1.0, 2.0, 3.0)
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    size: float = 0.3
+    twist: tuple[float, ...] = (0.0,) * 6
+    wrench: tuple[float, ...] = (0.0,) * 6
+
+
+@dataclass(frozen=True)
+class ObserverSection:
+    """[observer]: separation (Algorithm 3), predictions and update-rule options."""
+
+    difference_assumption: bool = True
+    range_assumption: bool = True
+    delta_max: float = 0.1
+    r_max: float = 1.0
+    predictions: str = "current"
+    history_size: int = 64
+    quarter_pi_rule: bool = True
+    size_signs: tuple[float, float] = (1.0, -1.0)
+    variant: str = "thesis"
+
+
+@dataclass(frozen=True)
+class GainsSection:
+    """[gains]: the gain scales of the update paths (zero disables a path)."""
+
+    R: float = 0.005
+    omega: float = 0.0
+    alpha: float = 0.0
+    p: float = 0.0
+    v: float = 0.0
+    a: float = 0.0
+    s: float = 0.003
+
+
+@dataclass(frozen=True)
+class RunSection:
+    """[run]: duration (s), noise seed, what to save, precision."""
+
+    duration: float = 5.0
+    seed: int = 0
+    save: str = "full"
+    save_every: int = 64
+    dtype: str = "float64"
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """The whole configuration of `jaxscan simulate`."""
+
+    scanner: ScannerSection = field(default_factory=ScannerSection)
+    scene: SceneSection = field(default_factory=SceneSection)
+    motion: MotionSection = field(default_factory=MotionSection)
+    noise: NoiseSection = field(default_factory=NoiseSection)
+    initial_error: InitialErrorSection = field(default_factory=InitialErrorSection)
+    observer: ObserverSection = field(default_factory=ObserverSection)
+    gains: GainsSection = field(default_factory=GainsSection)
+    run: RunSection = field(default_factory=RunSection)
+
+
+def _check(where: str, ok: bool, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"{where} = {value!r}: {allowed}")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _validate(config: SimulationConfig) -> None:
+    """Ranges and choices; types are checked while parsing."""
+    s = config.scanner
+    _check("[scanner] preset", s.preset == "hokuyo_ubg04lx", s.preset, "allowed 'hokuyo_ubg04lx'")
+    _check(
+        "[scanner] half_fov_deg", 0 < s.half_fov_deg <= 180, s.half_fov_deg, "must be in (0, 180]"
+    )
+    _check("[scanner] n_scans", s.n_scans >= 2, s.n_scans, "must be >= 2")
+    _check("[scanner] rev_per_s", s.rev_per_s > 0, s.rev_per_s, "must be > 0 Hz")
+    _check("[scanner] r_min", s.r_min >= 0, s.r_min, "must be >= 0 m")
+    _check("[scanner] r_max", s.r_max > s.r_min, s.r_max, f"must be > r_min = {s.r_min}")
+    _check(
+        "[scanner] pan_half_angle_deg",
+        0 <= s.pan_half_angle_deg < 90,
+        s.pan_half_angle_deg,
+        "must be in [0, 90)",
+    )
+    _check("[scanner] pan_axis", any(c != 0 for c in s.pan_axis), s.pan_axis, "must be nonzero")
+    _check("[scanner] sweep_time", s.sweep_time > 0, s.sweep_time, "must be > 0 s")
+    c = config.scene
+    _check(
+        "[scene] target",
+        c.target in ("cube", "tetrahedron")
+        or Path(c.target).suffix.lower() in (".stl", ".obj", ".ply"),
+        c.target,
+        "allowed 'cube', 'tetrahedron' or a .stl/.obj/.ply file",
+    )
+    _check("[scene] true_size", c.true_size > 0, c.true_size, "must be > 0 m")
+    _check(
+        "[scene] faces_visible", c.faces_visible in (1, 2, 3), c.faces_visible, "allowed 1, 2, 3"
+    )
+    _check(
+        "[scene] room_extents",
+        all(e > 0 for e in c.room_extents),
+        c.room_extents,
+        "must be three values > 0 m",
+    )
+    m = config.motion
+    _check(
+        "[motion] kind",
+        m.kind in ("stationary", "twist", "wrench"),
+        m.kind,
+        "allowed 'stationary', 'twist', 'wrench'",
+    )
+    for name in ("twist", "wrench"):
+        _check(
+            f"[motion] {name}", len(getattr(m, name)) == 6, getattr(m, name), "must have 6 values"
+        )
+    n = config.noise
+    _check(
+        "[noise] model",
+        n.model in ("hokuyo_ubg04lx", "none"),
+        n.model,
+        "allowed 'hokuyo_ubg04lx', 'none'",
+    )
+    e = config.initial_error
+    _check(
+        "[initial_error] rotation_deg",
+        0 <= e.rotation_deg <= 180,
+        e.rotation_deg,
+        "must be in [0, 180]",
+    )
+    _check(
+        "[initial_error] rotation_axis",
+        any(v != 0 for v in e.rotation_axis),
+        e.rotation_axis,
+        "must be nonzero",
+    )
+    _check("[initial_error] size", e.size > -1, e.size, "must be > -1 (relative)")
+    for name in ("twist", "wrench"):
+        _check(
+            f"[initial_error] {name}",
+            len(getattr(e, name)) == 6,
+            getattr(e, name),
+            "must have 6 values",
+        )
+    o = config.observer
+    _check("[observer] delta_max", o.delta_max > 0, o.delta_max, "must be > 0 m")
+    _check("[observer] r_max", o.r_max > 0, o.r_max, "must be > 0 m")
+    _check(
+        "[observer] predictions",
+        o.predictions in ("current", "stored"),
+        o.predictions,
+        "allowed 'current', 'stored'",
+    )
+    _check("[observer] history_size", o.history_size >= 1, o.history_size, "must be >= 1")
+    _check(
+        "[observer] size_signs",
+        len(o.size_signs) == 2 and all(v in (-1, 1) for v in o.size_signs),
+        o.size_signs,
+        "must be two values from -1, +1",
+    )
+    _check("[observer] variant", o.variant == "thesis", o.variant, "allowed 'thesis'")
+    _check(
+        "[observer] difference_assumption / range_assumption",
+        o.difference_assumption or o.range_assumption,
+        (o.difference_assumption, o.range_assumption),
+        "at least one must be true",
+    )
+    for name in ("R", "omega", "alpha", "p", "v", "a", "s"):
+        value = getattr(config.gains, name)
+        _check(f"[gains] {name}", value >= 0, value, "must be >= 0")
+    r = config.run
+    _check("[run] duration", r.duration > 0, r.duration, "must be > 0 s")
+    _check("[run] seed", r.seed >= 0, r.seed, "must be >= 0")
+    _check(
+        "[run] save",
+        r.save in ("full", "decimated", "summary"),
+        r.save,
+        "allowed 'full', 'decimated', 'summary'",
+    )
+    _check("[run] save_every", r.save_every >= 1, r.save_every, "must be >= 1")
+    _check(
+        "[run] dtype", r.dtype in ("float32", "float64"), r.dtype, "allowed 'float32', 'float64'"
+    )
+
+
+def _parse_value(where: str, value: Any, default: Any, annotation: str) -> Any:
+    """Coerce a TOML value to the field's type (ints accepted for floats); errors name it."""
+    if "tuple" in annotation:
+        if value is None and "None" in annotation:
+            return None
+        _check(where, isinstance(value, list | tuple), value, "must be an array of numbers")
+        _check(where, all(_finite(v) for v in value), value, "must contain finite numbers")
+        if default is not None and "..." not in annotation:
+            _check(where, len(value) == len(default), value, f"must have {len(default)} values")
+        return tuple(float(v) for v in value)
+    if annotation == "bool":
+        _check(where, isinstance(value, bool), value, "must be true or false")
+        return value
+    if annotation == "int":
+        _check(
+            where,
+            isinstance(value, int) and not isinstance(value, bool),
+            value,
+            "must be an integer",
+        )
+        return value
+    if annotation == "float":
+        _check(where, _finite(value), value, "must be a finite number")
+        return float(value)
+    if annotation == "str":
+        _check(where, isinstance(value, str), value, "must be a string")
+        return value
+    raise TypeError(f"unsupported field annotation {annotation!r} for {where}")
+
+
+def config_from_dict(
+    data: dict[str, Any], base: SimulationConfig | None = None
+) -> SimulationConfig:
+    """A validated SimulationConfig from a nested dict (a parsed TOML document), starting from
+    `base` (the defaults) and overriding what `data` gives."""
+    base = SimulationConfig() if base is None else base
+    if not isinstance(data, dict):
+        raise ValueError("configuration: must be a table of sections")
+    sections = {f.name: f for f in dataclasses.fields(SimulationConfig)}
+    updates = {}
+    for section_name, section_data in data.items():
+        if section_name not in sections:
+            raise ValueError(
+                f"unknown section [{section_name}]: allowed {', '.join(f'[{n}]' for n in sections)}"
+            )
+        if not isinstance(section_data, dict):
+            raise ValueError(f"[{section_name}]: must be a table")
+        current = getattr(base, section_name)
+        fields = {f.name: f for f in dataclasses.fields(current)}
+        values = {}
+        for key, value in section_data.items():
+            if key not in fields:
+                raise ValueError(
+                    f"unknown key [{section_name}] {key}: allowed {', '.join(sorted(fields))}"
+                )
+            values[key] = _parse_value(
+                f"[{section_name}] {key}", value, getattr(current, key), str(fields[key].type)
+            )
+        updates[section_name] = dataclasses.replace(current, **values)
+    config = dataclasses.replace(base, **updates)
+    _validate(config)
+    return config
+
+
+def load_config(path: str | Path) -> SimulationConfig:
+    """Read and validate a TOML configuration file (errors name the file and the key)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path}: not valid TOML: {error}") from None
+    try:
+        return config_from_dict(data)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
+def config_to_dict(config: SimulationConfig) -> dict[str, Any]:
+    """Nested plain dict (TOML-writable: None values are left out)."""
+
+    def clean(section):
+        out = {}
+        for key, value in dataclasses.asdict(section).items():
+            if value is None:
+                continue
+            out[key] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    return {f.name: clean(getattr(config, f.name)) for f in dataclasses.fields(config)}
+
+
+def default_config_toml() -> str:
+    """The full default configuration as TOML."""
+    return tomli_w.dumps(config_to_dict(SimulationConfig()))
+
+
+def build(config: SimulationConfig):
+    """The (Scenario, Gains) a configuration describes."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from jaxscan import mesh, metrics, noise, observer, scanner
+    from jaxscan.kinematics import RigidState
+    from jaxscan.lie import make_pose, so3_exp
+    from jaxscan.simulate import (
+        InitialError,
+        Scenario,
+        three_faces_rotation,
+        two_faces_rotation,
+    )
+
+    dtype = jnp.float64 if config.run.dtype == "float64" else jnp.float32
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    s = config.scanner
+    scan = scanner.hokuyo_ubg04lx(
+        half_fov=math.radians(s.half_fov_deg),
+        n_scans=s.n_scans,
+        rev_per_s=s.rev_per_s,
+        r_min=s.r_min,
+        r_max=s.r_max,
+        pan_half_angle=math.radians(s.pan_half_angle_deg),
+        pan_axis=s.pan_axis,
+        sweep_time=s.sweep_time,
+    )
+    c = config.scene
+    if c.target == "cube":
+        target, symmetry = mesh.cube(1.0), metrics.cube_rotations()
+    elif c.target == "tetrahedron":
+        target, symmetry = mesh.tetrahedron(1.0), metrics.tetrahedron_rotations()
+    else:
+        target, symmetry = mesh.load(c.target), jnp.eye(3)[None]
+    if c.orientation_rotvec_deg is not None:
+        rotation = so3_exp(jnp.deg2rad(jnp.asarray(c.orientation_rotvec_deg)))
+    else:
+        rotation = {1: jnp.eye(3), 2: two_faces_rotation(), 3: three_faces_rotation()}[
+            c.faces_visible
+        ]
+    m = config.motion
+    twist = jnp.asarray(m.twist) if m.kind in ("twist", "wrench") else jnp.zeros(6)
+    wrench = jnp.asarray(m.wrench) if m.kind == "wrench" else jnp.zeros(6)
+    motion = RigidState(
+        S=make_pose(rotation, jnp.asarray(c.position)).astype(dtype),
+        T=twist.astype(dtype),
+        W=wrench.astype(dtype),
+    )
+    room = mesh.box(jnp.asarray(c.room_extents))
+    noise_model = (
+        None
+        if config.noise.model == "none"
+        else noise.hokuyo_ubg04lx(printed_b01=config.noise.printed_b01)
+    )
+    if noise_model is not None and not config.noise.walk:
+        noise_model = eqx.tree_at(lambda model: model.walk_step, noise_model, jnp.asarray(0.0))
+    e = config.initial_error
+    axis = jnp.asarray(e.rotation_axis) / jnp.linalg.norm(jnp.asarray(e.rotation_axis))
+    initial_error = InitialError(
+        rotation=(math.radians(e.rotation_deg) * axis).astype(dtype),
+        position=jnp.asarray(e.position, dtype),
+        size=jnp.asarray(e.size, dtype),
+        twist=jnp.asarray(e.twist, dtype),
+        wrench=jnp.asarray(e.wrench, dtype),
+    )
+    o = config.observer
+    observer_config = observer.ObserverConfig(
+        target=_cast_mesh(target, dtype),
+        dt=scan.dt,
+        n_scans=scan.n_scans,
+        difference_assumption=o.difference_assumption,
+        range_assumption=o.range_assumption,
+        delta_max=o.delta_max,
+        r_max=o.r_max,
+        predictions=o.predictions,
+        history_size=o.history_size,
+        quarter_pi_rule=o.quarter_pi_rule,
+        size_signs=tuple(float(v) for v in o.size_signs),
+        variant=o.variant,
+    )
+    scenario = Scenario(
+        scanner=scan,
+        target=_cast_mesh(target, dtype),
+        background=(_cast_mesh(room, dtype),),
+        motion=motion,
+        true_size=jnp.asarray(c.true_size, dtype),
+        noise=noise_model,
+        initial_error=initial_error,
+        key=jax.random.key(config.run.seed),
+        n_steps=max(1, int(round(config.run.duration / scan.dt))),
+        observer=observer_config,
+        symmetry=symmetry.astype(dtype),
+    )
+    g = config.gains
+    gains = observer.Gains(
+        **{name: jnp.asarray(getattr(g, name), dtype) for name in observer.Gains.names()}
+    )
+    return scenario, gains
+
+
+def _cast_mesh(target, dtype):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda m: m.vertices, target, target.vertices.astype(dtype))
+
+
+def gains_from_toml(path: str | Path):
+    """Gains from a TOML file with a [gains] table (e.g. `tuned_gains.toml`)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (FileNotFoundError, tomllib.TOMLDecodeError) as error:
+        raise ValueError(f"{path}: cannot read gains: {error}") from None
+    try:
+        config = config_from_dict({"gains": data.get("gains", data)})
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+    return config.gains

@@ -1,0 +1,556 @@
+"""The thesis observer (section 4.1.5, Algorithm 1): estimate, separate, update.
+
+The observer estimates the target's pose S (in {F}), body-frame twist T and wrench W, and its
+size s, from the ranges of a scanning rangefinder. Every function here is pure, `jit`- and
+`vmap`-able; the caller decides on `jit`.
+
+How Algorithm 1 maps onto these functions:
+
+- `identify` is Algorithm 3. It reads only *measured* ranges, so the flag c of every step is
+  known before the observer runs; it is computed once for the whole sequence with an
+  associative scan, not inside the observer's loop.
+- `gather_inputs` builds, for each step that updates (c true), the four inputs of
+  u(ii) = {ii, ii-1, ii-n_scans, ii-1-n_scans} (eq. 4.23): ray origins, directions and measured
+  ranges, masked where an index is negative, out of view or not identified as the target.
+  They are the `xs` of the observer's `lax.scan` and need no buffer in its carry.
+- `step` is one pass of lines 13-18 for an update step ii: propagate the estimate to ii
+  (`estimate`), predict the four ranges, then X[ii+1] = update(estimate(X[ii]), ...).
+  Steps without an update only propagate the estimate, and since `estimate` integrates
+  eq. 4.8-4.10 over any number of steps in closed form, the scan visits update steps only.
+- Predicted ranges are by default recomputed against the *current* estimate X[ii] for all four
+  rays (`predictions="current"`). The draft's own variant, predictions made when each ray was
+  measured (`predictions="stored"`), keeps a short history of the estimates after the last
+  updates in the carry and predicts each ray against the estimate that was current at its
+  step. The two behave differently (THESIS-NOTES, "Design guidance").
+
+Update rules (variant "thesis"), with the decisions of THESIS-NOTES:
+
+- Orientation (eq. 4.24-4.31): the first three present indices of u(ii) (in the order ii,
+  ii-1, ii-n, ii-1-n) give three points per set; their plane normals are unit and unsigned
+  (psi is folded into [0, pi/2]); r_update = sign(pi/4 - psi) (n_pred x n_meas) in {F}, of
+  magnitude sin(psi). Screw: R <- exp(R_gain r_update^) R (the gain scales the rotation vector).
+  Twist/wrench: omega/alpha += gain * R^T r_update (rotated into {B}).
+- Position (eq. 4.32-4.36), as printed: p_update = diag(1/|p1-p0|, 1/|p2-p1|, 1/|p3-p2|)
+  (mean measured point - mean predicted point), with p0 the sensor position and
+  p_i = p0 + mu_r d. A zero scale distance (the pan turnaround, where eq. 4.4 repeats the end
+  pose) gives a zero scale for that axis instead of a division by zero. Screw: p += p_gain
+  p_update; twist/wrench: v/a += gain * R^T p_update (body frame, like omega and alpha).
+- Size (eq. 4.37-4.39): different patterns of present indices: s_update = sign_37 *
+  p_update . d(ii); the same pattern: s_update = sign_38 * (mean measured range - mean
+  predicted range). As printed both signs are +1, and a positive s_gain then grows the cube
+  when the surface is measured farther than predicted, the wrong direction. Default
+  `size_signs=(+1, -1)`: eq. 4.37 as printed, eq. 4.38 flipped, the combination the reference
+  implementation found to converge (THESIS-NOTES).
+
+Gradients: every division and normalisation of a possibly missing quantity uses the
+double-`where` pattern, so `jax.grad` of a loss with respect to `Gains` is finite.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxscan.kinematics import RigidState
+from jaxscan.lie import se3_exp, so3_exp
+from jaxscan.mesh import Mesh
+from jaxscan.raycast import raycast
+
+_EPS = 1e-12
+
+
+def _as_float(x) -> Array:
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+class Gains(eqx.Module):
+    """Gain scales of the update paths (section 4.1.5.3); zero disables a path.
+
+    Orientation: `R` through the screw (rad per unit of sin(psi), eq. 4.29), `omega` through
+    the twist (rad/s, eq. 4.30), `alpha` through the wrench (rad/s^2, eq. 4.31). Position:
+    `p` through the screw, `v` the twist, `a` the wrench (eq. 4.34-4.36), in metres (per
+    second, per second squared) per unit of the scaled p_update. Size: `s` (eq. 4.39).
+    The defaults correct orientation and size through the screw, the default scenario, with
+    the values the reference implementation converged with (THESIS-NOTES).
+    """
+
+    R: Float[Array, ""] = eqx.field(default=0.005, converter=_as_float)
+    omega: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    alpha: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    p: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    v: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    a: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    s: Float[Array, ""] = eqx.field(default=0.003, converter=_as_float)
+
+    @staticmethod
+    def names() -> tuple[str, ...]:
+        return ("R", "omega", "alpha", "p", "v", "a", "s")
+
+    @classmethod
+    def zeros(cls) -> Gains:
+        return cls(**{name: 0.0 for name in cls.names()})
+
+    def to_dict(self) -> dict[str, float]:
+        return {name: float(getattr(self, name)) for name in self.names()}
+
+
+class ObserverConfig(eqx.Module):
+    """Everything the observer needs besides its state, inputs and gains.
+
+    Arguments:
+        target: the target mesh at unit size in its body frame {B}; the estimate is the mesh
+            scaled by the estimated size s (for `mesh.cube(1.0)`, s is the edge in metres).
+        dt: one time step (one mirror position), seconds.
+        n_scans: mirror steps per revolution (the n_scans of u(ii), eq. 4.23).
+        difference_assumption, range_assumption: Algorithm 3's two rules.
+        delta_max: largest range difference (m) between consecutive measurements of one object.
+        r_max: largest range (m) of the target under the range assumption.
+        predictions: "current" (default) or "stored" (the draft's variant), see module doc.
+        history_size: estimates kept for "stored" predictions; must cover the updates within
+            n_scans + 2 steps (about 40 for a 0.1 m cube at 0.5 m).
+        quarter_pi_rule: the sign switch of eq. 4.27.
+        size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see module doc).
+        variant: the update rules; "thesis" is section 4.1.5.3 with the fixes above.
+    """
+
+    target: Mesh
+    dt: float = eqx.field(static=True)
+    n_scans: int = eqx.field(static=True)
+    difference_assumption: bool = eqx.field(default=True, static=True)
+    range_assumption: bool = eqx.field(default=True, static=True)
+    delta_max: float = eqx.field(default=0.1, static=True)
+    r_max: float = eqx.field(default=1.0, static=True)
+    predictions: Literal["current", "stored"] = eqx.field(default="current", static=True)
+    history_size: int = eqx.field(default=64, static=True)
+    quarter_pi_rule: bool = eqx.field(default=True, static=True)
+    size_signs: tuple[float, float] = eqx.field(default=(1.0, -1.0), static=True)
+    variant: Literal["thesis"] = eqx.field(default="thesis", static=True)
+
+    def __check_init__(self):
+        if not self.dt > 0:
+            raise ValueError(f"ObserverConfig.dt = {self.dt!r}: must be > 0 seconds")
+        if not (isinstance(self.n_scans, int) and self.n_scans >= 2):
+            raise ValueError(f"ObserverConfig.n_scans = {self.n_scans!r}: must be an int >= 2")
+        if not self.delta_max > 0:
+            raise ValueError(f"ObserverConfig.delta_max = {self.delta_max!r}: must be > 0 m")
+        if not self.r_max > 0:
+            raise ValueError(f"ObserverConfig.r_max = {self.r_max!r}: must be > 0 m")
+        if not (self.difference_assumption or self.range_assumption):
+            raise ValueError(
+                "ObserverConfig: at least one of difference_assumption and range_assumption "
+                "must be true (Algorithm 3 needs a rule to separate the target)"
+            )
+        if self.predictions not in ("current", "stored"):
+            raise ValueError(
+                f"ObserverConfig.predictions = {self.predictions!r}: allowed 'current', 'stored'"
+            )
+        if not (isinstance(self.history_size, int) and self.history_size >= 1):
+            raise ValueError(
+                f"ObserverConfig.history_size = {self.history_size!r}: must be an int >= 1"
+            )
+        if len(self.size_signs) != 2 or any(sign not in (-1.0, 1.0) for sign in self.size_signs):
+            raise ValueError(
+                f"ObserverConfig.size_signs = {self.size_signs!r}: must be two of +1.0/-1.0"
+            )
+        if self.variant != "thesis":
+            raise ValueError(f"ObserverConfig.variant = {self.variant!r}: allowed 'thesis'")
+
+
+class ObserverState(eqx.Module):
+    """The observer's carry: the estimate, valid at time step `step`.
+
+    Arguments:
+        estimate: estimated target state: pose S (4,4) in {F}, body twist T (6,), wrench W (6,).
+        size: estimated size (scale of the unit target mesh), metres for the cube's edge.
+        step: the time step the estimate refers to, X[step] of Algorithm 1 (int32).
+        history_*: for `predictions="stored"` only, the estimates after the most recent
+            updates (newest first) and the steps they refer to (-1 for an empty slot).
+    """
+
+    estimate: RigidState
+    size: Float[Array, ""]
+    step: Int[Array, ""]
+    history_pose: Float[Array, "H 4 4"]
+    history_twist: Float[Array, "H 6"]
+    history_wrench: Float[Array, "H 6"]
+    history_size: Float[Array, " H"]
+    history_step: Int[Array, " H"]
+
+
+class UpdateInputs(eqx.Module):
+    """The inputs of one update step ii: u(ii) = (ii, ii-1, ii-n_scans, ii-1-n_scans).
+
+    Arguments:
+        step: ii, the time step of the update (int32).
+        active: false for padding entries (the scan has a fixed length), which change nothing.
+        origins: (4,3) ray origins in {F}, m (the sensor position at each step of u(ii)).
+        directions: (4,3) unit ray directions in {F}.
+        measured: (4,) measured ranges, m; NaN where the index is negative, out of view,
+            missing or not identified as the target.
+        in_view: (4,) whether each index exists and is in the field of view.
+    """
+
+    step: Int[Array, ""]
+    active: Bool[Array, ""]
+    origins: Float[Array, "4 3"]
+    directions: Float[Array, "4 3"]
+    measured: Float[Array, "4"]
+    in_view: Bool[Array, "4"]
+
+
+def init_state(estimate: RigidState, size, config: ObserverConfig, step=0) -> ObserverState:
+    """The observer state holding `estimate` and `size` as X[step]."""
+    size = jnp.asarray(size, dtype=estimate.S.dtype)
+    step = jnp.asarray(step, dtype=jnp.int32)
+    history = config.history_size if config.predictions == "stored" else 1
+    empty = jnp.full((history,), -1, dtype=jnp.int32)
+    return ObserverState(
+        estimate=estimate,
+        size=size,
+        step=step,
+        history_pose=jnp.broadcast_to(estimate.S, (history, 4, 4)),
+        history_twist=jnp.broadcast_to(estimate.T, (history, 6)),
+        history_wrench=jnp.broadcast_to(estimate.W, (history, 6)),
+        history_size=jnp.broadcast_to(size, (history,)),
+        history_step=empty.at[0].set(step),
+    )
+
+
+def propagate(state: RigidState, n_steps, dt: float) -> RigidState:
+    """`n_steps` steps of eq. 4.8-4.10 at once: S <- S exp(dt T), T <- T + dt W, W constant.
+
+    The n-step composition is taken in closed form, S exp(n dt (T + (n-1)/2 dt W)): exact for
+    W = 0 and whenever the twists of the steps commute (W parallel to T), and otherwise differing
+    from the product of n small exponentials only by Baker-Campbell-Hausdorff terms of order
+    (n dt)^3 |T| |W|. This lets the observer jump over the steps without an update.
+
+    Arguments:
+        state: RigidState with S (...,4,4), T (...,6), W (...,6).
+        n_steps: (...) number of steps, >= 0 (int).
+        dt: time step, s.
+    """
+    n = jnp.asarray(n_steps, dtype=state.S.dtype)[..., None]
+    mean_twist = state.T + 0.5 * (n - 1.0) * dt * state.W
+    S = state.S @ se3_exp(n * dt * mean_twist)
+    return RigidState(S=S, T=state.T + n * dt * state.W, W=state.W)
+
+
+def estimate(state: ObserverState, step, config: ObserverConfig) -> ObserverState:
+    """Algorithm 1 line 13 (`estimatestate`) taken to time step `step` >= state.step."""
+    propagated = propagate(state.estimate, step - state.step, config.dt)
+    return eqx.tree_at(lambda s: (s.estimate, s.step), state, (propagated, jnp.asarray(step)))
+
+
+def identify(
+    measured: Float[Array, "*batch n"],
+    *,
+    difference_assumption: bool = True,
+    range_assumption: bool = True,
+    delta_max: float = 0.1,
+    r_max: float = 1.0,
+) -> Bool[Array, "*batch n"]:
+    """Algorithm 3 over a whole sequence of measured ranges: is step i the target?
+
+    c starts false. At each valid (finite) measurement: under the difference assumption c
+    toggles when the range differs from the last *valid* range by more than `delta_max`; under
+    the range assumption c is forced false when the range exceeds `r_max`. A missing
+    measurement (NaN: out of view, miss, drop-out) is never the target and leaves c and the
+    last valid range as they were (THESIS-NOTES).
+
+    Each step's rule is a map of {false, true} onto itself (keep, toggle or reset), and maps
+    compose associatively, so the sequence is one `lax.associative_scan` (log depth) rather
+    than a loop over steps.
+
+    Arguments:
+        measured: (..., n) measured ranges in time order, m, NaN where missing.
+    Returns:
+        (..., n) bool: c for each step (false wherever the measurement is missing).
+    """
+    measured = jnp.asarray(measured)
+    valid = jnp.isfinite(measured)
+    n = measured.shape[-1]
+    index = jnp.arange(n)
+    last_valid = jax.lax.cummax(jnp.where(valid, index, -1), axis=measured.ndim - 1)
+    previous_index = jnp.concatenate(
+        [jnp.full(measured.shape[:-1] + (1,), -1, last_valid.dtype), last_valid[..., :-1]], -1
+    )
+    has_previous = previous_index >= 0
+    previous = jnp.take_along_axis(measured, jnp.maximum(previous_index, 0), axis=-1)
+    safe_measured = jnp.where(valid, measured, 0.0)
+    safe_previous = jnp.where(has_previous, previous, 0.0)
+    toggle = jnp.zeros_like(valid)
+    if difference_assumption:
+        toggle = valid & has_previous & (jnp.abs(safe_measured - safe_previous) > delta_max)
+    reset = jnp.zeros_like(valid)
+    if range_assumption:
+        reset = valid & (safe_measured > r_max)
+    # A map f on {0,1} is stored as (f(0), f(1)).
+    image_of_false = jnp.where(reset, False, toggle)
+    image_of_true = jnp.where(reset, False, ~toggle)
+
+    def compose(earlier, later):
+        f0, f1 = earlier
+        g0, g1 = later
+        return jnp.where(f0, g1, g0), jnp.where(f1, g1, g0)
+
+    state_false, _ = jax.lax.associative_scan(
+        compose, (image_of_false, image_of_true), axis=measured.ndim - 1
+    )
+    return state_false & valid
+
+
+def gather_inputs(
+    update_steps: Int[Array, " K"],
+    active: Bool[Array, " K"],
+    origins: Float[Array, "n 3"],
+    directions: Float[Array, "n 3"],
+    measured: Float[Array, " n"],
+    is_target: Bool[Array, " n"],
+    in_view: Bool[Array, " n"],
+    n_scans: int,
+) -> UpdateInputs:
+    """The inputs of u(ii) for each update step ii (eq. 4.23), gathered outside the scan.
+
+    Arguments:
+        update_steps: (K,) the update steps ii (padding entries have `active` false).
+        origins, directions: (n,3) per-step rays in {F}.
+        measured: (n,) measured ranges, m (NaN where missing).
+        is_target: (n,) the flags c of `identify`.
+        in_view: (n,) field-of-view mask.
+    Returns:
+        UpdateInputs with a leading axis K.
+    """
+    offsets = jnp.array([0, 1, n_scans, n_scans + 1], dtype=update_steps.dtype)
+    index = update_steps[:, None] - offsets
+    exists = index >= 0
+    safe_index = jnp.maximum(index, 0)
+    view = exists & in_view[safe_index]
+    target = view & is_target[safe_index]
+    return UpdateInputs(
+        step=update_steps,
+        active=active,
+        origins=origins[safe_index],
+        directions=directions[safe_index],
+        measured=jnp.where(target, measured[safe_index], jnp.nan),
+        in_view=view,
+    )
+
+
+def _safe_norm(x: Array, axis: int = -1) -> Array:
+    squared = jnp.sum(x * x, axis=axis)
+    positive = squared > _EPS**2
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+
+
+def _safe_normalize(x: Array) -> Array:
+    norm = _safe_norm(x)
+    positive = norm > 0
+    return x * jnp.where(positive, 1.0 / jnp.where(positive, norm, 1.0), 0.0)[..., None]
+
+
+def _safe_mean(values: Array, mask: Array, axis: int = 0) -> Array:
+    """Mean of `values` over `mask` along `axis` (0 where the mask is empty)."""
+    weights = mask.astype(values.dtype)
+    if values.ndim > mask.ndim:
+        weights = weights[..., None]
+    count = jnp.sum(weights, axis=axis)
+    safe = jnp.where(weights > 0, values, 0.0)
+    return jnp.sum(safe, axis=axis) / jnp.maximum(count, 1.0)
+
+
+def _first_three(points: Float[Array, "4 3"], present: Bool[Array, "4"]) -> Float[Array, "3 3"]:
+    """The first three present points of u(ii) in the order ii, ii-1, ii-n, ii-1-n."""
+    rank = jnp.cumsum(present) - 1
+    select = present[None, :] & (rank[None, :] == jnp.arange(3)[:, None])
+    safe_points = jnp.where(present[:, None], points, 0.0)
+    return select.astype(points.dtype) @ safe_points
+
+
+def _plane_normal(points: Float[Array, "4 3"], present: Bool[Array, "4"]) -> Float[Array, "3"]:
+    """Unit normal of the plane through the first three present points (eq. 4.25)."""
+    p1, p2, p3 = _first_three(points, present)
+    return _safe_normalize(jnp.cross(p2 - p1, p3 - p1))
+
+
+def predict_ranges(
+    pose: Float[Array, "4 4"],
+    size: Float[Array, ""],
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    target: Mesh,
+) -> Float[Array, "*rays"]:
+    """Ranges of rays to the target mesh scaled by `size` and placed at `pose` (NaN: miss).
+
+    `pose`/`size` may carry the rays' leading axes (one estimate per ray).
+    """
+    rotation = pose[..., :3, :3]
+    position = pose[..., :3, 3]
+    # Rays into {B}: ranges and incidence are invariant under the rigid transform.
+    origins_body = jnp.einsum("...ji,...j->...i", rotation, origins - position)
+    directions_body = jnp.einsum("...ji,...j->...i", rotation, directions)
+    size = jnp.broadcast_to(size, origins.shape[:-1])
+
+    def cast_one(origin, direction, scale):
+        return raycast(origin, direction, scale * target.vertices, target.triangles).range
+
+    flat = jax.vmap(cast_one)(
+        origins_body.reshape(-1, 3), directions_body.reshape(-1, 3), size.reshape(-1)
+    )
+    return flat.reshape(origins.shape[:-1])
+
+
+def update(
+    propagated: RigidState,
+    size: Float[Array, ""],
+    inputs: UpdateInputs,
+    predicted: Float[Array, "4"],
+    config: ObserverConfig,
+    gains: Gains,
+) -> tuple[RigidState, Float[Array, ""]]:
+    """Algorithm 1 line 18 (`updatestate`): correct the propagated estimate X[ii+1].
+
+    Arguments:
+        propagated: the estimate after `estimate`, X[ii+1] before correction.
+        size: its size.
+        inputs: the u(ii) inputs (measured ranges NaN where not the target).
+        predicted: (4,) predicted ranges for the four rays, NaN where the estimate is missed.
+    Returns:
+        The corrected (RigidState, size).
+    """
+    measured_present = jnp.isfinite(inputs.measured)
+    predicted_present = jnp.isfinite(predicted)
+    measured = jnp.where(measured_present, inputs.measured, 0.0)
+    prediction = jnp.where(predicted_present, predicted, 0.0)
+    measured_points = inputs.origins + inputs.directions * measured[:, None]
+    predicted_points = inputs.origins + inputs.directions * prediction[:, None]
+    n_measured = jnp.sum(measured_present)
+    n_predicted = jnp.sum(predicted_present)
+    dtype = propagated.S.dtype
+
+    # Orientation, eq. 4.25-4.28.
+    normal_predicted = _plane_normal(predicted_points, predicted_present)
+    normal_measured = _plane_normal(measured_points, measured_present)
+    cosine = jnp.dot(normal_predicted, normal_measured)
+    # Normals are unsigned: fold psi into [0, pi/2].
+    normal_measured = jnp.where(cosine < 0, -normal_measured, normal_measured)
+    axis = jnp.cross(normal_predicted, normal_measured)
+    psi = jnp.arctan2(_safe_norm(axis), jnp.abs(cosine))
+    if config.quarter_pi_rule:
+        axis = jnp.where(psi <= jnp.pi / 4, 1.0, -1.0).astype(dtype) * axis
+    orientation_ok = (n_measured >= 3) & (n_predicted >= 3)
+    r_update = jnp.where(orientation_ok, axis, 0.0)
+
+    # Position, eq. 4.32-4.33.
+    mean_measured_point = _safe_mean(measured_points, measured_present)
+    mean_predicted_point = _safe_mean(predicted_points, predicted_present)
+    all_ranges = jnp.concatenate([measured, prediction])
+    all_present = jnp.concatenate([measured_present, predicted_present])
+    mean_range = _safe_mean(all_ranges, all_present)
+    sensor = inputs.origins[0]
+    p0 = sensor
+    p1 = sensor + mean_range * inputs.directions[0]
+    p2 = sensor + mean_range * inputs.directions[1]
+    p3 = sensor + mean_range * inputs.directions[3]
+    spacing = jnp.stack([_safe_norm(p1 - p0), _safe_norm(p2 - p1), _safe_norm(p3 - p2)])
+    # A zero spacing (pan turnaround) scales that axis by 0 instead of dividing by zero.
+    nonzero = spacing > 1e-9
+    scale = jnp.where(nonzero, 1.0 / jnp.where(nonzero, spacing, 1.0), 0.0)
+    position_ok = (
+        (n_measured >= 1)
+        & (n_predicted >= 1)
+        & inputs.in_view[0]
+        & inputs.in_view[1]
+        & inputs.in_view[3]
+    )
+    p_update = jnp.where(position_ok, scale * (mean_measured_point - mean_predicted_point), 0.0)
+
+    # Size, eq. 4.37-4.39.
+    same_pattern = jnp.all(measured_present == predicted_present)
+    mean_measured_range = _safe_mean(measured, measured_present)
+    mean_predicted_range = _safe_mean(prediction, predicted_present)
+    sign_37, sign_38 = config.size_signs
+    size_update = jnp.where(
+        same_pattern,
+        sign_38 * (mean_measured_range - mean_predicted_range),
+        sign_37 * jnp.dot(p_update, inputs.directions[0]),
+    )
+    size_ok = (n_measured >= 1) & (n_predicted >= 1)
+    size_update = jnp.where(size_ok, size_update, 0.0)
+
+    rotation = propagated.S[:3, :3]
+    position = propagated.S[:3, 3]
+    new_rotation = so3_exp(gains.R * r_update) @ rotation
+    new_position = position + gains.p * p_update
+    pose = propagated.S.at[:3, :3].set(new_rotation).at[:3, 3].set(new_position)
+    r_body = rotation.T @ r_update
+    p_body = rotation.T @ p_update
+    twist = propagated.T + jnp.concatenate([gains.omega * r_body, gains.v * p_body])
+    wrench = propagated.W + jnp.concatenate([gains.alpha * r_body, gains.a * p_body])
+    new_size = size + gains.s * size_update
+    return RigidState(S=pose, T=twist, W=wrench), new_size
+
+
+def _estimates_at(state: ObserverState, steps: Int[Array, "4"], config: ObserverConfig):
+    """Pose and size of the estimate that was current at each of `steps` ("stored" mode)."""
+    known = (state.history_step >= 0)[None, :] & (state.history_step[None, :] <= steps[:, None])
+    # Newest entry not after the step; the oldest entry if the history is too short.
+    newest = jnp.argmax(known, axis=1)
+    oldest = jnp.sum(state.history_step >= 0) - 1
+    slot = jnp.where(jnp.any(known, axis=1), newest, oldest)
+    entry = RigidState(
+        S=state.history_pose[slot], T=state.history_twist[slot], W=state.history_wrench[slot]
+    )
+    gap = jnp.maximum(steps - state.history_step[slot], 0)
+    return propagate(entry, gap, config.dt).S, state.history_size[slot]
+
+
+def step(
+    state: ObserverState, inputs: UpdateInputs, config: ObserverConfig, gains: Gains
+) -> ObserverState:
+    """One update step ii of Algorithm 1 (lines 13-18): X[ii+1] from X[state.step].
+
+    Propagates the estimate to ii, predicts the four ranges of u(ii), and applies `update` to
+    the estimate propagated one more step. An inactive (padding) input returns `state`.
+    """
+    at_step = estimate(state, inputs.step, config)
+    if config.predictions == "current":
+        predicted = predict_ranges(
+            at_step.estimate.S, at_step.size, inputs.origins, inputs.directions, config.target
+        )
+    else:
+        u_steps = inputs.step - jnp.array([0, 1, config.n_scans, config.n_scans + 1])
+        poses, sizes = _estimates_at(at_step, u_steps, config)
+        predicted = predict_ranges(poses, sizes, inputs.origins, inputs.directions, config.target)
+    propagated = propagate(at_step.estimate, 1, config.dt)
+    corrected, new_size = update(propagated, at_step.size, inputs, predicted, config, gains)
+    new_step = inputs.step + 1
+    new_state = eqx.tree_at(
+        lambda s: (s.estimate, s.size, s.step), at_step, (corrected, new_size, new_step)
+    )
+    if config.predictions == "stored":
+        new_state = eqx.tree_at(
+            lambda s: (
+                s.history_pose,
+                s.history_twist,
+                s.history_wrench,
+                s.history_size,
+                s.history_step,
+            ),
+            new_state,
+            (
+                _push(state.history_pose, corrected.S),
+                _push(state.history_twist, corrected.T),
+                _push(state.history_wrench, corrected.W),
+                _push(state.history_size, new_size),
+                _push(state.history_step, new_step),
+            ),
+        )
+    return jax.tree.map(lambda new, old: jnp.where(inputs.active, new, old), new_state, state)
+
+
+def _push(history: Array, newest: Array) -> Array:
+    return jnp.concatenate([newest[None].astype(history.dtype), history[:-1]], axis=0)

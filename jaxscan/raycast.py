@@ -1,0 +1,640 @@
+"""Möller–Trumbore ray casting against triangle meshes: thesis section 4.1.4.1, Algorithm 2.
+
+`raycast` intersects rays with one triangle set; `cast_scene` with a `jaxscan.mesh.Scene`
+(target placed by a pose, background fixed in {F}).
+
+Algorithm 2 as corrected in THESIS-NOTES: a triangle is parallel to the ray when
+|delta| <= eps (line 18, delta the determinant of eq. 4.20); the barycentric test is inclusive
+(alpha >= 0, beta >= 0, alpha + beta <= 1; line 26 reads "not y and ..."); a hit needs s > eps
+(no self-hit of a ray starting on a surface); the nearest hit wins and ties go to the lowest
+triangle index (lines 32-35 with m for t). Decisions taken where the draft is silent:
+
+- Directions need not be unit: they are normalised inside, so `range` is the metric distance
+  from the origin to the hit (metres), whatever |d|. A zero direction is a miss.
+- The two tests use two tolerances because their units differ: the parallel test is
+  scale-free, |delta| <= eps * |e1 x e2| (i.e. |cos| of the angle between ray and triangle
+  normal <= eps, so small triangles are not rejected wholesale), and the self-hit test is
+  s > min_range in metres. Defaults depend on the dtype (`default_tolerances`).
+- Incidence is atan2(|d x n|, |d . n|) in [0, pi/2], i.e. min(theta, pi - theta) of line 38,
+  because winding is inconsistent; the returned unit normal is oriented towards the ray's
+  origin (n . d < 0).
+
+Implementation. The nearest triangle is found by a kernel that never divides: with
+sgn = sign(delta) the tests alpha >= 0, beta >= 0, alpha + beta <= 1, s > min_range become
+sgn * (numerators) compared with |delta|, and the running minimum keeps s as a fraction
+(numerator, |delta|) compared by cross-multiplication. Divisions in the loop would be
+materialised by XLA as one array per triangle (it does not duplicate a divide into several
+consumers), which costs 4x. Rays stay in their own (..., ) layout with the triangle data as
+scalars, so each triangle is a few dozen fused, vectorised scalar operations over the rays
+(no (N, T, 3) arrays, no reductions over size-3 axes, no gathers). Meshes of up to
+`_UNROLL_MAX` triangles are unrolled; larger ones run a `lax.scan` over unrolled chunks.
+
+Only the integer index comes out of that kernel. Range, point, normal and incidence are then
+recomputed, differentiably, from the selected triangle (one gather a ray). The index is
+piecewise constant, so this gives exact gradients of the range with respect to vertices,
+origins and directions. Misses use triangle 0 and a unit determinant in the differentiable
+branch ("double where"), so their cotangents are zero rather than NaN although the primal
+range is NaN.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from jaxscan.mesh import Mesh, Scene, concatenate
+
+__all__ = ["Hits", "SceneHits", "cast_scene", "default_tolerances", "raycast"]
+
+# Triangle count up to which the kernel is fully unrolled; larger meshes are scanned over in
+# chunks of _CHUNK. Compile time grows by about 35 ms a triangle unrolled (1 s at 24).
+_UNROLL_MAX = 32
+_CHUNK = 16
+
+
+class Hits(eqx.Module):
+    """Nearest intersection of each ray with a triangle set.
+
+    Attributes (``*batch`` is the broadcast batch shape of the rays):
+        range: (*batch) metric distance from origin to hit, metres; NaN on a miss.
+        triangle: (*batch) int32 index of the triangle hit; -1 on a miss.
+        incidence: (*batch) angle between ray and surface normal, rad in [0, pi/2]; NaN on a
+            miss.
+        point: (*batch, 3) hit point, in the frame of the rays; NaN on a miss.
+        normal: (*batch, 3) unit normal of the triangle hit, oriented towards the origin; NaN
+            on a miss.
+        hit: (*batch) bool, True where the ray hit a triangle.
+    """
+
+    range: Float[Array, "*batch"]
+    triangle: Int[Array, "*batch"]
+    incidence: Float[Array, "*batch"]
+    point: Float[Array, "*batch 3"]
+    normal: Float[Array, "*batch 3"]
+    hit: Bool[Array, "*batch"]
+
+
+class SceneHits(eqx.Module):
+    """Nearest intersection of each ray with a scene: `Hits` plus the mesh hit.
+
+    Attributes (``*batch`` is the broadcast batch shape of rays and target pose):
+        range, incidence, hit: as in `Hits`.
+        triangle: (*batch) int32 index of the triangle *within its mesh*; -1 on a miss.
+        mesh: (*batch) int32 index into `scene.meshes` (0 the target); -1 on a miss.
+        point: (*batch, 3) hit point in {F}; NaN on a miss.
+        normal: (*batch, 3) unit normal in {F}, oriented towards the origin; NaN on a miss.
+    """
+
+    range: Float[Array, "*batch"]
+    triangle: Int[Array, "*batch"]
+    incidence: Float[Array, "*batch"]
+    point: Float[Array, "*batch 3"]
+    normal: Float[Array, "*batch 3"]
+    hit: Bool[Array, "*batch"]
+    mesh: Int[Array, "*batch"]
+
+
+def default_tolerances(dtype: jnp.dtype) -> tuple[float, float]:
+    """Default (eps, min_range) of `raycast` for a float dtype.
+
+    eps (dimensionless, the parallel test |delta| <= eps |e1 x e2|) is 16 ulps: float32
+    1.9e-6, float64 3.6e-15. min_range (metres, the self-hit test s > min_range) is 1e-5 m in
+    float32, about 40x the rounding of coordinates a few metres from the origin, and 1e-9 m
+    in float64; both are far below a rangefinder's minimum range (0.02 m for the Hokuyo).
+    """
+    dtype = jnp.dtype(dtype)
+    eps = 16 * float(jnp.finfo(dtype).eps)
+    min_range = 1e-5 if dtype.itemsize <= 4 else 1e-9
+    return eps, min_range
+
+
+def _triangle_frames(vertices, triangles):
+    """Per-triangle V1, E1 = V2 - V1, E2 = V3 - V1, unit normal (each (T, 3)), |E1 x E2| (T,).
+
+    Algorithm 2 lines 8-12. Written per component (no reductions over the size-3 axis).
+    """
+    v0 = vertices[triangles[:, 0]]
+    e1 = vertices[triangles[:, 1]] - v0
+    e2 = vertices[triangles[:, 2]] - v0
+    n = jnp.cross(e1, e2)
+    n_sq = n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2]
+    # Double where: degenerate (traced) triangles get |n| = 0 and a zero normal, no NaN.
+    nonzero = n_sq > 0
+    n_len = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, n_sq, 1)), 0)
+    n_hat = n / jnp.where(nonzero, n_len, 1)[:, None]
+    return v0, e1, e2, n_hat, n_len
+
+
+def _test(ray, tri, t, best_num, best_den, best_idx, index):
+    """One Möller–Trumbore test (Algorithm 2 lines 14-27) folded into the running minimum.
+
+    ray: (ox, oy, oz, dx, dy, dz) component arrays (d unit). tri: (v0, e1, e2, threshold,
+    min_range) with v0, e1, e2 tuples of 3 (T,) arrays, threshold (T,) = eps |e1 x e2|.
+    Division-free: with sgn = sign(delta) every test compares sgn * numerator with |delta|,
+    and the running minimum keeps s as the fraction best_num / best_den.
+    """
+    ox, oy, oz, dx, dy, dz = ray
+    v0, e1, e2, threshold, min_range = tri
+    v0x, v0y, v0z = (c[t] for c in v0)
+    e1x, e1y, e1z = (c[t] for c in e1)
+    e2x, e2y, e2z = (c[t] for c in e2)
+    ax, ay, az = ox - v0x, oy - v0y, oz - v0z  # A = o - V1 (line 14)
+    px = dy * e2z - dz * e2y  # B = d x E2 (line 16)
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz  # delta (line 17)
+    u_num = ax * px + ay * py + az * pz  # alpha * delta (line 21)
+    qx = ay * e1z - az * e1y  # Q = A x E1 (line 22)
+    qy = az * e1x - ax * e1z
+    qz = ax * e1y - ay * e1x
+    v_num = dx * qx + dy * qy + dz * qz  # beta * delta (line 23)
+    s_num = e2x * qx + e2y * qy + e2z * qz  # s * delta (line 24)
+    neg = det < 0
+    ad = jnp.abs(det)
+    u_num = jnp.where(neg, -u_num, u_num)
+    v_num = jnp.where(neg, -v_num, v_num)
+    s_num = jnp.where(neg, -s_num, s_num)
+    ok = (
+        (ad > threshold[t])  # not parallel (line 18: |delta| <= eps rejects)
+        & (u_num >= 0)
+        & (v_num >= 0)
+        & (u_num + v_num <= ad)  # inclusive barycentric bounds (line 26)
+        & (s_num > min_range * ad)  # s > min_range (line 27, no self-hit)
+        # s < best as fractions with positive denominators; strict, so an exact tie keeps
+        # the lower index (tested earlier).
+        & (s_num * best_den < best_num * ad)
+    )
+    return (
+        jnp.where(ok, s_num, best_num),
+        jnp.where(ok, ad, best_den),
+        jnp.where(ok, index, best_idx),
+    )
+
+
+def _pack(best_num, best_den, best_idx):
+    """(s, index) as one complex array: the kernel must have a single output (module doc)."""
+    dtype = best_num.dtype
+    return jax.lax.complex(best_num / best_den, best_idx.astype(dtype))
+
+
+def _nearest(ray, tri, batch_shape):
+    """Nearest hit of each ray: complex array s + i * index (index -1 and s = inf: none).
+
+    ray, tri: as in `_test`. The triangle count T is static: up to `_UNROLL_MAX` the tests
+    are unrolled into one fused loop over the rays; beyond, a `lax.scan` runs over chunks of
+    `_CHUNK` triangles and carries only the packed (s, index) (one output, see `_pack`).
+    """
+    dtype = ray[0].dtype
+    # best = 1 / 0 = +inf: the first valid hit always wins the comparison in `_test`.
+    none = (
+        jnp.ones(batch_shape, dtype),
+        jnp.zeros(batch_shape, dtype),
+        jnp.full(batch_shape, -1, jnp.int32),
+    )
+    v0, e1, e2, threshold, min_range = tri
+    n_tri = threshold.shape[-1]
+    if n_tri <= _UNROLL_MAX:
+        state = none
+        for t in range(n_tri):
+            state = _test(ray, tri, t, *state, jnp.int32(t))
+        return _materialised(_pack(*state))
+
+    # Pad with empty triangles (zero edges, threshold 0: |delta| = 0 is never > 0).
+    n_chunks = -(-n_tri // _CHUNK)
+    pad = n_chunks * _CHUNK - n_tri
+
+    def chunked(c):
+        return jnp.pad(c, (0, pad)).reshape(n_chunks, _CHUNK)
+
+    xs = (
+        tuple(chunked(c) for c in v0),
+        tuple(chunked(c) for c in e1),
+        tuple(chunked(c) for c in e2),
+        chunked(threshold),
+        jnp.arange(n_chunks, dtype=jnp.int32) * _CHUNK,
+    )
+
+    def body(packed, x):
+        cv0, ce1, ce2, cthr, base = x
+        chunk = (cv0, ce1, ce2, cthr, min_range)
+        state = none
+        for j in range(_CHUNK):
+            state = _test(ray, chunk, j, *state, base + j)
+        # The chunk's best against the carried best as divided ranges (the same operations
+        # for every chunk, so duplicated triangles tie exactly); strict: earlier chunk wins.
+        new = _pack(*state)
+        better = jnp.real(new) < jnp.real(packed)
+        return jnp.where(better, new, packed), None
+
+    packed, _ = jax.lax.scan(body, _pack(*none), xs)
+    return _materialised(packed)
+
+
+def _materialised(x: Array) -> Array:
+    """x, passed through a `while_loop` that never runs, so that XLA must store it.
+
+    XLA:CPU duplicates cheap producers into every consumer fusion, and neither
+    `optimization_barrier` (expanded before fusion) nor an expensive root op stops it: the
+    division-free kernel then ran once per consumer of its result (measured 5-100x slower
+    and 10 s compiles for `cast_scene`). A loop boundary cannot be fused across. The loop
+    starts at i = min(int(x[0]) + 1, 0) and runs while i < 0: zero trips, as x[0] is an
+    index >= -1 (imaginary part) or a range >= 0 (real part), but this is derived from x's
+    own runtime value, so the compiler can neither fold it (constant inputs included) nor
+    drop the loop. The body, never run, must not be an identity (that would be elided).
+    """
+    if x.size == 0:
+        return x
+    probe = x.reshape(-1)[0]
+    probe = jnp.imag(probe) if jnp.iscomplexobj(probe) else probe
+    # NaN -> 0 via the comparison, so a NaN probe also gives zero trips.
+    start = jnp.where(probe >= -1, 0, -1).astype(jnp.int32)
+
+    def body(c):
+        return c[0] + 1, c[1] + jnp.ones((), c[1].dtype)
+
+    _, out = jax.lax.while_loop(lambda c: c[0] < 0, body, (start, x))
+    return out
+
+
+@jax.custom_jvp
+def _barrier(x: Array) -> Array:
+    """Identity that XLA cannot fuse across (see `_materialised`); differentiable."""
+    return _materialised(x)
+
+
+@_barrier.defjvp
+def _barrier_jvp(primals, tangents):
+    return _barrier(primals[0]), tangents[0]
+
+
+def _recompute_s(ray, v0, e1, e2, hit):
+    """Differentiable s (Algorithm 2 line 24) of the selected triangle; 0 on a miss.
+
+    ray: (ox, oy, oz, dx, dy, dz); v0, e1, e2: (*batch, 3) gathered triangle data.
+    """
+    ox, oy, oz, dx, dy, dz = ray
+    v0x, v0y, v0z = (v0[..., k] for k in range(3))
+    e1x, e1y, e1z = (e1[..., k] for k in range(3))
+    e2x, e2y, e2z = (e2[..., k] for k in range(3))
+    ax, ay, az = ox - v0x, oy - v0y, oz - v0z
+    px = dy * e2z - dz * e2y
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    qx = ay * e1z - az * e1y
+    qy = az * e1x - ax * e1z
+    qz = ax * e1y - ay * e1x
+    s_num = e2x * qx + e2y * qy + e2z * qz
+    # Double where: a hit has |delta| > 0; a miss divides by 1 so no inf enters the graph.
+    return jnp.where(hit, s_num / jnp.where(hit, det, 1), 0)
+
+
+@jax.custom_jvp
+def _selected_range(s_fast, ray, frames3, index):
+    """s of the nearest hit: the kernel's value forward, exact derivative backward.
+
+    The kernel (not differentiable: its output is selected by comparisons) gives s; the
+    tangent comes from re-deriving s from the selected triangle, whose index is piecewise
+    constant, so it is the exact derivative wherever the hit triangle does not change.
+    """
+    return s_fast
+
+
+@_selected_range.defjvp
+def _selected_range_jvp(primals, tangents):
+    s_fast, ray, frames3, index = primals
+    _, d_ray, d_frames3, _ = tangents
+    hit = index >= 0
+    safe = jnp.where(hit, index, 0)
+
+    def s_of(ray, frames3):
+        v0, e1, e2 = (jnp.take(f, safe, axis=0) for f in frames3)
+        return _recompute_s(ray, v0, e1, e2, hit)
+
+    _, ds = jax.jvp(s_of, (ray, frames3), (d_ray, d_frames3))
+    return s_fast, jnp.where(hit, ds, 0)
+
+
+def _check_rays(origins, directions, what):
+    for label, x in (("origins", origins), ("directions", directions)):
+        if x.ndim < 1 or x.shape[-1] != 3:
+            raise ValueError(f"{what} {label} must have shape (..., 3), got {x.shape}")
+    try:
+        return jnp.broadcast_shapes(origins.shape[:-1], directions.shape[:-1])
+    except ValueError:
+        raise ValueError(
+            f"{what} origins {origins.shape} and directions {directions.shape} do not "
+            f"broadcast together"
+        ) from None
+
+
+def _check_mesh_arrays(vertices, triangles, what):
+    if vertices.ndim != 2 or vertices.shape[-1] != 3:
+        raise ValueError(f"{what} vertices must have shape (V, 3), got {vertices.shape}")
+    if triangles.ndim != 2 or triangles.shape[-1] != 3 or triangles.shape[0] < 1:
+        raise ValueError(f"{what} triangles must have shape (T, 3), T >= 1, got {triangles.shape}")
+    if not jnp.issubdtype(triangles.dtype, jnp.integer):
+        raise ValueError(f"{what} triangles must be integer indices, got dtype {triangles.dtype}")
+    # Host-side value checks only for concrete arrays; traced meshes were checked when built.
+    if not isinstance(triangles, jax.core.Tracer):
+        t = np.asarray(triangles)
+        n = vertices.shape[0]
+        if t.size and (t.min() < 0 or t.max() >= n):
+            raise ValueError(
+                f"{what} triangle indices must lie in [0, {n - 1}], got range "
+                f"[{int(t.min())}, {int(t.max())}]"
+            )
+    if not isinstance(vertices, jax.core.Tracer):
+        if not np.all(np.isfinite(np.asarray(vertices))):
+            raise ValueError(f"{what} vertices must be finite, got NaN or inf")
+
+
+# Cephes' atan (Moshier): rational P(z)/Q(z), z = x^2, on |x| <= 0.66, relative error about
+# 1e-16 in float64. Written out because XLA's CPU atan2 is a scalar library call (about 17 ns
+# an element here, more than the whole 24-triangle cast); this form vectorises.
+_ATAN_P = (
+    -8.750608600031904122785e-1,
+    -1.615753718733365076637e1,
+    -7.500855792314704667340e1,
+    -1.228866684490136173410e2,
+    -6.485021904942025371773e1,
+)
+_ATAN_Q = (
+    2.485846490142306297962e1,
+    1.650270098316988542046e2,
+    4.328810604912902668951e2,
+    4.853903996359136964868e2,
+    1.945506571482613964425e2,
+)
+
+
+def _atan_unit(x: Float[Array, "*batch"]) -> Float[Array, "*batch"]:
+    """arctan(x) for x in [0, 1], branch-free (vectorisable) and differentiable."""
+    big = x > 0.66
+    # atan(x) = pi/4 + atan((x - 1) / (x + 1)) brings (0.66, 1] into (-0.21, 0].
+    y = jnp.where(big, (x - 1) / (x + 1), x)
+    z = y * y
+    p = jnp.asarray(_ATAN_P[0], x.dtype)
+    for c in _ATAN_P[1:]:
+        p = p * z + c
+    q = z + _ATAN_Q[0]
+    for c in _ATAN_Q[1:]:
+        q = q * z + c
+    r = y + y * (z * p / q)
+    return jnp.where(big, r + np.pi / 4, r)
+
+
+def _angle(sin: Float[Array, "*batch"], cos: Float[Array, "*batch"]) -> Float[Array, "*batch"]:
+    """atan2(sin, cos) for sin, cos >= 0, i.e. an angle in [0, pi/2]."""
+    swap = sin > cos
+    hi = jnp.where(swap, sin, cos)
+    lo = jnp.where(swap, cos, sin)
+    # Double where: 0 / 0 (both zero, only for masked rays) must not reach the graph.
+    t = _atan_unit(lo / jnp.where(hi > 0, hi, 1))
+    return jnp.where(swap, np.pi / 2 - t, t)
+
+
+def _resolve_tolerances(dtype, eps, min_range):
+    d_eps, d_min = default_tolerances(dtype)
+    eps = d_eps if eps is None else eps
+    min_range = d_min if min_range is None else min_range
+    for label, value in (("eps", eps), ("min_range", min_range)):
+        if not isinstance(value, jax.core.Tracer):
+            v = float(np.asarray(value))
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"raycast {label} must be finite and >= 0, got {v}")
+    return eps, min_range
+
+
+def _unit_rays(o, d, batch_shape):
+    """Rays as components (ox, oy, oz, dx, dy, dz) with d normalised, and d_unit (..., 3).
+
+    Component arrays: elementwise arithmetic on (*batch) arrays vectorises, reductions over
+    a size-3 axis do not (and are what jaxlib 0.10.2 miscompiles). A zero d stays zero.
+    """
+    d = jnp.broadcast_to(d, batch_shape + (3,))
+    d_sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    d_inv = jnp.where(d_sq > 0, jax.lax.rsqrt(jnp.where(d_sq > 0, d_sq, 1)), 0)
+    d_unit = d * d_inv[..., None]  # also kept as (..., 3): the outputs use that layout
+    ox, oy, oz = (jnp.broadcast_to(o[..., k], batch_shape) for k in range(3))
+    return (ox, oy, oz, *(d_unit[..., k] for k in range(3))), d_unit
+
+
+def _cast_selected(ray, vertices, triangles, eps, min_range, batch_shape):
+    """Kernel + differentiable range: (s, index, n_hat_table) for one triangle set.
+
+    s: (*batch) range of the nearest hit (0 on a miss), differentiable in rays and
+    vertices; index: (*batch) int32 triangle index, -1 on a miss; n_hat_table: (T, 3) unit
+    normals (differentiable in the vertices).
+    """
+    dtype = ray[0].dtype
+    v0, e1, e2, n_hat, n_len = _triangle_frames(vertices, triangles.astype(jnp.int32))
+    # The selection is piecewise constant: the kernel sees no tangents at all.
+    sv0, se1, se2, sn_len = jax.lax.stop_gradient((v0, e1, e2, n_len))
+    components = lambda x: tuple(x[..., k] for k in range(3))  # noqa: E731
+    packed = _nearest(
+        jax.lax.stop_gradient(ray),
+        (
+            components(sv0),
+            components(se1),
+            components(se2),
+            eps * sn_len,
+            jnp.asarray(min_range, dtype),
+        ),
+        batch_shape,
+    )
+    index = jnp.imag(packed).astype(jnp.int32)
+    s_fast = jnp.where(index >= 0, jnp.real(packed), 0)
+    return _selected_range(s_fast, ray, (v0, e1, e2), index), index, n_hat
+
+
+def _finish(o, d_unit, s, index, n_sel):
+    """The `Hits` fields from the range s, index and unit normal n_sel (..., 3) of the hit."""
+    dtype = s.dtype
+    hit = index >= 0
+    nan = jnp.asarray(jnp.nan, dtype)
+    # The normal is gathered (or rotated) once (`_barrier`: else once per consumer).
+    n_sel = _barrier(n_sel)
+    nx, ny, nz = (n_sel[..., k] for k in range(3))
+    dx, dy, dz = (d_unit[..., k] for k in range(3))
+    cos = dx * nx + dy * ny + dz * nz
+    cx, cy, cz = dy * nz - dz * ny, dz * nx - dx * nz, dx * ny - dy * nx
+    sin_sq = cx * cx + cy * cy + cz * cz
+    sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
+    incidence = _angle(sin, jnp.abs(cos))  # line 37-38: min(theta, pi - theta)
+    flip = jnp.where(cos > 0, -1, 1).astype(dtype)  # face the ray's origin
+    hit3 = hit[..., None]
+    return dict(
+        range=jnp.where(hit, s, nan),
+        incidence=jnp.where(hit, incidence, nan),
+        point=jnp.where(hit3, jnp.broadcast_to(o, d_unit.shape) + s[..., None] * d_unit, nan),
+        normal=jnp.where(hit3, n_sel * flip[..., None], nan),
+        hit=hit,
+    )
+
+
+def _cast(o, d, vertices, triangles, eps, min_range, what):
+    """`raycast` on arrays already converted to one float dtype (float32 or float64)."""
+    batch_shape = _check_rays(o, d, what)
+    _check_mesh_arrays(vertices, triangles, what)
+    eps, min_range = _resolve_tolerances(o.dtype, eps, min_range)
+    ray, d_unit = _unit_rays(o, d, batch_shape)
+    s, index, n_hat = _cast_selected(ray, vertices, triangles, eps, min_range, batch_shape)
+    n_sel = jnp.take(n_hat, jnp.where(index >= 0, index, 0), axis=0)
+    return Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
+
+
+def _float_inputs(what, *xs):
+    dtype = jnp.result_type(*xs)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    if dtype not in (jnp.float32, jnp.float64):
+        raise ValueError(f"{what} works in float32 or float64, got inputs of dtype {dtype}")
+    return dtype, tuple(jnp.asarray(x, dtype) for x in xs)
+
+
+def raycast(
+    origins: Float[ArrayLike, "*batch 3"],
+    directions: Float[ArrayLike, "*batch 3"],
+    vertices: Float[ArrayLike, "V 3"],
+    triangles: Int[ArrayLike, "T 3"],
+    *,
+    eps: float | None = None,
+    min_range: float | None = None,
+) -> Hits:
+    """Nearest hit of each ray with a triangle set: Möller–Trumbore, Algorithm 2.
+
+    Arguments:
+        origins: (*batch, 3) ray origins, metres, in the frame of `vertices`.
+        directions: (*batch, 3) ray directions in the same frame, any non-zero length (they
+            are normalised; a zero direction is a miss). Broadcasts with `origins`.
+        vertices: (V, 3) mesh points, metres.
+        triangles: (T, 3) integer vertex indices (0-based, any winding).
+        eps: parallel tolerance, dimensionless: a triangle with |delta| <= eps |e1 x e2| is
+            skipped (Algorithm 2 line 18). Default `default_tolerances(dtype)[0]`.
+        min_range: hits need s > min_range, metres (line 27; no self-hits). Default
+            `default_tolerances(dtype)[1]`.
+
+    Returns:
+        `Hits` of shape `*batch` in the promoted float dtype of the inputs (float32 stays
+        float32). The nearest hit wins; ties go to the lowest triangle index. `range` is
+        differentiable with respect to origins, directions and vertices, with finite
+        gradients for hits and misses.
+
+    Works under `jit`, `vmap` (any leading batch dimensions) and `grad`. Python-side checks:
+    shapes always, index range and finite vertices when the mesh arrays are concrete.
+    """
+    if isinstance(vertices, Mesh):
+        raise ValueError("raycast takes vertices and triangles arrays; pass mesh.vertices")
+    dtype, (o, d, v) = _float_inputs("raycast", origins, directions, vertices)
+    if not isinstance(triangles, jax.Array):
+        triangles = np.asarray(triangles)
+    return _cast(o, d, v, triangles, eps, min_range, "raycast")
+
+
+def cast_scene(
+    scene: Scene,
+    origins: Float[ArrayLike, "*batch 3"],
+    directions: Float[ArrayLike, "*batch 3"],
+    target_pose: Float[ArrayLike, "*batch 4 4"] | None = None,
+    *,
+    eps: float | None = None,
+    min_range: float | None = None,
+) -> SceneHits:
+    """Nearest hit of each ray with a scene: the posed target and the fixed background.
+
+    The target is cast in its body frame: the rays are moved into {B} with the inverse pose
+    (o_B = R^T (o - p), d_B = R^T d), which leaves distances and angles unchanged, so a pose
+    per ray or per step needs no per-step vertex arrays. Background meshes are cast in {F} as
+    one concatenated triangle set.
+
+    Arguments:
+        scene: `Scene`; meshes[0] the target in {B}, the rest in {F}.
+        origins: (*batch, 3) ray origins in {F}, metres.
+        directions: (*batch, 3) ray directions in {F} (normalised inside).
+        target_pose: (*batch, 4, 4) rigid pose ^F S_B of the target, broadcasting with the
+            rays' batch shape; default `scene.target_pose`. Must be rigid (R orthonormal):
+            its inverse is taken as [R^T, -R^T p].
+        eps, min_range: as in `raycast`.
+
+    Returns:
+        `SceneHits`; point and normal in {F}; `triangle` indexes the triangles of the mesh
+        given by `mesh`. Nearest hit over all meshes; ties go to the lower mesh index (the
+        target wins a tie with the background).
+    """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"cast_scene needs a Scene, got {type(scene).__name__}")
+    pose = scene.target_pose if target_pose is None else target_pose
+    dtype, (o, d, pose) = _float_inputs("cast_scene", origins, directions, pose)
+    if pose.ndim < 2 or pose.shape[-2:] != (4, 4):
+        raise ValueError(f"cast_scene target_pose must have shape (..., 4, 4), got {pose.shape}")
+    batch_shape = _check_rays(o, d, "cast_scene")
+    try:
+        batch_shape = jnp.broadcast_shapes(batch_shape, pose.shape[:-2])
+    except ValueError:
+        raise ValueError(
+            f"cast_scene target_pose {pose.shape} does not broadcast with the rays' batch "
+            f"shape {batch_shape}"
+        ) from None
+    eps, min_range = _resolve_tolerances(dtype, eps, min_range)
+    o = jnp.broadcast_to(o, batch_shape + (3,))
+    d = jnp.broadcast_to(d, batch_shape + (3,))
+    rot = pose[..., :3, :3]
+    pos = pose[..., :3, 3]
+
+    def rot_t(x):  # R^T x, written out so that no size-3 reduction is emitted
+        return jnp.stack(
+            [rot[..., 0, k] * x[..., 0] + rot[..., 1, k] * x[..., 1] + rot[..., 2, k] * x[..., 2]
+             for k in range(3)],
+            axis=-1,
+        )  # fmt: skip
+
+    def rot_(x):  # R x
+        return jnp.stack(
+            [rot[..., k, 0] * x[..., 0] + rot[..., k, 1] * x[..., 1] + rot[..., k, 2] * x[..., 2]
+             for k in range(3)],
+            axis=-1,
+        )  # fmt: skip
+
+    target = scene.target
+    label = f"cast_scene (mesh {target.name!r})"
+    _check_mesh_arrays(target.vertices, target.triangles, label)
+    # The target in {B}: rays moved by the inverse pose; |R^T d| = |d|, so s is unchanged.
+    ray_b, _ = _unit_rays(rot_t(o - pos), rot_t(d), batch_shape)
+    s_t, idx_t, n_hat_t = _cast_selected(
+        ray_b, target.vertices.astype(dtype), target.triangles, eps, min_range, batch_shape
+    )
+    hit_t = idx_t >= 0
+    ray, d_unit = _unit_rays(o, d, batch_shape)
+    n_t = rot_(jnp.take(n_hat_t, jnp.where(hit_t, idx_t, 0), axis=0))  # normal in {F}
+
+    if not scene.background:
+        fields = _finish(o, d_unit, s_t, idx_t, n_t)
+        return SceneHits(triangle=idx_t, mesh=jnp.where(hit_t, 0, -1).astype(jnp.int32), **fields)
+
+    bg = concatenate(scene.background, name="background")
+    _check_mesh_arrays(bg.vertices, bg.triangles, "cast_scene (background)")
+    s_b, idx_b, n_hat_b = _cast_selected(
+        ray, bg.vertices.astype(dtype), bg.triangles, eps, min_range, batch_shape
+    )
+    hit_b = idx_b >= 0
+    n_b = jnp.take(n_hat_b, jnp.where(hit_b, idx_b, 0), axis=0)
+    # Which background mesh a concatenated triangle index belongs to (static offsets).
+    starts = np.cumsum([0] + [m.n_triangles for m in scene.background[:-1]])
+    mesh_b = jnp.zeros(batch_shape, jnp.int32)
+    for k, first in enumerate(starts[1:], start=1):
+        mesh_b = jnp.where(idx_b >= int(first), k, mesh_b)
+    local_b = idx_b - jnp.asarray(starts, jnp.int32)[mesh_b]
+
+    # Nearest over meshes on the primal ranges; a tie goes to the target (lower index).
+    use_t = hit_t & (~hit_b | (s_t <= s_b))
+    s = jnp.where(use_t, s_t, s_b)
+    index = jnp.where(use_t, idx_t, jnp.where(hit_b, local_b, -1))
+    mesh_id = jnp.where(use_t, 0, jnp.where(hit_b, mesh_b + 1, -1)).astype(jnp.int32)
+    n_sel = jnp.where(use_t[..., None], n_t, n_b)
+    # `_finish` masks with index >= 0, i.e. a hit on any mesh.
+    fields = _finish(o, d_unit, s, jnp.where(use_t | hit_b, 0, -1), n_sel)
+    return SceneHits(triangle=index, mesh=mesh_id, **fields)

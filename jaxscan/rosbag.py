@@ -1,0 +1,970 @@
+"""ROS bags in and out: `sensor_msgs/LaserScan` + `geometry_msgs/PoseStamped` <-> `Recording`.
+
+Reads and writes ROS 1 `.bag` files and ROS 2 bags (sqlite3 or mcap storage) through the
+`rosbags` library, which needs no ROS installation. Frames: {F} inertial (the pose messages'
+`header.frame_id`, "world" when written here), {A} sensor (the scan's `header.frame_id`, the
+laser frame), {B} target.
+
+Conventions (both directions):
+
+- A `LaserScan` message is one mirror revolution. Reading k (0-based) of a scan was taken at
+  `header.stamp + k time_increment` along the ROS angle `a_k = angle_min + k angle_increment`,
+  counter-clockwise about z of the laser frame, i.e. the direction (cos a, sin a, 0). jaxscan's
+  scan angle psi runs the other way, (cos psi, -sin psi, 0), so **psi = -a**. The ROS laser
+  frame is {A}: x forward, z up.
+- No return: NaN, +inf, -inf, and values below `range_min` or above `range_max` all read as NaN
+  (REP 117 uses all of these). jaxscan writes NaN.
+- The sensor pose topic carries the pose of the laser frame {A} in {F}; the target pose topic
+  the pose of {B} in {F}. ROS quaternions are (x, y, z, w); jaxscan's are (w, x, y, z).
+
+Reading a bag (`read_bag`) builds the recording's mirror grid: every scan becomes n_scans
+consecutive steps, its readings first (in view) and then the rest of the revolution (out of
+view, NaN), so that steps k and k - n_scans are the same mirror position one revolution apart,
+as in the simulation. Poses are interpolated to every step's time (linear position, slerp
+orientation).
+
+Writing (`write_bag`) is the inverse: one `LaserScan` per revolution holding only the in-view
+steps (cropped to the field of view, as real drivers publish), and one `PoseStamped` per step
+for the sensor (and the target, when the recording has its ground truth), so that a recording
+survives write -> read within float32 precision (LaserScan fields are float32).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from jaxscan.io import Recording
+from jaxscan.scanner import ScannerConfig
+
+__all__ = ["FORMATS", "LASER_SCAN", "POSE_STAMPED", "read_bag", "write_bag"]
+
+FORMATS = ("ros1", "ros2-sqlite3", "ros2-mcap")
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+
+# Rays this close outside the span of the pose stamps still count as inside (stamps are whole
+# nanoseconds, so times recomputed from stamp + k time_increment can overshoot by rounding).
+_POSE_SPAN_TOLERANCE_S = 1e-6
+# Scan fields that must agree between the messages of a topic (relative tolerance).
+_CONSISTENT_FIELDS = (
+    "angle_min",
+    "angle_increment",
+    "time_increment",
+    "scan_time",
+    "range_min",
+    "range_max",
+)
+_CONSISTENCY_RTOL = 1e-6
+# write_bag: a revolution's in-view steps must be evenly spaced in angle (rad) and time
+# (fraction of the time increment) to be one LaserScan.
+_WRITE_ANGLE_TOLERANCE = 1e-6
+_WRITE_TIME_TOLERANCE = 0.05
+# ROS 2 bag metadata version written (8: the oldest rosbags writes, readable by more tools).
+_ROS2_VERSION = 8
+_NS = 1_000_000_000
+
+
+class _BagContentError(ValueError):
+    """A validation error raised while a bag is open (not to be re-wrapped as 'cannot read')."""
+
+
+# --------------------------------------------------------------------------- numpy rotations
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shorter-arc slerp of unit (w, x, y, z) quaternions (m, 4) at t (m,), as `lie.slerp`.
+
+    Host-side float64 twin of `jaxscan.lie.slerp` (same formula: angle 2 atan2(|q0 - q1|,
+    |q0 + q1|), normalised lerp when the chord is below 1e-5), independent of JAX's x64 flag.
+    """
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    chord_sq = np.sum(np.square(q0 - q1), axis=-1, keepdims=True)
+    near = chord_sq < 1e-10
+    angle = 2.0 * np.arctan2(np.sqrt(chord_sq), np.linalg.norm(q0 + q1, axis=-1, keepdims=True))
+    sin_angle = np.where(near, 1.0, np.sin(angle))
+    t = t[:, None]
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * angle) / sin_angle)
+    w1 = np.where(near, t, np.sin(t * angle) / sin_angle)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) rotation matrices of unit (w, x, y, z) quaternions (m, 4)."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(m, 4) unit (w, x, y, z) quaternions, w >= 0, of rotation matrices (m, 3, 3).
+
+    Shepperd's method: the best conditioned of the four formulas (largest of w^2, x^2, y^2,
+    z^2), accurate at every angle.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    trace = np.trace(R, axis1=-2, axis2=-1)
+    diag = np.diagonal(R, axis1=-2, axis2=-1)
+    candidates = np.concatenate([trace[:, None], diag], axis=-1)
+    best = np.argmax(candidates, axis=-1)
+    q = np.empty((R.shape[0], 4))
+    for case in range(4):
+        m = best == case
+        if not np.any(m):
+            continue
+        r = R[m]
+        if case == 0:
+            s = 2.0 * np.sqrt(1.0 + trace[m])
+            q[m] = np.stack(
+                [
+                    0.25 * s,
+                    (r[:, 2, 1] - r[:, 1, 2]) / s,
+                    (r[:, 0, 2] - r[:, 2, 0]) / s,
+                    (r[:, 1, 0] - r[:, 0, 1]) / s,
+                ],
+                -1,
+            )
+        else:
+            i = case - 1
+            j, k = (i + 1) % 3, (i + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + r[:, i, i] - r[:, j, j] - r[:, k, k])
+            out = np.empty((r.shape[0], 4))
+            out[:, 0] = (r[:, k, j] - r[:, j, k]) / s
+            out[:, 1 + i] = 0.25 * s
+            out[:, 1 + j] = (r[:, j, i] + r[:, i, j]) / s
+            out[:, 1 + k] = (r[:, k, i] + r[:, i, k]) / s
+            q[m] = out
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[:, :1] < 0, -q, q)
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _typestore(ros1: bool):
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+
+
+def _header_msg(typestore, ros1: bool, stamp_ns: int, frame_id: str, seq: int):
+    types = typestore.types
+    stamp = types["builtin_interfaces/msg/Time"](
+        sec=int(stamp_ns // _NS), nanosec=int(stamp_ns % _NS)
+    )
+    extra = {"seq": int(seq)} if ros1 else {}
+    return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id, **extra)
+
+
+def _laser_scan_msg(
+    typestore,
+    ros1: bool,
+    *,
+    stamp_ns: int,
+    frame_id: str,
+    seq: int,
+    angle_min: float,
+    angle_max: float,
+    angle_increment: float,
+    time_increment: float,
+    scan_time: float,
+    range_min: float,
+    range_max: float,
+    ranges: Sequence[float],
+):
+    """A `sensor_msgs/msg/LaserScan` message object of `typestore` (ROS 1 or ROS 2 store)."""
+    return typestore.types[LASER_SCAN](
+        header=_header_msg(typestore, ros1, stamp_ns, frame_id, seq),
+        angle_min=float(angle_min),
+        angle_max=float(angle_max),
+        angle_increment=float(angle_increment),
+        time_increment=float(time_increment),
+        scan_time=float(scan_time),
+        range_min=float(range_min),
+        range_max=float(range_max),
+        ranges=np.asarray(ranges, dtype=np.float32),
+        intensities=np.zeros(0, dtype=np.float32),
+    )
+
+
+def _pose_msg(
+    typestore,
+    ros1: bool,
+    *,
+    stamp_ns: int,
+    frame_id: str,
+    seq: int,
+    position: Sequence[float],
+    quaternion_wxyz: Sequence[float],
+):
+    """A `geometry_msgs/msg/PoseStamped` message; the quaternion is given (w, x, y, z)."""
+    types = typestore.types
+    w, x, y, z = (float(v) for v in quaternion_wxyz)
+    pose = types["geometry_msgs/msg/Pose"](
+        position=types["geometry_msgs/msg/Point"](*(float(v) for v in position)),
+        orientation=types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w),
+    )
+    return types[POSE_STAMPED](
+        header=_header_msg(typestore, ros1, stamp_ns, frame_id, seq), pose=pose
+    )
+
+
+class _Writer:
+    """Thin wrapper over the rosbags writers: connections by topic, messages as objects."""
+
+    def __init__(self, path: Path, format: str):
+        from rosbags.rosbag1 import Writer as Writer1
+        from rosbags.rosbag2 import StoragePlugin
+        from rosbags.rosbag2 import Writer as Writer2
+
+        self.ros1 = format == "ros1"
+        self.typestore = _typestore(self.ros1)
+        if self.ros1:
+            self._writer = Writer1(path)
+        else:
+            plugin = StoragePlugin.SQLITE3 if format == "ros2-sqlite3" else StoragePlugin.MCAP
+            self._writer = Writer2(path, version=_ROS2_VERSION, storage_plugin=plugin)
+        self._connections: dict[str, Any] = {}
+        self._seq: dict[str, int] = {}
+
+    def __enter__(self) -> _Writer:
+        self._writer.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._writer.close()
+
+    def next_seq(self, topic: str) -> int:
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        return seq
+
+    def write(self, topic: str, stamp_ns: int, msg) -> None:
+        msgtype = msg.__msgtype__
+        if topic not in self._connections:
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, typestore=self.typestore
+            )
+        if self.ros1:
+            data = self.typestore.serialize_ros1(msg, msgtype)
+        else:
+            data = self.typestore.serialize_cdr(msg, msgtype)
+        self._writer.write(self._connections[topic], int(stamp_ns), data)
+
+
+@contextmanager
+def _atomic_bag(path: Path, format: str) -> Iterator[_Writer]:
+    """Write a bag beside `path` in a temporary folder and rename it into place on success.
+
+    A ROS 1 bag is a file (replaced atomically); a ROS 2 bag is a folder, renamed into place
+    (an existing folder is first moved aside, then removed).
+    """
+    path = Path(path)
+    if format == "ros1" and path.is_dir():
+        raise ValueError(f"{path}: is a folder; a ROS 1 bag is a file")
+    if format != "ros1" and path.exists() and not path.is_dir():
+        raise ValueError(f"{path}: is a file; a ROS 2 bag is a folder")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        staged = scratch / path.name
+        with _Writer(staged, format) as writer:
+            yield writer
+        if format == "ros1":
+            os.replace(staged, path)
+        else:
+            if path.exists():
+                os.rename(path, scratch / ".previous")
+            os.rename(staged, path)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _scan_fields(msg) -> tuple:
+    stamp = msg.header.stamp
+    return (
+        int(stamp.sec) * _NS + int(stamp.nanosec),
+        float(msg.angle_min),
+        float(msg.angle_max),
+        float(msg.angle_increment),
+        float(msg.time_increment),
+        float(msg.scan_time),
+        float(msg.range_min),
+        float(msg.range_max),
+        np.array(msg.ranges, dtype=np.float32),
+        str(msg.header.frame_id),
+    )
+
+
+def _pose_fields(msg) -> tuple:
+    stamp = msg.header.stamp
+    p, q = msg.pose.position, msg.pose.orientation
+    return (
+        int(stamp.sec) * _NS + int(stamp.nanosec),
+        (float(p.x), float(p.y), float(p.z)),
+        (float(q.w), float(q.x), float(q.y), float(q.z)),
+        str(msg.header.frame_id),
+    )
+
+
+def _bag_kind(path: Path) -> str:
+    if path.is_dir():
+        return "ros2"
+    if path.suffix == ".bag":
+        return "ros1"
+    if path.suffix in (".db3", ".mcap"):
+        return "ros2"
+    raise ValueError(
+        f"{path}: not a ROS bag: expected a ROS 1 '.bag' file, a ROS 2 bag folder, or a ROS 2 "
+        "'.db3'/'.mcap' file"
+    )
+
+
+def _read_topics(
+    path: Path, wanted: dict[str, tuple[str, bool]]
+) -> tuple[dict[str, list[tuple]], dict[str, str]]:
+    """Messages of the wanted topics {topic: (msgtype, required)}, as plain field tuples.
+
+    Returns the messages per topic (bag order) and every topic present with its type.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such ROS bag")
+    _bag_kind(path)
+    extract = {LASER_SCAN: _scan_fields, POSE_STAMPED: _pose_fields}
+    try:
+        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            present: dict[str, str] = {}
+            for connection in reader.connections:
+                present.setdefault(connection.topic, connection.msgtype)
+            listing = ", ".join(f"{t} ({m})" for t, m in sorted(present.items())) or "none"
+            for topic, (msgtype, required) in wanted.items():
+                if topic not in present:
+                    if required:
+                        raise _BagContentError(
+                            f"{path}: topic {topic!r} not found; topics present: {listing}"
+                        )
+                    continue
+                types = {c.msgtype for c in reader.connections if c.topic == topic}
+                if types != {msgtype}:
+                    raise _BagContentError(
+                        f"{path}: topic {topic!r} has type {', '.join(sorted(types))}, "
+                        f"expected {msgtype}"
+                    )
+            connections = [c for c in reader.connections if c.topic in wanted]
+            messages: dict[str, list[tuple]] = {t: [] for t in wanted if t in present}
+            for connection, _, raw in reader.messages(connections=connections):
+                msg = reader.deserialize(raw, connection.msgtype)
+                messages[connection.topic].append(extract[connection.msgtype](msg))
+    except _BagContentError:
+        raise
+    except Exception as error:  # noqa: BLE001 - rosbags, sqlite and mcap raise many types
+        raise ValueError(
+            f"{path}: cannot read ROS bag (corrupt or truncated?): {type(error).__name__}: {error}"
+        ) from None
+    return messages, present
+
+
+@dataclasses.dataclass(frozen=True)
+class _Scans:
+    """The LaserScan messages of a topic as arrays (m messages)."""
+
+    stamps_ns: np.ndarray  # (m,) int
+    fields: dict[str, np.ndarray]  # angle_min, ..., range_max: (m,) float64
+    ranges: list[np.ndarray]  # m arrays of float32 readings
+    frame_id: str
+
+
+def _scan_table(path: Path, topic: str, items: list[tuple]) -> _Scans:
+    where = f"{path}: topic {topic!r}"
+    if not items:
+        raise ValueError(f"{where}: has no messages")
+    names = (
+        "angle_min",
+        "angle_max",
+        "angle_increment",
+        "time_increment",
+        "scan_time",
+        "range_min",
+        "range_max",
+    )
+    stamps = np.array([item[0] for item in items], dtype=np.int64)
+    fields = {
+        name: np.array([item[1 + i] for item in items], dtype=np.float64)
+        for i, name in enumerate(names)
+    }
+    ranges = [item[8] for item in items]
+    _check_stamps(where, stamps)
+    for name in (
+        "angle_min",
+        "angle_max",
+        "angle_increment",
+        "time_increment",
+        "scan_time",
+        "range_min",
+    ):
+        bad = ~np.isfinite(fields[name])
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise ValueError(f"{where}: message {i}: {name} = {fields[name][i]} is not finite")
+    if np.isnan(fields["range_max"]).any():
+        i = int(np.argmax(np.isnan(fields["range_max"])))
+        raise ValueError(f"{where}: message {i}: range_max is NaN")
+    for name in _CONSISTENT_FIELDS:
+        values = fields[name]
+        ref = values[0]
+        off = ~np.isclose(values, ref, rtol=_CONSISTENCY_RTOL, atol=0.0) & (values != ref)
+        if np.any(off):
+            i = int(np.argmax(off))
+            raise ValueError(
+                f"{where}: message {i}: {name} = {values[i]} differs from message 0's {ref}; "
+                "all scans of a recording must share one scanner configuration"
+            )
+    if fields["angle_increment"][0] == 0:
+        raise ValueError(f"{where}: message 0: angle_increment is 0")
+    if fields["time_increment"][0] < 0 or fields["scan_time"][0] < 0:
+        name = "time_increment" if fields["time_increment"][0] < 0 else "scan_time"
+        raise ValueError(f"{where}: message 0: {name} = {fields[name][0]} is negative")
+    if fields["range_min"][0] < 0 or not fields["range_max"][0] > fields["range_min"][0]:
+        raise ValueError(
+            f"{where}: message 0: range_min = {fields['range_min'][0]}, range_max = "
+            f"{fields['range_max'][0]}; need 0 <= range_min < range_max"
+        )
+    count = len(ranges[0])
+    if count < 2:
+        raise ValueError(f"{where}: message 0: ranges has {count} readings; need at least 2")
+    for i, readings in enumerate(ranges):
+        short_last = i == len(ranges) - 1 and 1 <= len(readings) < count
+        if len(readings) != count and not short_last:
+            raise ValueError(
+                f"{where}: message {i}: ranges has {len(readings)} readings, message 0 has "
+                f"{count}; only the last scan of a recording may be shorter"
+            )
+    return _Scans(stamps_ns=stamps, fields=fields, ranges=ranges, frame_id=items[0][9])
+
+
+def _check_stamps(where: str, stamps: np.ndarray) -> None:
+    steps = np.diff(stamps)
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0)) + 1
+        raise ValueError(
+            f"{where}: message {i}: header.stamp = {stamps[i] / _NS:.9f} s is not after message "
+            f"{i - 1}'s {stamps[i - 1] / _NS:.9f} s; stamps must increase strictly"
+        )
+
+
+def _scanner_config(where: str, scans: _Scans) -> tuple[ScannerConfig, float]:
+    """The ScannerConfig implied by the scans, and the time between readings in s."""
+    f = {name: values[0] for name, values in scans.fields.items()}
+    count = len(scans.ranges[0])
+    n_scans = max(round(2.0 * math.pi / abs(f["angle_increment"])), count)
+    if f["scan_time"] > 0:
+        period = f["scan_time"]
+    elif f["time_increment"] > 0:
+        period = f["time_increment"] * n_scans
+    elif scans.stamps_ns.size >= 2:
+        period = float(np.median(np.diff(scans.stamps_ns))) / _NS
+    else:
+        raise ValueError(
+            f"{where}: message 0: time_increment and scan_time are both 0 and there is only "
+            "one scan, so the timing of the readings is unknown"
+        )
+    time_increment = f["time_increment"] if f["time_increment"] > 0 else period / n_scans
+    # Half the field of view, put on the mirror grid so that exactly `count` positions are in
+    # view (ScannerConfig.in_view_per_rev == count): drivers set angle_max either to the last
+    # reading's angle or one increment beyond it, and float32 rounding does the rest.
+    grid = math.pi / n_scans
+    half_fov = min(
+        max(0.5 * abs(f["angle_max"] - f["angle_min"]), (count - 1) * grid), (count - 1e-6) * grid
+    )
+    try:
+        config = ScannerConfig(
+            half_fov=half_fov,
+            n_scans=n_scans,
+            rev_per_s=1.0 / period,
+            r_min=f["range_min"],
+            r_max=f["range_max"],
+            pan_half_angle=0.0,
+            sweep_time=1.0,
+        )
+    except ValueError as error:
+        raise ValueError(f"{where}: message 0: {error}") from None
+    return config, time_increment
+
+
+def _scan_steps(where: str, scans: _Scans, config: ScannerConfig, time_increment: float):
+    """The step grid: times (s, from the first stamp), psi, in_view, ranges, and gap count."""
+    n_scans = config.n_scans
+    count = len(scans.ranges[0])
+    period = 1.0 / config.rev_per_s
+    f = scans.fields
+    starts = (scans.stamps_ns - scans.stamps_ns[0]) / _NS
+    times, psi, view, ranges = [], [], [], []
+    missing = 0
+    for i, readings in enumerate(scans.ranges):
+        n_read = len(readings)
+        ray_times = starts[i] + np.arange(n_read) * time_increment
+        if i + 1 < len(scans.ranges):
+            following = starts[i + 1]
+            if following <= ray_times[-1]:
+                raise ValueError(
+                    f"{where}: message {i + 1}: header.stamp is {following - starts[i]:.9g} s "
+                    f"after message {i}'s, before that scan's last reading "
+                    f"({n_read - 1} x time_increment = {ray_times[-1] - starts[i]:.9g} s)"
+                )
+            # A gap of several revolutions (dropped messages) keeps the mirror grid: empty
+            # revolutions are inserted, in view but without measurements, each taking an
+            # equal share of the gap.
+            gap = following - starts[i]
+            revolutions = max(1, round(gap / period))
+            while revolutions > 1 and ray_times[-1] >= starts[i] + gap / revolutions:
+                revolutions -= 1
+            missing += revolutions - 1
+            n_total = revolutions * n_scans
+            length = gap / revolutions
+            end = starts[i] + length
+            fill = np.arange(1, n_scans - n_read + 1) / (n_scans - n_read + 1)
+            tail = ray_times[-1] + (end - ray_times[-1]) * fill
+            later = end + length * np.arange((revolutions - 1) * n_scans) / n_scans
+            rest = np.concatenate([tail, later])
+        else:
+            n_total = n_scans
+            rest = ray_times[-1] + np.arange(1, n_total - n_read + 1) * time_increment
+        times.append(np.concatenate([ray_times, rest]))
+        j = np.arange(n_total) % n_scans
+        psi.append(-(f["angle_min"][i] + j * f["angle_increment"][i]))
+        in_view = j < count
+        in_view[n_read:n_scans] = False
+        view.append(in_view)
+        r = readings.astype(np.float64)
+        valid = np.isfinite(r) & (r >= f["range_min"][i]) & (r <= f["range_max"][i])
+        step_ranges = np.full(n_total, np.nan)
+        step_ranges[:n_read] = np.where(valid, r, np.nan)
+        ranges.append(step_ranges)
+    return (
+        np.concatenate(times),
+        np.concatenate(psi),
+        np.concatenate(view),
+        np.concatenate(ranges),
+        missing,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Poses:
+    stamps_ns: np.ndarray  # (m,) int
+    position: np.ndarray  # (m, 3) m
+    quaternion: np.ndarray  # (m, 4) unit (w, x, y, z)
+
+
+def _pose_table(path: Path, topic: str, items: list[tuple]) -> _Poses:
+    where = f"{path}: topic {topic!r}"
+    if not items:
+        raise ValueError(f"{where}: has no messages")
+    stamps = np.array([item[0] for item in items], dtype=np.int64)
+    position = np.array([item[1] for item in items], dtype=np.float64)
+    quaternion = np.array([item[2] for item in items], dtype=np.float64)
+    for name, values in (("pose.position", position), ("pose.orientation", quaternion)):
+        bad = ~np.all(np.isfinite(values), axis=-1)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise ValueError(f"{where}: message {i}: {name} is not finite ({values[i]})")
+    norm = np.linalg.norm(quaternion, axis=-1)
+    if np.any(norm < 1e-9):
+        i = int(np.argmax(norm < 1e-9))
+        raise ValueError(f"{where}: message {i}: pose.orientation is the zero quaternion")
+    _check_stamps(where, stamps)
+    return _Poses(stamps_ns=stamps, position=position, quaternion=quaternion / norm[:, None])
+
+
+def _interpolate_poses(
+    where: str,
+    poses: _Poses,
+    origin_ns: int,
+    times: np.ndarray,
+    in_view: np.ndarray,
+    outside: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pose at each time: linear position and slerp between the neighbouring stamps.
+
+    Times outside the stamps' span are clamped to the nearest end pose; an in-view step there
+    raises unless `outside` is "clamp". A single pose message is a fixed pose for all times.
+    """
+    n = times.size
+    if poses.stamps_ns.size == 1:
+        return (
+            np.broadcast_to(poses.position, (n, 3)).copy(),
+            np.broadcast_to(poses.quaternion, (n, 4)).copy(),
+        )
+    stamps = (poses.stamps_ns - origin_ns) / _NS
+    tol = _POSE_SPAN_TOLERANCE_S
+    beyond = ((times < stamps[0] - tol) | (times > stamps[-1] + tol)) & in_view
+    if outside == "raise" and np.any(beyond):
+        k = int(np.argmax(beyond))
+        raise ValueError(
+            f"{where}: step {k} (a reading at t = {times[k]:.9f} s after the first scan) lies "
+            f"outside the span of the pose stamps [{stamps[0]:.9f}, {stamps[-1]:.9f}] s; record "
+            "poses over the whole scan, or read with pose_outside='clamp'"
+        )
+    index = np.clip(np.searchsorted(stamps, times, side="right") - 1, 0, stamps.size - 2)
+    t0, t1 = stamps[index], stamps[index + 1]
+    u = np.clip((times - t0) / (t1 - t0), 0.0, 1.0)
+    p0, p1 = poses.position[index], poses.position[index + 1]
+    position = p0 + u[:, None] * (p1 - p0)
+    quaternion = _slerp(poses.quaternion[index], poses.quaternion[index + 1], u)
+    return position, quaternion
+
+
+def read_bag(
+    path: str | Path,
+    *,
+    scan_topic: str = "/scan",
+    sensor_pose_topic: str = "/sensor_pose",
+    target_pose_topic: str | None = "/target_pose",
+    target_size: float | None = None,
+    pose_outside: Literal["raise", "clamp"] = "raise",
+) -> Recording:
+    """Read a ROS 1 or ROS 2 bag into a `Recording` (conventions in the module docstring).
+
+    Steps: every `LaserScan` on `scan_topic` gives n_scans steps (one mirror revolution): its
+    readings (in view) at times stamp + k time_increment and angles psi = -(angle_min +
+    k angle_increment), then the rest of the revolution (out of view, NaN), spread evenly up to
+    the next scan's stamp. When the next stamp is several revolutions later (dropped
+    messages), empty revolutions are inserted (in view, NaN). Times are in s from the first
+    scan's stamp (kept as metadata["ros_time_origin_ns"]).
+
+    Scanner configuration, from the first scan (all scans must agree on angle_min,
+    angle_increment, time_increment, scan_time, range_min and range_max, and have the same
+    number of readings, except that the last may have fewer):
+    n_scans = max(round(2 pi / |angle_increment|), readings per scan); half_fov =
+    |angle_max - angle_min| / 2, moved onto the mirror grid so that exactly the readings are in
+    view; rev_per_s = 1 / scan_time, else 1 / (time_increment n_scans), else from the median
+    stamp spacing (a time_increment of 0 is then taken as 1 / (rev_per_s n_scans));
+    r_min, r_max = range_min, range_max. The pan of a real recording is unknown: pan_half_angle
+    = 0 and sweep_time = 1 s are placeholders; the per-step poses are what counts.
+
+    Poses: the sensor pose (required) and target pose (optional: used when the topic is in
+    the bag) are interpolated to every step's time, linearly in position and by slerp in
+    orientation, between the neighbouring stamps. A single message is a fixed pose. A reading
+    outside the span of the pose stamps (beyond 1 us) raises `ValueError`, unless
+    `pose_outside="clamp"`, which holds the first/last pose; steps out of view (the rest of the
+    last revolution) are always clamped.
+
+    Args:
+        path: a ROS 1 `.bag` file, a ROS 2 bag folder, or a ROS 2 `.db3`/`.mcap` file.
+        scan_topic: `sensor_msgs/msg/LaserScan` topic.
+        sensor_pose_topic: `geometry_msgs/msg/PoseStamped` topic, pose of {A} in {F}.
+        target_pose_topic: `geometry_msgs/msg/PoseStamped` topic, pose of {B} in {F}, or None
+            to ignore it.
+        target_size: the target's true size in m, if known (LaserScan cannot carry it).
+        pose_outside: "raise" or "clamp", see above.
+
+    Returns:
+        The validated Recording (float64), with the bag, topics, frames and time origin in its
+        metadata.
+
+    Raises:
+        FileNotFoundError: no such path.
+        ValueError: naming the file, topic, message and field: unreadable/corrupt bag, missing
+            topic (with the topics present), wrong message type, non-monotonic stamps, NaN or
+            zero poses, inconsistent scans, readings outside the pose span.
+    """
+    path = Path(path)
+    if pose_outside not in ("raise", "clamp"):
+        raise ValueError(f"read_bag: pose_outside must be 'raise' or 'clamp', got {pose_outside!r}")
+    wanted = {scan_topic: (LASER_SCAN, True), sensor_pose_topic: (POSE_STAMPED, True)}
+    if target_pose_topic is not None:
+        if target_pose_topic in wanted:
+            raise ValueError(f"read_bag: target_pose_topic {target_pose_topic!r} is used twice")
+        wanted[target_pose_topic] = (POSE_STAMPED, False)
+    if len(wanted) < 2 + (target_pose_topic is not None):
+        raise ValueError("read_bag: scan_topic and sensor_pose_topic must differ")
+    messages, _ = _read_topics(path, wanted)
+
+    scans = _scan_table(path, scan_topic, messages[scan_topic])
+    where = f"{path}: topic {scan_topic!r}"
+    config, time_increment = _scanner_config(where, scans)
+    times, psi, in_view, ranges, missing = _scan_steps(where, scans, config, time_increment)
+    origin = int(scans.stamps_ns[0])
+
+    sensor = _pose_table(path, sensor_pose_topic, messages[sensor_pose_topic])
+    position, quaternion = _interpolate_poses(
+        f"{path}: topic {sensor_pose_topic!r}", sensor, origin, times, in_view, pose_outside
+    )
+    target_pose = None
+    # An optional topic without messages (advertised, never published) counts as absent.
+    has_target = target_pose_topic is not None and bool(messages.get(target_pose_topic))
+    if has_target:
+        target = _pose_table(path, target_pose_topic, messages[target_pose_topic])
+        t_position, t_quaternion = _interpolate_poses(
+            f"{path}: topic {target_pose_topic!r}", target, origin, times, in_view, pose_outside
+        )
+        target_pose = np.zeros((times.size, 4, 4))
+        target_pose[:, :3, :3] = _quat_to_matrix(t_quaternion)
+        target_pose[:, :3, 3] = t_position
+        target_pose[:, 3, 3] = 1.0
+
+    metadata = {
+        "source": "rosbag",
+        "bag": str(path),
+        "scan_topic": scan_topic,
+        "sensor_pose_topic": sensor_pose_topic,
+        "target_pose_topic": target_pose_topic if has_target else None,
+        "laser_frame": scans.frame_id,
+        "ros_time_origin_ns": origin,
+        "n_scan_messages": len(scans.ranges),
+        "missing_revolutions": missing,
+        "pan": "unknown: scanner.pan_half_angle and sweep_time are placeholders",
+    }
+    try:
+        return Recording(
+            scanner=config,
+            times=times,
+            ranges=ranges,
+            scan_angle=psi,
+            in_view=in_view,
+            sensor_position=position,
+            sensor_quaternion=quaternion,
+            target_pose=target_pose,
+            target_size=target_size,
+            metadata=metadata,
+        )
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclasses.dataclass(frozen=True)
+class _ScanPlan:
+    starts: list[int]  # first step of each scan
+    counts: list[int]  # readings of each scan
+    angle_increment: float  # ROS angle step (rad), -(dpsi)
+    time_increment: float  # s
+
+
+def _scan_plan(recording: Recording) -> _ScanPlan:
+    """Group the in-view steps into scans, one per revolution, and check they are regular.
+
+    Revolution r is steps r n_scans .. (r + 1) n_scans - 1 (the recording starts at a
+    revolution, as simulated and read-from-bag recordings do); its in-view steps must be
+    contiguous. Revolutions without any in-view step get no message.
+    """
+    view = recording.in_view
+    n_scans = recording.scanner.n_scans
+    if not np.any(view):
+        raise ValueError("recording.in_view: no step is in view, so there is no scan to write")
+    starts, counts = [], []
+    for first in range(0, view.size, n_scans):
+        steps = first + np.flatnonzero(view[first : first + n_scans])
+        if steps.size == 0:
+            continue
+        if steps[-1] - steps[0] + 1 != steps.size:
+            gap = int(steps[np.argmax(np.diff(steps) > 1)]) + 1
+            raise ValueError(
+                f"recording.in_view: the revolution starting at step {first} has out-of-view "
+                f"step {gap} between in-view steps; a LaserScan needs one contiguous run "
+                "per revolution (does the recording start at a revolution?)"
+            )
+        starts.append(int(steps[0]))
+        counts.append(int(steps.size))
+    full = counts[0]
+    for i, c in enumerate(counts):
+        if c != full and not (i == len(counts) - 1 and c < full):
+            raise ValueError(
+                f"recording.in_view: the revolution with its first in-view step at {starts[i]} "
+                f"has {c} in-view steps, the first has {full}; every revolution must have the "
+                "same in-view steps (only the last may be cut short)"
+            )
+    if full < 2:
+        raise ValueError(
+            f"recording.in_view: the first revolution has {full} in-view step(s); a LaserScan "
+            "needs at least 2"
+        )
+    psi = recording.scan_angle.astype(np.float64)
+    times = recording.times.astype(np.float64)
+    s0 = starts[0]
+    increment = -(psi[s0 + full - 1] - psi[s0]) / (full - 1)
+    dt = (times[s0 + full - 1] - times[s0]) / (full - 1)
+    time_tol = _WRITE_TIME_TOLERANCE * dt + 8 * np.finfo(recording.times.dtype).eps * np.max(
+        np.abs(times)
+    )
+    for s, c in zip(starts, counts, strict=True):
+        k = np.arange(c)
+        angle_error = np.abs(-psi[s : s + c] - (-psi[s] + k * increment))
+        if np.max(angle_error) > _WRITE_ANGLE_TOLERANCE:
+            bad = s + int(np.argmax(angle_error))
+            raise ValueError(
+                f"recording.scan_angle: step {bad} is {angle_error.max():.3g} rad off the even "
+                f"spacing of its revolution (from step {s}); a LaserScan needs evenly spaced "
+                "angles"
+            )
+        time_error = np.abs(times[s : s + c] - (times[s] + k * dt))
+        if np.max(time_error) > time_tol:
+            bad = s + int(np.argmax(time_error))
+            raise ValueError(
+                f"recording.times: step {bad} is {time_error.max():.3g} s off the even spacing "
+                f"of its revolution (from step {s}); a LaserScan needs evenly spaced readings"
+            )
+    return _ScanPlan(starts=starts, counts=counts, angle_increment=increment, time_increment=dt)
+
+
+def _stamps_ns(recording: Recording) -> np.ndarray:
+    origin = recording.metadata.get("ros_time_origin_ns", 0)
+    if isinstance(origin, bool) or not isinstance(origin, int):
+        origin = 0
+    stamps = origin + np.round(recording.times.astype(np.float64) * _NS).astype(np.int64)
+    if stamps[0] < 0:
+        raise ValueError(
+            f"recording.times: times[0] = {recording.times[0]} s gives a negative ROS stamp"
+        )
+    if stamps[-1] >= 2**31 * _NS:
+        raise ValueError("recording.times: stamps beyond 2^31 s do not fit a ROS stamp")
+    steps = np.diff(stamps)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0)) + 1
+        raise ValueError(
+            f"recording.times: steps {k - 1} and {k} are less than 1 ns apart; ROS stamps are "
+            "whole nanoseconds"
+        )
+    return stamps
+
+
+def write_bag(
+    path: str | Path,
+    recording: Recording,
+    *,
+    format: Literal["ros1", "ros2-sqlite3", "ros2-mcap"] = "ros1",
+    scan_topic: str = "/scan",
+    sensor_pose_topic: str = "/sensor_pose",
+    target_pose_topic: str = "/target_pose",
+    laser_frame: str = "laser",
+    world_frame: str = "world",
+) -> Path:
+    """Write a recording as a ROS bag: LaserScan per revolution, PoseStamped per step.
+
+    Scans: the in-view steps of each revolution (n_scans steps from step 0) are one LaserScan
+    (out-of-view steps are cropped),
+    stamped with its first step's time, angle_min = -psi of that step, angle_increment =
+    -(psi step), time_increment = the steps' spacing, scan_time = 1 / rev_per_s, range_min/max
+    = the scanner's r_min/r_max, angle_max = angle_min +- 2 half_fov (the far edge of the field
+    of view, within one increment of the last reading's angle). NaN ranges are written as NaN;
+    finite ranges outside [r_min, r_max] read back as NaN. Every revolution must have the same
+    number of in-view steps (the last may be cut short) at evenly spaced angles and times.
+
+    Poses: one PoseStamped per step on `sensor_pose_topic` (pose of {A} in {F}) and, when the
+    recording has a ground-truth target pose, on `target_pose_topic`. Stamps are the step
+    times in whole nanoseconds, offset by metadata["ros_time_origin_ns"] when present (so a
+    bag read by `read_bag` is written back with its original stamps). Target size, metadata
+    and the scanner's pan fields are not stored (no standard message carries them).
+
+    The bag is written beside `path` and renamed into place, so a failure leaves no partial
+    bag. An existing bag at `path` is replaced.
+
+    Args:
+        path: output: a ROS 1 `.bag` file, or a ROS 2 bag folder.
+        recording: the recording.
+        format: "ros1", "ros2-sqlite3" or "ros2-mcap".
+        scan_topic, sensor_pose_topic, target_pose_topic: topic names.
+        laser_frame: frame_id of the scans ({A}).
+        world_frame: frame_id of the poses ({F}).
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    if format not in FORMATS:
+        raise ValueError(f"write_bag: format must be one of {FORMATS}, got {format!r}")
+    if format == "ros1" and path.suffix != ".bag":
+        raise ValueError(f"{path}: a ROS 1 bag must have the suffix '.bag'")
+    if not isinstance(recording, Recording):
+        raise ValueError(f"write_bag: expected a Recording, got {type(recording).__name__}")
+    topics = [scan_topic, sensor_pose_topic] + (
+        [target_pose_topic] if recording.target_pose is not None else []
+    )
+    if len(set(topics)) != len(topics):
+        raise ValueError(f"write_bag: topic names must differ, got {topics}")
+    plan = _scan_plan(recording)
+    stamps = _stamps_ns(recording)
+    config = recording.scanner
+    sign = 1.0 if plan.angle_increment > 0 else -1.0
+    psi = recording.scan_angle.astype(np.float64)
+
+    events: list[tuple[int, int, int, str, Callable]] = []
+
+    def scan_event(i: int, start: int, count: int):
+        def build(writer: _Writer):
+            angle_min = -psi[start]
+            return _laser_scan_msg(
+                writer.typestore,
+                writer.ros1,
+                stamp_ns=int(stamps[start]),
+                frame_id=laser_frame,
+                seq=writer.next_seq(scan_topic),
+                angle_min=angle_min,
+                angle_max=angle_min + sign * 2.0 * config.half_fov,
+                angle_increment=plan.angle_increment,
+                time_increment=plan.time_increment,
+                scan_time=1.0 / config.rev_per_s,
+                range_min=config.r_min,
+                range_max=config.r_max,
+                ranges=recording.ranges[start : start + count],
+            )
+
+        return (int(stamps[start]), 2, i, scan_topic, build)
+
+    def pose_event(topic: str, order: int, k: int, position, quaternion):
+        def build(writer: _Writer):
+            return _pose_msg(
+                writer.typestore,
+                writer.ros1,
+                stamp_ns=int(stamps[k]),
+                frame_id=world_frame,
+                seq=writer.next_seq(topic),
+                position=position,
+                quaternion_wxyz=quaternion,
+            )
+
+        return (int(stamps[k]), order, k, topic, build)
+
+    for i, (start, count) in enumerate(zip(plan.starts, plan.counts, strict=True)):
+        events.append(scan_event(i, start, count))
+    sensor_q = recording.sensor_quaternion.astype(np.float64)
+    sensor_q = sensor_q / np.linalg.norm(sensor_q, axis=-1, keepdims=True)
+    for k in range(recording.n_steps):
+        events.append(
+            pose_event(sensor_pose_topic, 0, k, recording.sensor_position[k], sensor_q[k])
+        )
+    if recording.target_pose is not None:
+        target_q = _matrix_to_quat(recording.target_pose[:, :3, :3])
+        target_p = recording.target_pose[:, :3, 3].astype(np.float64)
+        for k in range(recording.n_steps):
+            events.append(pose_event(target_pose_topic, 1, k, target_p[k], target_q[k]))
+    events.sort(key=lambda event: event[:3])
+
+    with _atomic_bag(path, format) as writer:
+        for stamp, _, _, topic, build in events:
+            writer.write(topic, stamp, build(writer))
+    return path

@@ -1,0 +1,803 @@
+"""Scenarios and the simulation: ground-truth rays for all steps at once, noise, then the
+observer as one `lax.scan` over the update steps (Algorithm 1).
+
+`simulate(scenario, gains)` runs one scenario; `simulate_batch` runs a batch of noise keys,
+initial errors and/or gains against one ground-truth motion with `vmap` (the ground truth is
+cast once and shared); `simulate_many` stacks different scenarios (different motions) and
+`vmap`s everything.
+
+The observer's scan visits only the steps whose measurement is identified as the target
+(`observer.identify`), so its length is a static bound `max_updates`. Left as `None` it is
+found by a first, cheap pass (cast, noise, identification) and rounded up to a multiple of 64,
+so a few lengths are compiled; inside a user's `jit`/`grad` it must be given. A run whose
+updates exceed it reports `update_overflow` rather than dropping them silently.
+
+Errors are sampled at every update, just before (X[ii] against the truth at ii) and just after
+it (X[ii+1] against the truth at ii+1), and at the end of the run: in between the estimate only
+follows its own motion. The summary (final errors, time averages, settling times) is
+accumulated in the scan's carry from these samples, so with `save="summary"` the observer's
+memory does not grow with the number of steps.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from jaxscan import metrics
+from jaxscan import noise as noise_lib
+from jaxscan import observer as obs
+from jaxscan import scanner as scanner_lib
+from jaxscan.kinematics import RigidState
+from jaxscan.lie import make_pose, so3_exp
+from jaxscan.mesh import Mesh, Scene, cube
+from jaxscan.raycast import cast_scene
+
+SaveMode = Literal["full", "decimated", "summary"]
+
+
+class InitialError(eqx.Module):
+    """How the observer's initial estimate differs from the true initial state.
+
+    Arguments:
+        rotation: (3,) rotation vector in {F}, rad: R_est = exp(rotation^) R_true.
+        position: (3,) m, p_est = p_true + position.
+        size: relative size error, s_est = s_true (1 + size).
+        twist: (6,) the estimate's initial body twist (omega, v), *absolute*: by default zero,
+            the observer does not know the target's motion.
+        wrench: (6,) the estimate's initial body wrench, absolute (default zero).
+    """
+
+    rotation: Float[Array, "3"] = eqx.field(default=(0.0, 0.0, 0.0), converter=jnp.asarray)
+    position: Float[Array, "3"] = eqx.field(default=(0.0, 0.0, 0.0), converter=jnp.asarray)
+    size: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
+    twist: Float[Array, "6"] = eqx.field(default=(0.0,) * 6, converter=jnp.asarray)
+    wrench: Float[Array, "6"] = eqx.field(default=(0.0,) * 6, converter=jnp.asarray)
+
+
+class Scenario(eqx.Module):
+    """One simulated experiment.
+
+    Arguments:
+        scanner: the rangefinder and its pan (static).
+        target: the true target mesh at unit size in {B}; the truth is it scaled by `true_size`.
+        background: meshes in {F} (the enclosing room, ...).
+        motion: the target's initial true state (S in {F}, body twist T, body wrench W):
+            stationary (T = W = 0), constant twist (W = 0) or constant wrench.
+        true_size: the target's size (scale of `target`), m.
+        noise: the range-noise model, or None for ground-truth ranges.
+        initial_error: the observer's initial estimate relative to the truth.
+        key: PRNG key of the noise.
+        n_steps: number of time steps (mirror positions) simulated (static).
+        observer: the observer's configuration (its own target model, separation, ...).
+        symmetry: (G,3,3) rotation group of the target for the orientation error.
+    """
+
+    scanner: scanner_lib.ScannerConfig = eqx.field(static=True)
+    target: Mesh
+    background: tuple[Mesh, ...]
+    motion: RigidState
+    true_size: Float[Array, ""]
+    noise: noise_lib.NoiseModel | None
+    initial_error: InitialError
+    key: PRNGKeyArray
+    n_steps: int = eqx.field(static=True)
+    observer: obs.ObserverConfig
+    symmetry: Float[Array, "G 3 3"]
+
+    def __check_init__(self):
+        if not (isinstance(self.n_steps, int) and self.n_steps >= 1):
+            raise ValueError(f"Scenario.n_steps = {self.n_steps!r}: must be an int >= 1")
+        if not math.isclose(self.observer.dt, self.scanner.dt, rel_tol=1e-12):
+            raise ValueError(
+                f"Scenario.observer.dt = {self.observer.dt!r} differs from scanner.dt = "
+                f"{self.scanner.dt!r}: they must be equal"
+            )
+        if self.observer.n_scans != self.scanner.n_scans:
+            raise ValueError(
+                f"Scenario.observer.n_scans = {self.observer.n_scans!r} differs from "
+                f"scanner.n_scans = {self.scanner.n_scans!r}: they must be equal"
+            )
+
+    @property
+    def duration(self) -> float:
+        """Simulated time, s."""
+        return self.n_steps * self.scanner.dt
+
+
+def default_scenario(
+    *,
+    noise: bool = True,
+    duration: float = 5.0,
+    rotation_error_deg: float = 20.0,
+    size_error: float = 0.3,
+    key: int = 0,
+) -> Scenario:
+    """The built-in default: a stationary 0.1 m cube at 0.5 m, three faces visible, Hokuyo
+    UBG-04LX scanner (pan +-12 deg about y, 1 s a sweep) and noise, the estimate 20 deg and
+    +30% off, corrected in orientation and size through the screw (the default `Gains`)."""
+    from jaxscan.mesh import thesis_scene
+
+    scanner = scanner_lib.hokuyo_ubg04lx()
+    scene = thesis_scene()
+    return Scenario(
+        scanner=scanner,
+        target=cube(1.0),
+        background=tuple(scene.background),
+        motion=RigidState(
+            S=make_pose(three_faces_rotation(), jnp.array([0.5, 0.0, 0.0])),
+            T=jnp.zeros(6),
+            W=jnp.zeros(6),
+        ),
+        true_size=jnp.asarray(0.1),
+        noise=noise_lib.hokuyo_ubg04lx() if noise else None,
+        initial_error=InitialError(
+            rotation=jnp.deg2rad(rotation_error_deg) * _unit((1.0, 2.0, 3.0)),
+            size=size_error,
+        ),
+        key=jax.random.key(key),
+        n_steps=int(round(duration / scanner.dt)),
+        observer=obs.ObserverConfig(target=cube(1.0), dt=scanner.dt, n_scans=scanner.n_scans),
+        symmetry=metrics.cube_rotations(),
+    )
+
+
+def _unit(vector) -> Array:
+    vector = jnp.asarray(vector, dtype=float)
+    return vector / jnp.linalg.norm(vector)
+
+
+def three_faces_rotation() -> Float[Array, "3 3"]:
+    """A cube orientation showing three faces to a sensor on the -x side: the body diagonal
+    (1,1,1) turned towards -x (35.26 deg about y then 45 deg about z)."""
+    return so3_exp(jnp.array([0.0, 0.0, jnp.pi / 4])) @ so3_exp(
+        jnp.array([0.0, -math.atan(1 / math.sqrt(2)), 0.0])
+    )
+
+
+def two_faces_rotation() -> Float[Array, "3 3"]:
+    """A cube orientation showing two faces to a sensor on the -x side (45 deg about z)."""
+    return so3_exp(jnp.array([0.0, 0.0, jnp.pi / 4]))
+
+
+class GroundTruth(eqx.Module):
+    """Per-step rays and true ranges, shared by every noise key and initial error.
+
+    Arguments (n = n_steps):
+        origins, directions: (n,3) rays in {F}.
+        in_view: (n,) field-of-view mask.
+        ranges: (n,) true ranges, m (NaN: out of view, miss or outside [r_min, r_max]).
+        incidence: (n,) incidence angle, rad (NaN where no range).
+        mesh: (n,) index of the mesh hit (0 the target, -1 none).
+        target_pose: (n,4,4) the target's true pose in {F} at each step (NaN where unknown,
+            e.g. a recording without ground truth).
+    """
+
+    origins: Float[Array, "n 3"]
+    directions: Float[Array, "n 3"]
+    in_view: Bool[Array, " n"]
+    ranges: Float[Array, " n"]
+    incidence: Float[Array, " n"]
+    mesh: Int[Array, " n"]
+    target_pose: Float[Array, "n 4 4"]
+
+
+def ground_truth(scenario: Scenario) -> GroundTruth:
+    """Cast every step's ray against the true scene (Algorithm 1 lines 6-10)."""
+    config = scenario.scanner
+    steps = jnp.arange(scenario.n_steps, dtype=jnp.int32)
+    dtype = scenario.motion.S.dtype
+    origins, directions, in_view = scanner_lib.rays(config, steps, dtype=dtype)
+    true_pose = obs.propagate(scenario.motion, steps, config.dt).S
+    target = Mesh(
+        vertices=scenario.true_size * scenario.target.vertices,
+        triangles=scenario.target.triangles,
+        name=scenario.target.name,
+    )
+    hits = cast_scene(
+        Scene(meshes=(target, *scenario.background)), origins, directions, target_pose=true_pose
+    )
+    valid = in_view & hits.hit & (hits.range >= config.r_min) & (hits.range <= config.r_max)
+    return GroundTruth(
+        origins=origins,
+        directions=directions,
+        in_view=in_view,
+        ranges=jnp.where(valid, hits.range, jnp.nan),
+        incidence=jnp.where(valid, hits.incidence, jnp.nan),
+        mesh=jnp.where(valid, hits.mesh, -1),
+        target_pose=true_pose,
+    )
+
+
+def measure(scenario: Scenario, truth: GroundTruth, key: PRNGKeyArray) -> Float[Array, " n"]:
+    """Measured ranges (Algorithm 1 line 11, `addnoise`): NaN where there is no measurement.
+
+    The surface random walk of the noise model runs along each revolution's scan line.
+    """
+    if scenario.noise is None:
+        return truth.ranges
+    n_scans = scenario.scanner.n_scans
+    n = scenario.n_steps
+    n_lines = -(-n // n_scans)
+    pad = n_lines * n_scans - n
+
+    def lines(x):
+        return jnp.pad(x, (0, pad), constant_values=jnp.nan).reshape(n_lines, n_scans)
+
+    measured = noise_lib.sample(scenario.noise, key, lines(truth.ranges), lines(truth.incidence))
+    measured = measured.reshape(-1)[:n]
+    config = scenario.scanner
+    inside = (measured >= config.r_min) & (measured <= config.r_max)
+    return jnp.where(inside, measured, jnp.nan)
+
+
+def identify(scenario: Scenario, measured: Float[Array, " n"]) -> Bool[Array, " n"]:
+    """Algorithm 3 with the scenario's observer settings."""
+    config = scenario.observer
+    return obs.identify(
+        measured,
+        difference_assumption=config.difference_assumption,
+        range_assumption=config.range_assumption,
+        delta_max=config.delta_max,
+        r_max=config.r_max,
+    )
+
+
+def initial_estimate(scenario: Scenario) -> tuple[RigidState, Float[Array, ""]]:
+    """The observer's initial estimate: the true initial state perturbed by initial_error."""
+    error = scenario.initial_error
+    dtype = scenario.motion.S.dtype
+    truth = scenario.motion.S
+    rotation = so3_exp(error.rotation.astype(dtype)) @ truth[:3, :3]
+    position = truth[:3, 3] + error.position.astype(dtype)
+    state = RigidState(
+        S=make_pose(rotation, position),
+        T=error.twist.astype(dtype),
+        W=error.wrench.astype(dtype),
+    )
+    return state, scenario.true_size * (1 + error.size.astype(dtype))
+
+
+class Summary(eqx.Module):
+    """Summary metrics of one run (sampled at every update and at the end).
+
+    Errors: orientation modulo the target's symmetry (rad), position (m), relative size
+    (signed, (s_est - s_true)/s_true). `mean_*` are time averages of the absolute errors
+    (trapezoids between samples). `settling_*` is the first time after which the absolute
+    error stays within 5% of its initial value (inf: it never does).
+    """
+
+    final_orientation_error: Float[Array, ""]
+    final_position_error: Float[Array, ""]
+    final_size_error: Float[Array, ""]
+    mean_orientation_error: Float[Array, ""]
+    mean_position_error: Float[Array, ""]
+    mean_size_error: Float[Array, ""]
+    settling_orientation: Float[Array, ""]
+    settling_position: Float[Array, ""]
+    settling_size: Float[Array, ""]
+    n_updates: Int[Array, ""]
+    update_overflow: Bool[Array, ""]
+
+
+class History(eqx.Module):
+    """The estimate and its errors at saved steps.
+
+    Arguments (m saved steps):
+        steps: (m,) step indices; times: (m,) s.
+        pose: (m,4,4) estimated pose in {F}; twist: (m,6); size: (m,).
+        true_pose: (m,4,4).
+        orientation_error (rad), position_error (m), size_error (relative): (m,).
+    """
+
+    steps: Int[Array, " m"]
+    times: Float[Array, " m"]
+    pose: Float[Array, "m 4 4"]
+    twist: Float[Array, "m 6"]
+    size: Float[Array, " m"]
+    true_pose: Float[Array, "m 4 4"]
+    orientation_error: Float[Array, " m"]
+    position_error: Float[Array, " m"]
+    size_error: Float[Array, " m"]
+
+
+class SimResult(eqx.Module):
+    """What `simulate` returns.
+
+    Arguments:
+        summary: the Summary (always).
+        final: the observer's final state.
+        history: per-step (or decimated) History, or None with save="summary".
+        measured: (n,) measured ranges, and `is_target` (n,) the flags c (save="full" only).
+        update_steps: (K,) the update steps (padding -1) (save="full" only).
+    """
+
+    summary: Summary
+    final: obs.ObserverState
+    history: History | None
+    measured: Float[Array, " n"] | None
+    is_target: Bool[Array, " n"] | None
+    update_steps: Int[Array, " K"] | None
+
+
+class _Errors(eqx.Module):
+    orientation: Array
+    position: Array
+    size: Array
+
+
+class _Accumulator(eqx.Module):
+    time: Array
+    errors: _Errors
+    band: _Errors
+    integral: _Errors
+    settled_since: _Errors
+    outside: _Errors
+
+
+def _errors(scenario: Scenario, truth: GroundTruth, pose, size, step) -> _Errors:
+    true_pose = truth.target_pose[jnp.clip(step, 0, scenario.n_steps - 1)]
+    return _Errors(
+        orientation=metrics.orientation_error(
+            pose[..., :3, :3], true_pose[..., :3, :3], scenario.symmetry
+        ),
+        position=metrics.position_error(pose[..., :3, 3], true_pose[..., :3, 3]),
+        size=metrics.size_error(size, scenario.true_size),
+    )
+
+
+def _accumulate(acc: _Accumulator, time, errors: _Errors) -> _Accumulator:
+    """Add one error sample at `time` >= acc.time."""
+    absolute = jax.tree.map(jnp.abs, errors)
+    span = time - acc.time
+    integral = jax.tree.map(
+        lambda total, old, new: total + 0.5 * span * (jnp.abs(old) + new),
+        acc.integral,
+        acc.errors,
+        absolute,
+    )
+    outside = jax.tree.map(lambda value, band: value > band, absolute, acc.band)
+    # A sample inside the band after one outside it starts a new settled interval.
+    settled_since = jax.tree.map(
+        lambda since, was_out, now_out: jnp.where(was_out & ~now_out, time, since),
+        acc.settled_since,
+        acc.outside,
+        outside,
+    )
+    return _Accumulator(
+        time=time,
+        errors=errors,
+        band=acc.band,
+        integral=integral,
+        settled_since=settled_since,
+        outside=outside,
+    )
+
+
+def _count_updates(is_target: Bool[Array, "... n"]) -> int:
+    count = int(jnp.max(jnp.sum(is_target, axis=-1)))
+    return max(64, 64 * (-(-count // 64)))
+
+
+def _observe(
+    scenario: Scenario,
+    gains: obs.Gains,
+    truth: GroundTruth,
+    measured: Float[Array, " n"],
+    is_target: Bool[Array, " n"],
+    max_updates: int,
+    save: SaveMode,
+    save_every: int,
+    progress: bool = False,
+) -> SimResult:
+    config = scenario.observer
+    dt = scenario.scanner.dt
+    n = scenario.n_steps
+    count = jnp.sum(is_target)
+    (update_steps,) = jnp.nonzero(is_target, size=max_updates, fill_value=0)
+    active = jnp.arange(max_updates) < count
+    inputs = obs.gather_inputs(
+        update_steps.astype(jnp.int32),
+        active,
+        truth.origins,
+        truth.directions,
+        measured,
+        is_target,
+        truth.in_view,
+        config.n_scans,
+    )
+    estimate0, size0 = initial_estimate(scenario)
+    state0 = obs.init_state(estimate0, size0, config)
+    dtype = estimate0.S.dtype
+    errors0 = _errors(scenario, truth, estimate0.S, size0, 0)
+    zeros = jax.tree.map(jnp.zeros_like, errors0)
+    acc0 = _Accumulator(
+        time=jnp.zeros((), dtype),
+        errors=errors0,
+        band=jax.tree.map(lambda e: 0.05 * jnp.abs(e), errors0),
+        integral=zeros,
+        settled_since=zeros,
+        outside=jax.tree.map(lambda e: jnp.zeros(e.shape, bool), errors0),
+    )
+    keep_states = save != "summary"
+
+    def body(carry, xs):
+        update_inputs, index = xs
+        state, acc = carry
+        before = obs.estimate(state, update_inputs.step, config)
+        after = obs.step(state, update_inputs, config, gains)
+        sampled = acc
+        sampled = _accumulate(
+            sampled,
+            update_inputs.step * dt,
+            _errors(scenario, truth, before.estimate.S, before.size, update_inputs.step),
+        )
+        sampled = _accumulate(
+            sampled,
+            after.step * dt,
+            _errors(scenario, truth, after.estimate.S, after.size, after.step),
+        )
+        acc = jax.tree.map(lambda new, old: jnp.where(update_inputs.active, new, old), sampled, acc)
+        if progress:
+            jax.lax.cond(
+                update_inputs.active & (index % 32 == 0),
+                lambda: jax.debug.callback(_report_progress, update_inputs.step),
+                lambda: None,
+            )
+        output = (after.estimate, after.size, after.step) if keep_states else None
+        return (after, acc), output
+
+    (final, acc), outputs = jax.lax.scan(body, (state0, acc0), (inputs, jnp.arange(max_updates)))
+    # The run ends at its last step, n - 1.
+    at_end = obs.estimate(final, jnp.maximum(final.step, n - 1), config)
+    final_errors = _errors(scenario, truth, at_end.estimate.S, at_end.size, n - 1)
+    acc = _accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
+    duration = max(n - 1, 1) * dt
+    summary = Summary(
+        final_orientation_error=final_errors.orientation,
+        final_position_error=final_errors.position,
+        final_size_error=final_errors.size,
+        mean_orientation_error=acc.integral.orientation / duration,
+        mean_position_error=acc.integral.position / duration,
+        mean_size_error=acc.integral.size / duration,
+        settling_orientation=jnp.where(
+            acc.outside.orientation, jnp.inf, acc.settled_since.orientation
+        ),
+        settling_position=jnp.where(acc.outside.position, jnp.inf, acc.settled_since.position),
+        settling_size=jnp.where(acc.outside.size, jnp.inf, acc.settled_since.size),
+        n_updates=count,
+        update_overflow=count > max_updates,
+    )
+    if not keep_states:
+        return SimResult(summary, final, None, None, None, None)
+
+    history = _history(
+        scenario, truth, state0, outputs, active, save_every if save != "full" else 1
+    )
+    full = save == "full"
+    return SimResult(
+        summary=summary,
+        final=final,
+        history=history,
+        measured=measured if full else None,
+        is_target=is_target if full else None,
+        update_steps=jnp.where(active, update_steps, -1) if full else None,
+    )
+
+
+def _history(scenario, truth, state0, outputs, active, every: int) -> History:
+    """Reconstruct the estimate at every `every`-th step from the states after each update."""
+    estimates, sizes, valid_from = outputs
+    dt = scenario.scanner.dt
+    steps = jnp.arange(0, scenario.n_steps, every, dtype=jnp.int32)
+    # Inactive (padding) entries never apply.
+    valid_from = jnp.where(active, valid_from, jnp.iinfo(jnp.int32).max)
+    latest = jnp.searchsorted(valid_from, steps, side="right") - 1
+    has_update = latest >= 0
+    slot = jnp.maximum(latest, 0)
+
+    def pick(from_updates, initial):
+        chosen = from_updates[slot]
+        mask = has_update.reshape(has_update.shape + (1,) * (chosen.ndim - 1))
+        return jnp.where(mask, chosen, initial)
+
+    base = RigidState(
+        S=pick(estimates.S, state0.estimate.S),
+        T=pick(estimates.T, state0.estimate.T),
+        W=pick(estimates.W, state0.estimate.W),
+    )
+    base_step = jnp.where(has_update, valid_from[slot], 0)
+    size = pick(sizes, state0.size)
+    at_steps = obs.propagate(base, steps - base_step, dt)
+    errors = _errors(scenario, truth, at_steps.S, size, steps)
+    return History(
+        steps=steps,
+        times=steps * dt,
+        pose=at_steps.S,
+        twist=at_steps.T,
+        size=size,
+        true_pose=truth.target_pose[steps],
+        orientation_error=errors.orientation,
+        position_error=errors.position,
+        size_error=errors.size,
+    )
+
+
+_PROGRESS_BAR: list = []
+
+
+def _report_progress(step) -> None:
+    """Host side of the progress bar: the observer reached time step `step`."""
+    if _PROGRESS_BAR:
+        bar = _PROGRESS_BAR[-1]
+        bar.update(max(0, int(step) - bar.n))
+
+
+def _check_save(save: str, save_every: int) -> None:
+    if save not in ("full", "decimated", "summary"):
+        raise ValueError(f"save = {save!r}: allowed 'full', 'decimated', 'summary'")
+    if not (isinstance(save_every, int) and save_every >= 1):
+        raise ValueError(f"save_every = {save_every!r}: must be an int >= 1")
+
+
+def _is_traced(*trees) -> bool:
+    leaves = jax.tree.leaves(trees)
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def _prepare_impl(scenario: Scenario):
+    truth = ground_truth(scenario)
+    measured = measure(scenario, truth, scenario.key)
+    return truth, measured, identify(scenario, measured)
+
+
+_prepare = eqx.filter_jit(_prepare_impl)
+
+
+def measured_ranges(scenario: Scenario) -> Float[Array, " n"]:
+    """The scenario's measured ranges (n,), m, NaN where there is no measurement."""
+    return _prepare(scenario)[1]
+
+
+def _static_length(max_updates, is_target, name: str, *trees) -> int:
+    """The observer scan's length: given, or counted from the flags (outside any trace)."""
+    if max_updates is not None:
+        if not (isinstance(max_updates, int) and max_updates >= 1):
+            raise ValueError(f"{name}: max_updates = {max_updates!r}: must be an int >= 1")
+        return max_updates
+    if _is_traced(*trees):
+        raise ValueError(
+            f"{name}: max_updates must be given when called under jit/grad/vmap "
+            "(it is the static length of the observer's scan)"
+        )
+    return _count_updates(is_target)
+
+
+def simulate(
+    scenario: Scenario,
+    gains: obs.Gains | None = None,
+    *,
+    save: SaveMode = "full",
+    save_every: int = 64,
+    max_updates: int | None = None,
+    progress: bool = False,
+) -> SimResult:
+    """Simulate one scenario: cast, noise, separation, observer.
+
+    Arguments:
+        scenario: the Scenario.
+        gains: observer gains (default `Gains()`).
+        save: "full" (per-step history, measured ranges, flags), "decimated" (history every
+            `save_every` steps) or "summary" (only `Summary`; the observer's memory does not
+            grow with the number of steps).
+        max_updates: static length of the observer's scan; None counts the updates first
+            (not possible inside a user's `jit`/`grad`: give it there).
+        progress: show a tqdm progress bar over the simulated steps (host callbacks).
+    Returns:
+        SimResult.
+    """
+    _check_save(save, save_every)
+    truth, measured, is_target = _prepare(scenario)
+    return _run(
+        scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress
+    )
+
+
+def observe(
+    scenario: Scenario,
+    gains: obs.Gains | None,
+    truth: GroundTruth,
+    measured: Float[Array, " n"],
+    *,
+    save: SaveMode = "full",
+    save_every: int = 64,
+    max_updates: int | None = None,
+    progress: bool = False,
+) -> SimResult:
+    """The observer alone on given rays and measured ranges (e.g. a recording, see
+    `jaxscan.replay`): separation, then the update scan; arguments as in `simulate`."""
+    _check_save(save, save_every)
+    is_target = _identify_jit(scenario, measured)
+    return _run(
+        scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress
+    )
+
+
+_identify_jit = eqx.filter_jit(identify)
+
+
+def _run(scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress):
+    gains = obs.Gains() if gains is None else gains
+    max_updates = _static_length(max_updates, is_target, "simulate", scenario, gains)
+    arguments = (scenario, gains, truth, measured, is_target, max_updates, save, save_every)
+    if not progress:
+        return _observe_jit(*arguments, False)
+    from tqdm.auto import tqdm
+
+    with tqdm(total=scenario.n_steps, unit="step", desc="observer", leave=False) as bar:
+        _PROGRESS_BAR.append(bar)
+        try:
+            result = _observe_jit(*arguments, True)
+            jax.block_until_ready(result)
+            bar.update(bar.total - bar.n)
+        finally:
+            _PROGRESS_BAR.pop()
+    return result
+
+
+_observe_jit = eqx.filter_jit(_observe)
+
+
+def simulate_batch(
+    scenario: Scenario,
+    gains: obs.Gains | None = None,
+    *,
+    keys: PRNGKeyArray | None = None,
+    initial_errors: InitialError | None = None,
+    batched_gains: bool = False,
+    save: SaveMode = "summary",
+    save_every: int = 64,
+    max_updates: int | None = None,
+) -> SimResult:
+    """Run a batch of noise keys, initial errors and/or gains against one ground truth.
+
+    The ground-truth cast is done once and shared; noise, separation and the observer are
+    `vmap`ped over the batch. Every batched argument has the same leading axis B.
+
+    Arguments:
+        scenario: the common Scenario (its `key`/`initial_error` are used where not batched).
+        keys: (B,) PRNG keys of the noise.
+        initial_errors: InitialError with leading axis B on each field.
+        batched_gains: whether `gains` carries a leading axis B.
+    Returns:
+        SimResult with a leading axis B.
+    """
+    _check_save(save, save_every)
+    gains = obs.Gains() if gains is None else gains
+    sizes = []
+    if keys is not None:
+        sizes.append(jnp.shape(jax.random.key_data(keys))[0])
+    if initial_errors is not None:
+        sizes.append(initial_errors.rotation.shape[0])
+    if batched_gains:
+        sizes.append(jnp.shape(gains.R)[0])
+    if not sizes:
+        raise ValueError("simulate_batch: give at least one of keys, initial_errors, gains")
+    if len(set(sizes)) != 1:
+        raise ValueError(f"simulate_batch: batched arguments differ in batch size: {sizes}")
+    batch = sizes[0]
+    if keys is None:
+        keys = jnp.broadcast_to(scenario.key, (batch,))
+    if initial_errors is None:
+        initial_errors = jax.tree.map(
+            lambda x: jnp.broadcast_to(x, (batch,) + x.shape), scenario.initial_error
+        )
+    truth, measured, is_target = _prepare_batch(scenario, keys)
+    max_updates = _static_length(
+        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
+    )
+    return _observe_batch(
+        scenario,
+        gains,
+        truth,
+        measured,
+        is_target,
+        keys,
+        initial_errors,
+        batched_gains,
+        max_updates,
+        save,
+        save_every,
+    )
+
+
+@eqx.filter_jit
+def _prepare_batch(scenario, keys):
+    truth = ground_truth(scenario)
+
+    def one(key):
+        measured = measure(scenario, truth, key)
+        return measured, identify(scenario, measured)
+
+    return (truth, *jax.vmap(one)(keys))
+
+
+@eqx.filter_jit
+def _observe_batch(
+    scenario,
+    gains,
+    truth,
+    measured,
+    is_target,
+    keys,
+    initial_errors,
+    batched_gains: bool,
+    max_updates,
+    save,
+    save_every,
+):
+    def one(member_measured, member_is_target, key, initial_error, gain):
+        member = eqx.tree_at(lambda s: (s.key, s.initial_error), scenario, (key, initial_error))
+        return _observe(
+            member, gain, truth, member_measured, member_is_target, max_updates, save, save_every
+        )
+
+    in_axes = (0, 0, 0, 0, 0 if batched_gains else None)
+    return jax.vmap(one, in_axes=in_axes)(measured, is_target, keys, initial_errors, gains)
+
+
+def simulate_many(
+    scenarios: list[Scenario],
+    gains: obs.Gains | None = None,
+    *,
+    save: SaveMode = "summary",
+    save_every: int = 64,
+    max_updates: int | None = None,
+) -> SimResult:
+    """Run different scenarios (motions, sizes, keys, ...) with the same static structure
+    (scanner, n_steps, meshes' shapes, observer settings) as one `vmap`; leading axis = len."""
+    _check_save(save, save_every)
+    if not scenarios:
+        raise ValueError("simulate_many: scenarios is empty")
+    gains = obs.Gains() if gains is None else gains
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+    prepared = _prepare_many(stacked)
+    max_updates = _static_length(max_updates, prepared[2], "simulate_many", stacked, gains)
+    return _observe_many(stacked, gains, prepared, max_updates, save, save_every)
+
+
+_prepare_many = eqx.filter_jit(jax.vmap(_prepare_impl))
+
+
+@eqx.filter_jit
+def _observe_many(stacked, gains, prepared, max_updates, save, save_every):
+    def one(scenario, truth, measured, is_target):
+        return _observe(scenario, gains, truth, measured, is_target, max_updates, save, save_every)
+
+    return jax.vmap(one)(stacked, *prepared)
+
+
+def summary_to_dict(summary: Summary) -> dict[str, float | int | bool]:
+    """The summary as plain numbers with units in the key names (for summary.json)."""
+    values = jax.tree.map(np.asarray, summary)
+    return {
+        "final_orientation_error_deg": float(np.rad2deg(values.final_orientation_error)),
+        "final_position_error_m": float(values.final_position_error),
+        "final_size_error_rel": float(values.final_size_error),
+        "mean_orientation_error_deg": float(np.rad2deg(values.mean_orientation_error)),
+        "mean_position_error_m": float(values.mean_position_error),
+        "mean_size_error_rel": float(values.mean_size_error),
+        "settling_time_s": {
+            "orientation": float(values.settling_orientation),
+            "position": float(values.settling_position),
+            "size": float(values.settling_size),
+        },
+        "n_updates": int(values.n_updates),
+        "update_overflow": bool(values.update_overflow),
+    }

@@ -1,0 +1,65 @@
+import tomllib
+
+import pytest
+
+from jaxscan import config as config_lib
+
+
+def test_default_toml_round_trips():
+    text = config_lib.default_config_toml()
+    parsed = config_lib.config_from_dict(tomllib.loads(text))
+    assert parsed == config_lib.SimulationConfig()
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"scene": {"colour": "red"}}, r"unknown key \[scene\] colour"),
+        ({"sceen": {}}, r"unknown section \[sceen\]"),
+        ({"scene": {"true_size": -1.0}}, r"\[scene\] true_size = -1.0"),
+        ({"scene": {"faces_visible": 4}}, r"\[scene\] faces_visible = 4"),
+        ({"gains": {"R": -0.1}}, r"\[gains\] R = -0.1"),
+        ({"gains": {"R": "big"}}, r"\[gains\] R = 'big'"),
+        ({"run": {"duration": 0}}, r"\[run\] duration = 0"),
+        ({"run": {"save": "all"}}, r"\[run\] save = 'all'"),
+        ({"motion": {"twist": [1, 2]}}, r"\[motion\] twist"),
+        ({"observer": {"predictions": "later"}}, r"\[observer\] predictions"),
+        ({"scanner": {"n_scans": 1.5}}, r"\[scanner\] n_scans = 1.5"),
+        ({"noise": {"walk": 1}}, r"\[noise\] walk = 1"),
+    ],
+)
+def test_bad_values_name_the_key(data, message):
+    with pytest.raises(ValueError, match=message):
+        config_lib.config_from_dict(data)
+
+
+def test_load_config_names_the_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[run]\nduration = -2.0\n")
+    with pytest.raises(ValueError, match=r"bad.toml: \[run\] duration"):
+        config_lib.load_config(path)
+    path.write_text("[run\n")
+    with pytest.raises(ValueError, match="bad.toml: not valid TOML"):
+        config_lib.load_config(path)
+    with pytest.raises(ValueError, match="no such configuration file"):
+        config_lib.load_config(tmp_path / "missing.toml")
+
+
+def test_build_makes_a_consistent_scenario():
+    config = config_lib.config_from_dict(
+        {"motion": {"kind": "twist", "twist": [0, 0, 0.17, 0, 0, 0]}, "run": {"duration": 0.5}}
+    )
+    scenario, gains = config_lib.build(config)
+    assert scenario.n_steps == round(0.5 / scenario.scanner.dt)
+    assert float(scenario.motion.T[2]) == pytest.approx(0.17)
+    assert float(gains.R) == pytest.approx(0.005)
+
+
+def test_gains_file(tmp_path):
+    path = tmp_path / "gains.toml"
+    path.write_text("[gains]\nR = 0.01\ns = 0.002\n")
+    gains = config_lib.gains_from_toml(path)
+    assert gains.R == 0.01 and gains.s == 0.002 and gains.p == 0.0
+    path.write_text("[gains]\nQ = 1.0\n")
+    with pytest.raises(ValueError, match=r"gains.toml: unknown key \[gains\] Q"):
+        config_lib.gains_from_toml(path)

@@ -1,0 +1,178 @@
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import observer_reference as reference
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxscan import observer as obs
+from jaxscan import simulate as sim
+from jaxscan.kinematics import RigidState
+from jaxscan.lie import se3_exp
+
+
+def test_identify_difference_assumption_toggles():
+    measured = jnp.array([2.0, 2.01, 0.5, 0.51, 0.52, 2.0, 2.0])
+    flags = obs.identify(measured, range_assumption=False)
+    assert flags.tolist() == [False, False, True, True, True, False, False]
+
+
+def test_identify_range_assumption_forces_background():
+    measured = jnp.array([0.5, 0.5, 1.5, 0.6])
+    flags = obs.identify(measured, difference_assumption=False, r_max=1.0)
+    # The range rule only resets c: it never sets it (Algorithm 3).
+    assert flags.tolist() == [False, False, False, False]
+    both = obs.identify(jnp.array([2.0, 0.5, 0.52, 1.5, 0.5]), r_max=1.0)
+    assert both.tolist() == [False, True, True, False, True]
+
+
+def test_identify_nan_is_never_target_and_difference_skips_it():
+    measured = jnp.array([2.0, 0.5, jnp.nan, 0.52, jnp.nan, jnp.nan, 2.0])
+    flags = obs.identify(measured)
+    assert flags.tolist() == [False, True, False, True, False, False, False]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.booleans(), st.booleans())
+def test_identify_matches_sequential_reference(seed, difference, range_rule):
+    if not (difference or range_rule):
+        difference = True
+    rng = np.random.default_rng(seed)
+    measured = rng.choice([0.5, 0.55, 2.0, 2.05, 1.2, np.nan], size=64)
+    measured = measured + rng.normal(0, 0.01, 64)
+    expected = reference.identify(measured, difference, range_rule, 0.1, 1.0)
+    got = _identify_jit(jnp.asarray(measured), difference, range_rule)
+    np.testing.assert_array_equal(np.asarray(got), expected)
+
+
+@jax.jit
+def _identify_batch(measured):
+    return obs.identify(measured)
+
+
+def _identify_jit(measured, difference, range_rule):
+    return jax.jit(obs.identify, static_argnames=("difference_assumption", "range_assumption"))(
+        measured, difference_assumption=difference, range_assumption=range_rule
+    )
+
+
+def test_identify_batches_over_leading_axes():
+    rng = np.random.default_rng(1)
+    measured = rng.choice([0.5, 2.0, np.nan], size=(3, 2, 40))
+    got = np.asarray(_identify_batch(jnp.asarray(measured)))
+    for index in np.ndindex(3, 2):
+        np.testing.assert_array_equal(got[index], reference.identify(measured[index]))
+
+
+def test_config_validation_names_field():
+    from jaxscan.mesh import cube
+
+    with pytest.raises(ValueError, match="delta_max"):
+        obs.ObserverConfig(target=cube(1.0), dt=1e-3, n_scans=16, delta_max=-1.0)
+    with pytest.raises(ValueError, match="predictions"):
+        obs.ObserverConfig(target=cube(1.0), dt=1e-3, n_scans=16, predictions="future")
+    with pytest.raises(ValueError, match="n_scans"):
+        obs.ObserverConfig(target=cube(1.0), dt=1e-3, n_scans=1)
+
+
+def test_propagate_matches_stepwise_exponentials():
+    rng = np.random.default_rng(2)
+    state = RigidState(
+        S=se3_exp(jnp.asarray(rng.normal(size=6))),
+        T=jnp.asarray(rng.normal(size=6)),
+        W=jnp.zeros(6),
+    )
+    dt = 1e-3
+    expected = state.S
+    for _ in range(25):
+        expected = expected @ se3_exp(dt * state.T)
+    np.testing.assert_allclose(obs.propagate(state, 25, dt).S, expected, atol=1e-12)
+    # With a wrench parallel to the twist all steps commute: still exact.
+    parallel = RigidState(S=state.S, T=state.T, W=0.3 * state.T)
+    S, T = parallel.S, parallel.T
+    for _ in range(25):
+        S, T = S @ se3_exp(dt * T), T + dt * parallel.W
+    np.testing.assert_allclose(obs.propagate(parallel, 25, dt).S, S, atol=1e-12)
+    np.testing.assert_allclose(obs.propagate(parallel, 25, dt).T, T, atol=1e-12)
+
+
+def _short_scenario(duration=0.25, noise=False, predictions="current", **error):
+    scenario = sim.default_scenario(noise=noise, duration=duration)
+    # A fast pan crosses the cube several times in a short run.
+    scanner = dataclasses.replace(scenario.scanner, sweep_time=0.1)
+    scenario = dataclasses.replace(scenario, scanner=scanner)
+    config = dataclasses.replace(scenario.observer, predictions=predictions)
+    scenario = eqx.tree_at(lambda s: s.observer, scenario, config)
+    if error:
+        initial = sim.InitialError(**error)
+        scenario = eqx.tree_at(lambda s: s.initial_error, scenario, initial)
+    return scenario
+
+
+GAINS = {"R": 0.02, "omega": 0.05, "alpha": 0.0, "p": 0.0005, "v": 0.0, "a": 0.0, "s": 0.01}
+
+
+@pytest.mark.parametrize("predictions", ["current", "stored"])
+def test_observer_matches_numpy_reference(predictions):
+    scenario = _short_scenario(
+        predictions=predictions,
+        rotation=jnp.deg2rad(10.0) * jnp.array([0.6, 0.0, 0.8]),
+        position=jnp.array([0.0, 0.004, -0.003]),
+        size=0.2,
+    )
+    gains = obs.Gains(**GAINS)
+    result = sim.simulate(scenario, gains, save="full", save_every=1)
+    truth = sim.ground_truth(scenario)
+    estimate0, size0 = sim.initial_estimate(scenario)
+    poses, sizes, flags = reference.run(
+        np.asarray(truth.origins),
+        np.asarray(truth.directions),
+        np.asarray(truth.in_view),
+        np.asarray(result.measured),
+        np.asarray(estimate0.S),
+        np.asarray(estimate0.T),
+        np.asarray(estimate0.W),
+        float(size0),
+        np.asarray(scenario.observer.target.vertices),
+        np.asarray(scenario.observer.target.triangles),
+        GAINS,
+        dt=scenario.scanner.dt,
+        n_scans=scenario.scanner.n_scans,
+        predictions=predictions,
+    )
+    np.testing.assert_array_equal(np.asarray(result.is_target), flags)
+    assert int(result.summary.n_updates) == flags.sum() > 100
+    history = result.history
+    np.testing.assert_allclose(history.pose, poses[: scenario.n_steps], atol=1e-9)
+    np.testing.assert_allclose(history.size, sizes[: scenario.n_steps], atol=1e-10)
+    # The estimate moved: the comparison is not between two copies of the initial state.
+    assert np.abs(poses[-1] - poses[0]).max() > 1e-3
+
+
+def test_zero_gains_is_pure_prediction():
+    twist = jnp.array([0.1, -0.2, 0.3, 0.01, 0.0, -0.02])
+    scenario = _short_scenario(rotation=jnp.array([0.1, 0.0, 0.0]), size=0.1, twist=twist)
+    result = sim.simulate(scenario, obs.Gains.zeros(), save="decimated", save_every=97)
+    estimate0, size0 = sim.initial_estimate(scenario)
+    expected = obs.propagate(estimate0, result.history.steps, scenario.scanner.dt).S
+    np.testing.assert_allclose(result.history.pose, expected, atol=1e-12)
+    np.testing.assert_allclose(result.history.size, size0)
+    assert int(result.summary.n_updates) > 0
+
+
+def test_gradient_with_respect_to_gains_is_finite():
+    scenario = _short_scenario(duration=0.1, noise=True, rotation=jnp.array([0.2, 0.1, 0.0]))
+    max_updates = int(sim.simulate(scenario, save="summary").summary.n_updates) + 64
+
+    def loss(gains):
+        summary = sim.simulate(scenario, gains, save="summary", max_updates=max_updates).summary
+        return summary.mean_orientation_error + summary.mean_size_error
+
+    grads = jax.grad(loss)(obs.Gains(**GAINS))
+    values = np.array([getattr(grads, name) for name in obs.Gains.names()])
+    assert np.all(np.isfinite(values))
+    assert np.abs(values[[0, 6]]).min() > 0  # R and s do change the loss

@@ -1,0 +1,120 @@
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxscan import observer as obs
+from jaxscan import simulate as sim
+
+
+def _scenario(duration, noise=False, sweep_time=0.25, **error):
+    """The default scene with a faster pan (short runs see the cube) and the given error."""
+    scenario = sim.default_scenario(noise=noise, duration=duration)
+    scanner = dataclasses.replace(scenario.scanner, sweep_time=sweep_time)
+    scenario = dataclasses.replace(scenario, scanner=scanner)
+    return eqx.tree_at(lambda s: s.initial_error, scenario, sim.InitialError(**error))
+
+
+def test_ground_truth_sees_the_cube_and_the_room():
+    scenario = _scenario(1.0, sweep_time=1.0)
+    truth = sim.ground_truth(scenario)
+    mesh = np.asarray(truth.mesh)
+    ranges = np.asarray(truth.ranges)
+    in_view = np.asarray(truth.in_view)
+    assert np.all(np.isnan(ranges[~in_view]))
+    on_cube = mesh == 0
+    # About 35 cube hits per revolution (THESIS-NOTES) while the pan crosses the cube.
+    per_revolution = on_cube.sum() / (scenario.n_steps / scenario.scanner.n_scans)
+    assert 10 < per_revolution < 60
+    # The nearest corner is at 0.5 - 0.05 sqrt(3), the silhouette a little beyond 0.5 m.
+    assert np.all((ranges[on_cube] > 0.41) & (ranges[on_cube] < 0.56))
+    assert np.all(ranges[mesh == 1] > 1.4)
+
+
+def test_exact_initial_estimate_without_noise_stays_exact():
+    result = sim.simulate(_scenario(0.5), save="decimated", save_every=256)
+    history = result.history
+    assert np.abs(np.asarray(history.orientation_error)).max() < 1e-6
+    assert np.abs(np.asarray(history.position_error)).max() < 1e-9
+    assert np.abs(np.asarray(history.size_error)).max() < 1e-9
+    assert int(result.summary.n_updates) > 100
+
+
+def test_orientation_and_size_converge_without_noise():
+    axis = jnp.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    scenario = _scenario(2.0, sweep_time=1.0, rotation=jnp.deg2rad(20.0) * axis, size=0.3)
+    summary = sim.simulate(scenario, save="summary").summary
+    assert np.rad2deg(float(summary.final_orientation_error)) < 1.0
+    assert abs(float(summary.final_size_error)) < 0.02
+    assert not bool(summary.update_overflow)
+
+
+def test_summary_only_equals_full_summary():
+    scenario = _scenario(0.4, noise=True, rotation=jnp.array([0.2, 0.0, 0.1]), size=0.2)
+    full = sim.simulate(scenario, save="full").summary
+    summary = sim.simulate(scenario, save="summary").summary
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(summary), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+
+
+def test_history_settling_agrees_with_metrics():
+    from jaxscan import metrics
+
+    scenario = _scenario(2.0, size=0.3)
+    result = sim.simulate(scenario, obs.Gains(R=0.0), save="full")
+    history = result.history
+    settle = metrics.settling_time(jnp.abs(history.size_error), history.times)
+    # The summary samples at updates only, the history at every step: they agree to one revolution.
+    assert np.isfinite(float(settle))
+    assert abs(float(settle) - float(result.summary.settling_size)) < 2 * 0.028
+
+
+def test_batch_equals_one_by_one_and_same_key_same_result():
+    scenario = _scenario(0.3, noise=True)
+    keys = jax.random.split(jax.random.key(3), 3)
+    errors = sim.InitialError(
+        rotation=jnp.array([[0.2, 0, 0], [0, 0.3, 0], [0, 0, 0.1]]),
+        position=jnp.zeros((3, 3)),
+        size=jnp.array([0.1, -0.1, 0.3]),
+        twist=jnp.zeros((3, 6)),
+        wrench=jnp.zeros((3, 6)),
+    )
+    batch = sim.simulate_batch(scenario, keys=keys, initial_errors=errors, max_updates=512)
+    for i in range(3):
+        member = eqx.tree_at(
+            lambda s: (s.key, s.initial_error),
+            scenario,
+            (keys[i], jax.tree.map(lambda x, i=i: x[i], errors)),
+        )
+        one = sim.simulate(member, save="summary", max_updates=512).summary
+        for a, b in zip(jax.tree.leaves(batch.summary), jax.tree.leaves(one), strict=True):
+            np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), rtol=1e-9, atol=1e-12)
+    again = sim.simulate_batch(scenario, keys=keys, initial_errors=errors, max_updates=512)
+    for a, b in zip(jax.tree.leaves(batch.summary), jax.tree.leaves(again.summary), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_batched_gains_and_many_scenarios():
+    scenario = _scenario(0.2, rotation=jnp.array([0.2, 0.0, 0.0]))
+    gains = obs.Gains(R=jnp.array([0.0, 0.01]), s=jnp.array([0.0, 0.0]))
+    gains = jax.tree.map(lambda x: jnp.broadcast_to(x, (2,)), gains)
+    batch = sim.simulate_batch(scenario, gains, batched_gains=True)
+    errors = np.asarray(batch.summary.final_orientation_error)
+    assert errors[1] < errors[0]
+    many = sim.simulate_many([scenario, scenario], gains=obs.Gains(R=0.01, s=0.0))
+    np.testing.assert_allclose(many.summary.final_orientation_error, errors[1], rtol=1e-9)
+
+
+def test_bad_arguments_raise():
+    scenario = _scenario(0.05)
+    with pytest.raises(ValueError, match="save"):
+        sim.simulate(scenario, save="everything")
+    with pytest.raises(ValueError, match="save_every"):
+        sim.simulate(scenario, save="decimated", save_every=0)
+    with pytest.raises(ValueError, match="n_steps"):
+        dataclasses.replace(scenario, n_steps=0)
+    with pytest.raises(ValueError, match="max_updates"):
+        jax.jit(lambda g: sim.simulate(scenario, g, save="summary").summary.n_updates)(obs.Gains())
