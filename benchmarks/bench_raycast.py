@@ -62,32 +62,50 @@ def hokuyo_rays(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros_like(d), d
 
 
-def numpy_moller_trumbore(o, d, v, f, chunk=16384):
-    """float64 reference: vectorised Algorithm 2 over (chunk, T), nearest hit per ray."""
+def numpy_moller_trumbore(o, d, v, f, chunk=4096):
+    """float64 reference: Algorithm 2 vectorised over (T, chunk) arrays, nearest hit per ray.
+
+    Written the fast way for NumPy (per-component arithmetic on (T, chunk) arrays, no
+    np.cross/einsum over size-3 axes, chunks that stay in cache); returns (range, index)
+    with NaN / -1 on a miss.
+    """
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     v0 = v[f[:, 0]]
     e1 = v[f[:, 1]] - v0
     e2 = v[f[:, 2]] - v0
+    n_len = np.linalg.norm(np.cross(e1, e2), axis=-1)[:, None]
+    v0x, v0y, v0z = (v0[:, k : k + 1] for k in range(3))
+    e1x, e1y, e1z = (e1[:, k : k + 1] for k in range(3))
+    e2x, e2y, e2z = (e2[:, k : k + 1] for k in range(3))
     out = np.empty(len(o))
     idx = np.empty(len(o), dtype=np.int64)
-    for start in range(0, len(o), chunk):
-        oc, dc = o[start : start + chunk], d[start : start + chunk]
-        p = np.cross(dc[:, None, :], e2[None])
-        det = np.einsum("tk,ntk->nt", e1, p)
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for start in range(0, len(o), chunk):
+            ox, oy, oz = (o[start : start + chunk, k] for k in range(3))
+            dx, dy, dz = (d[start : start + chunk, k] for k in range(3))
+            ax, ay, az = ox - v0x, oy - v0y, oz - v0z
+            px = dy * e2z - dz * e2y
+            py = dz * e2x - dx * e2z
+            pz = dx * e2y - dy * e2x
+            det = e1x * px + e1y * py + e1z * pz
             inv = 1.0 / det
-            a = oc[:, None, :] - v0[None]
-            u = np.einsum("ntk,ntk->nt", a, p) * inv
-            q = np.cross(a, e1[None])
-            w = np.einsum("nk,ntk->nt", dc, q) * inv
-            s = np.einsum("tk,ntk->nt", e2, q) * inv
-        ok = (np.abs(det) > 1e-12) & (u >= 0) & (w >= 0) & (u + w <= 1) & (s > 1e-9)
-        s = np.where(ok, s, np.inf)
-        i = np.argmin(s, axis=1)
-        r = s[np.arange(len(s)), i]
-        out[start : start + chunk] = np.where(np.isfinite(r), r, np.nan)
-        idx[start : start + chunk] = np.where(np.isfinite(r), i, -1)
+            u = (ax * px + ay * py + az * pz) * inv
+            qx = ay * e1z - az * e1y
+            qy = az * e1x - ax * e1z
+            qz = ax * e1y - ay * e1x
+            w = (dx * qx + dy * qy + dz * qz) * inv
+            s = (e2x * qx + e2y * qy + e2z * qz) * inv
+            ok = (np.abs(det) > 1e-12 * n_len) & (u >= 0) & (w >= 0) & (u + w <= 1) & (s > 1e-9)
+            s = np.where(ok, s, np.inf)
+            i = np.argmin(s, axis=0)
+            r = s[i, np.arange(s.shape[1])]
+            out[start : start + chunk] = np.where(np.isfinite(r), r, np.nan)
+            idx[start : start + chunk] = np.where(np.isfinite(r), i, -1)
     return out, idx
+
+
+def _rti(hits):
+    return hits.range, hits.triangle, hits.incidence
 
 
 def best_time(fn, repeats):
@@ -127,6 +145,8 @@ def machine_info():
         "numpy": np.__version__,
         "device": str(jax.devices()[0]),
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        # Other jobs share this machine: the 1-minute load average at the start of the run.
+        "load_average_1min": os.getloadavg()[0],
     }
     try:
         import jaxlib
@@ -188,6 +208,8 @@ def main(argv=None):
     f32i = np.asarray(world64.triangles)
 
     cast_flat = jax.jit(raycast.raycast)
+    # What the simulator consumes (range, triangle, incidence): XLA drops the other fields.
+    cast_rti = jax.jit(lambda o, d, v, f: _rti(raycast.raycast(o, d, v, f)))
     cast_traj = jax.jit(jax.vmap(raycast.raycast, in_axes=(0, 0, None, None)))
     scene_flat = jax.jit(raycast.cast_scene)
     scene_traj = jax.jit(jax.vmap(raycast.cast_scene, in_axes=(None, 0, 0, 0)))
@@ -233,6 +255,9 @@ def main(argv=None):
             checks[f"raycast_{dt}_triangle_mismatch@{n_req}"] = float(
                 np.mean(np.asarray(hits.triangle) != ref[1])
             )
+
+            first, best = time_jax(cast_rti, (o, d, v, f), reps)
+            record("jax-raycast-rti", dt, "flat", n_req, first, best, reps)
 
             ot = o[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
             dtr = d[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
@@ -282,7 +307,8 @@ def render_markdown(records, info, checks):
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores ({info['platform']}); "
         f"jax {info['jax']}, jaxlib {info.get('jaxlib')}, numpy {info['numpy']}, "
-        f"open3d {info.get('open3d', 'not installed')}; {info['date']}.",
+        f"open3d {info.get('open3d', 'not installed')}; {info['date']}; load average "
+        f"{info['load_average_1min']:.1f} at the start (the machine is shared).",
         "",
         "Generated by `benchmarks/bench_raycast.py`. Rays from the origin over a panned "
         "Hokuyo fan. Steady state is the best of `repeats` runs (the machine is shared with "

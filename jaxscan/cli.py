@@ -27,7 +27,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from jaxscan import _files, plotting, simulate
+    from jaxscan import simulate
 
     start = time.perf_counter()
     scenario, gains = config_lib.build(config)
@@ -52,51 +52,21 @@ def _simulate(args: argparse.Namespace) -> int:
     summary = simulate.summary_to_dict(result.summary)
     summary["steps"] = scenario.n_steps
     summary["wall_time_s"] = wall
-    arrays = {}
-    figure = None
-    if result.history is not None:
-        history = result.history
-        arrays = {
-            name: np.asarray(getattr(history, name))
-            for name in (
-                "steps",
-                "times",
-                "pose",
-                "twist",
-                "size",
-                "true_pose",
-                "orientation_error",
-                "position_error",
-                "size_error",
-            )
-        }
-        if result.measured is not None:
-            arrays["measured"] = np.asarray(result.measured)
-            arrays["is_target"] = np.asarray(result.is_target)
-        figure = plotting.plot_errors(history, title=f"jaxscan simulate ({scenario.n_steps} steps)")
     recording = None
     if args.save_recording:
         from jaxscan import io
 
-        truth_pose = None
-        if result.history is not None and config.run.save == "full":
-            truth_pose = np.asarray(result.history.true_pose)
+        truth, measured, _ = simulate.prepare(scenario)
         recording = io.recording_from_scanner(
             scenario.scanner,
-            np.asarray(simulate.measured_ranges(scenario)),
-            target_pose=truth_pose,
+            np.asarray(measured),
+            target_pose=np.asarray(truth.target_pose),
             target_size=float(scenario.true_size),
             metadata={"source": "jaxscan simulate", "config": config_lib.config_to_dict(config)},
         )
-    # Everything is computed before anything is written; each file is renamed into place.
-    out.mkdir(parents=True, exist_ok=True)
-    if recording is not None:
         io.write_recording(args.save_recording, recording)
-    if arrays:
-        _files.write_npz(out / "result.npz", **arrays)
-    if figure is not None:
-        plotting.save_figure(figure, out / "errors.png")
-    _files.write_json(out / "summary.json", summary)
+    # Everything is computed before anything is written; each file is renamed into place.
+    _write_run(out, result, summary, f"jaxscan simulate ({scenario.n_steps} steps)")
     print(
         f"orientation {summary['final_orientation_error_deg']:.3f} deg, "
         f"position {1e3 * summary['final_position_error_m']:.3f} mm, "
@@ -105,6 +75,79 @@ def _simulate(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _write_run(out: Path, result, summary: dict, title: str) -> None:
+    """summary.json, result.npz (histories) and errors.png, each written atomically."""
+    import numpy as np
+
+    from jaxscan import _files, plotting
+
+    arrays, figure = {}, None
+    if result.history is not None:
+        history = result.history
+        names = ("steps", "times", "pose", "twist", "size", "true_pose")
+        names += ("orientation_error", "position_error", "size_error")
+        arrays = {name: np.asarray(getattr(history, name)) for name in names}
+        if result.measured is not None:
+            arrays["measured"] = np.asarray(result.measured)
+            arrays["is_target"] = np.asarray(result.is_target)
+        figure = plotting.plot_errors(history, title=title)
+    out.mkdir(parents=True, exist_ok=True)
+    if arrays:
+        _files.write_npz(out / "result.npz", **arrays)
+    if figure is not None:
+        plotting.save_figure(figure, out / "errors.png")
+    _files.write_json(out / "summary.json", summary)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from jaxscan import config as config_lib
+
+    try:
+        config = (
+            config_lib.load_config(args.config) if args.config else config_lib.SimulationConfig()
+        )
+        from jaxscan import replay
+
+        recording = replay.load(args.input)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"jaxscan replay: {error}", file=sys.stderr)
+        return 2
+    from jaxscan import simulate
+
+    start = time.perf_counter()
+    scenario, gains = config_lib.build(config)
+    try:
+        result = replay.replay(
+            recording,
+            gains,
+            observer=scenario.observer,
+            target=scenario.target,
+            symmetry=scenario.symmetry,
+            nominal_size=config.scene.true_size,
+            initial=config.replay.initial,
+            initial_error=scenario.initial_error,
+            save=config.run.save,
+            save_every=config.run.save_every,
+        )
+    except ValueError as error:
+        print(f"jaxscan replay: {error}", file=sys.stderr)
+        return 2
+    jax_ready(result)
+    summary = simulate.summary_to_dict(result.summary)
+    summary["steps"] = recording.n_steps
+    summary["wall_time_s"] = time.perf_counter() - start
+    summary["ground_truth"] = recording.has_truth
+    _write_run(Path(args.out), result, summary, f"jaxscan replay {Path(args.input).name}")
+    print(f"replayed {recording.n_steps} steps -> {args.out}", file=sys.stderr)
+    return 0
+
+
+def jax_ready(tree) -> None:
+    import jax
+
+    jax.block_until_ready(tree)
 
 
 def _fit_noise(args: argparse.Namespace) -> int:
@@ -158,6 +201,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write the simulated run as a recording (jaxscan.io format)",
     )
     simulate.set_defaults(func=_simulate)
+
+    replay = commands.add_parser(
+        "replay",
+        help="run the observer on a recording (.npz) or a ROS bag",
+        description=(
+            "Run the observer on a recorded run and write the same outputs as simulate "
+            "(errors against the recording's ground truth where it has one). The config's "
+            "[observer], [gains], [scene] (target, nominal size) and [replay] sections apply."
+        ),
+    )
+    replay.add_argument("--input", required=True, metavar="FILE")
+    replay.add_argument("--config", metavar="FILE.toml")
+    replay.add_argument("--out", default="out/replay", metavar="DIR")
+    replay.set_defaults(func=_replay)
 
     fit_noise = commands.add_parser(
         "fit-noise",

@@ -117,6 +117,15 @@ class RunSection:
 
 
 @dataclass(frozen=True)
+class ReplaySection:
+    """[replay]: the initial estimate of `jaxscan replay`: "auto" (from the first revolution's
+    target points, at [scene] true_size) or "truth" (the recording's first true pose,
+    perturbed by [initial_error])."""
+
+    initial: str = "auto"
+
+
+@dataclass(frozen=True)
 class SimulationConfig:
     """The whole configuration of `jaxscan simulate`."""
 
@@ -128,6 +137,7 @@ class SimulationConfig:
     observer: ObserverSection = field(default_factory=ObserverSection)
     gains: GainsSection = field(default_factory=GainsSection)
     run: RunSection = field(default_factory=RunSection)
+    replay: ReplaySection = field(default_factory=ReplaySection)
 
 
 def _check(where: str, ok: bool, value: Any, allowed: str) -> None:
@@ -241,6 +251,12 @@ def _validate(config: SimulationConfig) -> None:
     for name in ("R", "omega", "alpha", "p", "v", "a", "s"):
         value = getattr(config.gains, name)
         _check(f"[gains] {name}", value >= 0, value, "must be >= 0")
+    _check(
+        "[replay] initial",
+        config.replay.initial in ("auto", "truth"),
+        config.replay.initial,
+        "allowed 'auto', 'truth'",
+    )
     r = config.run
     _check("[run] duration", r.duration > 0, r.duration, "must be > 0 s")
     _check("[run] seed", r.seed >= 0, r.seed, "must be >= 0")

@@ -584,32 +584,31 @@ def cast_scene(
     d = jnp.broadcast_to(d, batch_shape + (3,))
     rot = pose[..., :3, :3]
     pos = pose[..., :3, 3]
+    ray, d_unit = _unit_rays(o, d, batch_shape)
+    ox, oy, oz, dx, dy, dz = ray
 
-    def rot_t(x):  # R^T x, written out so that no size-3 reduction is emitted
-        return jnp.stack(
-            [rot[..., 0, k] * x[..., 0] + rot[..., 1, k] * x[..., 1] + rot[..., 2, k] * x[..., 2]
-             for k in range(3)],
-            axis=-1,
-        )  # fmt: skip
+    # The target in {B}: rays moved by the inverse pose, o_B = R^T (o - p), d_B = R^T d,
+    # written per component (R entries broadcast per ray when the pose is batched) so that
+    # XLA folds them into the kernel instead of storing (..., 3) arrays; |d_B| = |d| = 1.
+    def rot_t(x, y, z):
+        return tuple(rot[..., 0, k] * x + rot[..., 1, k] * y + rot[..., 2, k] * z for k in range(3))
 
-    def rot_(x):  # R x
-        return jnp.stack(
-            [rot[..., k, 0] * x[..., 0] + rot[..., k, 1] * x[..., 1] + rot[..., k, 2] * x[..., 2]
-             for k in range(3)],
-            axis=-1,
-        )  # fmt: skip
-
+    ray_b = (
+        *rot_t(ox - pos[..., 0], oy - pos[..., 1], oz - pos[..., 2]),
+        *rot_t(dx, dy, dz),
+    )
+    ray_b = tuple(jnp.broadcast_to(c, batch_shape) for c in ray_b)
     target = scene.target
     label = f"cast_scene (mesh {target.name!r})"
     _check_mesh_arrays(target.vertices, target.triangles, label)
-    # The target in {B}: rays moved by the inverse pose; |R^T d| = |d|, so s is unchanged.
-    ray_b, _ = _unit_rays(rot_t(o - pos), rot_t(d), batch_shape)
     s_t, idx_t, n_hat_t = _cast_selected(
         ray_b, target.vertices.astype(dtype), target.triangles, eps, min_range, batch_shape
     )
     hit_t = idx_t >= 0
-    ray, d_unit = _unit_rays(o, d, batch_shape)
-    n_t = rot_(jnp.take(n_hat_t, jnp.where(hit_t, idx_t, 0), axis=0))  # normal in {F}
+    n_b_frame = jnp.take(n_hat_t, jnp.where(hit_t, idx_t, 0), axis=0)
+    n_t = jnp.stack(  # the target's normal back in {F}: R n_B
+        [sum(rot[..., k, j] * n_b_frame[..., j] for j in range(3)) for k in range(3)], axis=-1
+    )
 
     if not scene.background:
         fields = _finish(o, d_unit, s_t, idx_t, n_t)

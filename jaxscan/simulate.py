@@ -560,9 +560,10 @@ def _prepare_impl(scenario: Scenario):
 _prepare = eqx.filter_jit(_prepare_impl)
 
 
-def measured_ranges(scenario: Scenario) -> Float[Array, " n"]:
-    """The scenario's measured ranges (n,), m, NaN where there is no measurement."""
-    return _prepare(scenario)[1]
+def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[Array, " n"]]:
+    """The scenario's ground truth, measured ranges (n,) (m, NaN: no measurement) and the
+    target flags c of Algorithm 3 (n,), as `simulate` computes them (jitted)."""
+    return _prepare(scenario)
 
 
 def _static_length(max_updates, is_target, name: str, *trees) -> int:
@@ -793,11 +794,17 @@ def summary_to_dict(summary: Summary) -> dict[str, float | int | bool]:
         "mean_orientation_error_deg": float(np.rad2deg(values.mean_orientation_error)),
         "mean_position_error_m": float(values.mean_position_error),
         "mean_size_error_rel": float(values.mean_size_error),
+        # null: the error never settles within the run.
         "settling_time_s": {
-            "orientation": float(values.settling_orientation),
-            "position": float(values.settling_position),
-            "size": float(values.settling_size),
+            "orientation": _finite_or_none(values.settling_orientation),
+            "position": _finite_or_none(values.settling_position),
+            "size": _finite_or_none(values.settling_size),
         },
         "n_updates": int(values.n_updates),
         "update_overflow": bool(values.update_overflow),
     }
+
+
+def _finite_or_none(value) -> float | None:
+    value = float(value)
+    return value if np.isfinite(value) else None

@@ -25,7 +25,13 @@ from jaxscan import mesh, raycast
 # ---------------------------------------------------------------------------------------
 
 
-def reference(o, d, vertices, triangles, *, margin=1e-9, min_range=1e-9):
+def reference(o, d, vertices, triangles, **kwargs):
+    """See `_reference`; NaN/inf arithmetic on parallel triangles and misses is expected."""
+    with np.errstate(all="ignore"):
+        return _reference(o, d, vertices, triangles, **kwargs)
+
+
+def _reference(o, d, vertices, triangles, *, margin=1e-9, min_range=1e-9):
     """Nearest hit per ray (N rays, T triangles, all (N, T) at once), plus an ambiguity flag.
 
     Returns dict(range, triangle, incidence, normal, point, hit, ambiguous) with NaN / -1
@@ -45,12 +51,11 @@ def reference(o, d, vertices, triangles, *, margin=1e-9, min_range=1e-9):
     b = np.cross(d[:, None, :], e2[None, :, :])  # line 16
     delta = np.sum(e1[None] * b, axis=-1)  # line 17
     parallel = np.abs(delta) <= 1e-12 * np.linalg.norm(n, axis=-1)  # line 18
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = o[:, None, :] - p0[None]  # line 14
-        alpha = np.sum(a * b, axis=-1) / delta  # line 21
-        q = np.cross(a, e1[None])  # line 22
-        beta = np.sum(d[:, None, :] * q, axis=-1) / delta  # line 23
-        s = np.sum(e2[None] * q, axis=-1) / delta  # line 24
+    a = o[:, None, :] - p0[None]  # line 14
+    alpha = np.sum(a * b, axis=-1) / delta  # line 21
+    q = np.cross(a, e1[None])  # line 22
+    beta = np.sum(d[:, None, :] * q, axis=-1) / delta  # line 23
+    s = np.sum(e2[None] * q, axis=-1) / delta  # line 24
     inside = ~parallel & (alpha >= 0) & (beta >= 0) & (alpha + beta <= 1)  # line 26
     ok = inside & (s > min_range)  # line 27
     r = np.where(ok, s, np.inf)
@@ -59,14 +64,12 @@ def reference(o, d, vertices, triangles, *, margin=1e-9, min_range=1e-9):
     best = r[rows, idx]
     hit = np.isfinite(best)
     # Ambiguity: some triangle's decision is within margin of flipping.
-    with np.errstate(invalid="ignore"):
-        edge_gap = np.minimum(np.minimum(np.abs(alpha), np.abs(beta)), np.abs(1 - alpha - beta))
-        near_edge = ~parallel & (edge_gap < margin) & (s > -margin)
-        near_gate = ~parallel & inside & (np.abs(s - min_range) < margin)
-        grazing = ~parallel & (np.abs(delta) < 1e-6 * np.linalg.norm(n, axis=-1))
+    edge_gap = np.minimum(np.minimum(np.abs(alpha), np.abs(beta)), np.abs(1 - alpha - beta))
+    near_edge = ~parallel & (edge_gap < margin) & (s > -margin)
+    near_gate = ~parallel & inside & (np.abs(s - min_range) < margin)
+    grazing = ~parallel & (np.abs(delta) < 1e-6 * np.linalg.norm(n, axis=-1))
     sorted_r = np.sort(r, axis=1)
-    with np.errstate(invalid="ignore"):
-        gap = sorted_r[:, 1] - sorted_r[:, 0]
+    gap = sorted_r[:, 1] - sorted_r[:, 0]
     tie = np.isfinite(sorted_r[:, 1]) & (gap < margin * (1 + best))
     # Exact duplicates are not ambiguous: the lowest index must win.
     ambiguous = (near_edge | near_gate | grazing).any(axis=1) | (tie & ~_exact_tie(r, idx))
@@ -568,4 +571,117 @@ def test_cast_scene_ties_and_target_only_scenes():
     assert np.isnan(h.range[1])
 
 
-#
+# ---------------------------------------------------------------------------------------
+# Bad input
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(origins=np.zeros((4, 2))), r"origins must have shape \(\.\.\., 3\)"),
+        (dict(directions=np.ones((3, 3))), "do not broadcast"),
+        (dict(vertices=np.zeros((8, 3, 1))), r"vertices must have shape \(V, 3\)"),
+        (dict(triangles=np.zeros((12, 2), int)), r"triangles must have shape \(T, 3\)"),
+        (dict(triangles=np.full((12, 3), 8)), r"indices must lie in \[0, 7\]"),
+        (dict(triangles=np.zeros((12, 3))), "integer indices"),
+        (dict(eps=-1.0), "eps must be finite and >= 0"),
+        (dict(min_range=np.nan), "min_range must be finite"),
+        (dict(dtype=np.float16), "float32 or float64"),
+    ],
+)
+def test_bad_input_raises(kwargs, message):
+    c = mesh.cube(1.0)
+    args = dict(
+        origins=np.zeros((4, 3)),
+        directions=np.ones((4, 3)),
+        vertices=np.asarray(c.vertices),
+        triangles=np.asarray(c.triangles),
+    )
+    options = {k: kwargs.pop(k) for k in ("eps", "min_range") if k in kwargs}
+    if "dtype" in kwargs:
+        dtype = kwargs.pop("dtype")
+        args = {k: x.astype(dtype) if k != "triangles" else x for k, x in args.items()}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        raycast.raycast(**args, **options)
+
+
+def test_bad_vertices_and_scene_inputs_raise():
+    c = mesh.cube(1.0)
+    v = np.asarray(c.vertices).copy()
+    v[3] = np.nan
+    with pytest.raises(ValueError, match="vertices must be finite"):
+        raycast.raycast(np.zeros(3), np.ones(3), v, c.triangles)
+    with pytest.raises(ValueError, match="pass mesh.vertices"):
+        raycast.raycast(np.zeros(3), np.ones(3), c, c.triangles)
+    scene = mesh.thesis_scene()
+    with pytest.raises(ValueError, match=r"target_pose must have shape \(\.\.\., 4, 4\)"):
+        raycast.cast_scene(scene, np.zeros(3), np.ones(3), np.eye(3))
+    with pytest.raises(ValueError, match="does not broadcast"):
+        raycast.cast_scene(scene, np.zeros((5, 3)), np.ones((5, 3)), np.stack([np.eye(4)] * 4))
+    with pytest.raises(ValueError, match="needs a Scene"):
+        raycast.cast_scene(c, np.zeros(3), np.ones(3))
+
+
+# ---------------------------------------------------------------------------------------
+# Guard against the jaxlib 0.10.2 x86-64 CPU miscompile of batched float32 reductions
+# ---------------------------------------------------------------------------------------
+
+
+def test_batched_float32_matches_float64():
+    """Batched float32 casts equal the float64 NumPy reference element-wise.
+
+    jaxlib 0.10.2 (XLA's YNN fusion) miscompiles some float32 reductions once a batch axis
+    is >= 2 (../shared/reference/jaxlib_cpu_miscompile_check.py: ~12% of elements wrong).
+    This runs the ray cast in that regime, (2, 1562) rays and a vmap over trajectories, and
+    requires agreement on every ray the reference does not flag as rounding-sensitive.
+    """
+    w64, w32 = world(np.float64), world(np.float32)
+    rng = np.random.default_rng(11)
+    o, d = hokuyo_fan(2 * 1562)
+    o = o + rng.uniform(-0.3, 0.3, o.shape)  # not all from one point
+    o, d = o.reshape(2, 1562, 3), d.reshape(2, 1562, 3)
+    ref = reference(o, d, w64.vertices, w64.triangles, margin=1e-4)
+    clear = ~ref["ambiguous"]
+    assert clear.mean() > 0.95
+
+    def check(hits):
+        np.testing.assert_array_equal(np.asarray(hits.triangle)[clear], ref["triangle"][clear])
+        got = np.asarray(hits.range, np.float64)[clear]
+        np.testing.assert_allclose(got, ref["range"][clear], rtol=2e-6, atol=2e-6)
+        inc = np.asarray(hits.incidence, np.float64)[clear]
+        np.testing.assert_allclose(inc, ref["incidence"][clear], atol=2e-3)
+        normal = np.asarray(hits.normal, np.float64)[clear]
+        np.testing.assert_allclose(normal, ref["normal"][clear], atol=1e-5)
+
+    o32, d32 = o.astype(np.float32), d.astype(np.float32)
+    check(cast(o32, d32, w32.vertices, w32.triangles))  # batch shape (2, 1562)
+    check(cast_batched(o32, d32, w32.vertices, w32.triangles))  # vmap over trajectories
+    # cast_scene with one pose a trajectory, float32, against the float64 reference.
+    scene = mesh.thesis_scene(dtype=jnp.float32)
+    poses = np.stack([np.asarray(scene.target_pose)] * 2).astype(np.float32)
+    f = jax.jit(jax.vmap(raycast.cast_scene, in_axes=(None, 0, 0, 0)))
+    sh = f(scene, o32, d32, poses)
+    got = np.asarray(sh.range, np.float64)[clear]
+    np.testing.assert_allclose(got, ref["range"][clear], rtol=2e-6, atol=2e-6)
+
+
+def test_batched_float32_reduction_canary():
+    """The computation of the miscompile check itself: batched 1 / sum(e1 * cross(d, e2)).
+
+    jaxscan's ray cast does not contain this pattern (its kernel has no reductions over
+    size-3 axes and no reduction feeding a division), and the test above passes on jaxlib
+    0.10.2; this canary is the pattern that 0.10.2 gets wrong (12.6% of the elements off by
+    more than 1%, only with a batch axis >= 2) and 0.10.1 gets right.
+    """
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal((2, 1562, 3)).astype(np.float32)
+    e1 = rng.standard_normal((24, 3)).astype(np.float32)
+    e2 = rng.standard_normal((24, 3)).astype(np.float32)
+    got = jax.jit(lambda d: 1.0 / jnp.sum(e1 * jnp.cross(d[:, :, None, :], e2), -1))(d)
+    want = 1.0 / np.sum(
+        e1.astype(np.float64) * np.cross(d.astype(np.float64)[:, :, None, :], e2), -1
+    )
+    rel = np.abs(np.asarray(got, np.float64) - want) / np.abs(want)
+    assert np.mean(rel > 1e-2) == 0.0

@@ -1,0 +1,74 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jaxscan import cli, io, replay
+from jaxscan import simulate as sim
+from jaxscan.observer import Gains
+
+GAINS = Gains(R=0.01, s=0.003, p=0.0003)
+
+
+@pytest.fixture(scope="module")
+def direct():
+    scenario = sim.default_scenario(noise=True, duration=0.4)
+    scenario = dataclasses.replace(
+        scenario, scanner=dataclasses.replace(scenario.scanner, sweep_time=0.25)
+    )
+    result = sim.simulate(scenario, GAINS, save="full")
+    truth, measured, _ = sim.prepare(scenario)
+    recording = io.recording_from_scanner(
+        scenario.scanner,
+        np.asarray(measured),
+        target_pose=np.asarray(truth.target_pose),
+        target_size=0.1,
+    )
+    return scenario, result, recording
+
+
+def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
+    scenario, result, recording = direct
+    io.write_recording(tmp_path / "run.npz", recording)
+    loaded = replay.load(tmp_path / "run.npz")
+    replayed = replay.replay(loaded, GAINS, initial="truth", initial_error=scenario.initial_error)
+    np.testing.assert_array_equal(replayed.is_target, result.is_target)
+    # Rays are rebuilt from the recorded angles and poses, so they agree to rounding only.
+    np.testing.assert_allclose(replayed.history.pose, result.history.pose, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(replayed.history.size, result.history.size, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        replayed.summary.final_orientation_error, result.summary.final_orientation_error, atol=1e-9
+    )
+
+
+def test_auto_initial_estimate_is_near_the_cube(direct):
+    scenario, _, recording = direct
+    pose = replay.auto_initial_pose(recording, scenario.observer, 0.1)
+    true_centre = np.asarray(scenario.motion.S[:3, 3])
+    # The first revolution that sees the cube crosses it near an edge (the pan comes from
+    # above), so only its range and lateral position are close; the height is within a size.
+    offset = pose[:3, 3] - true_centre
+    assert np.linalg.norm(offset[:2]) < 0.03
+    assert abs(offset[2]) < 0.1
+
+
+def test_recording_without_truth_runs_with_nan_errors(direct):
+    _, _, recording = direct
+    bare = dataclasses.replace(recording, target_pose=None, target_size=None)
+    result = replay.replay(bare, GAINS, save="summary")
+    assert int(result.summary.n_updates) > 0
+    assert np.isnan(float(result.summary.final_orientation_error))
+    with pytest.raises(ValueError, match="initial = 'truth' needs"):
+        replay.replay(bare, GAINS, initial="truth")
+
+
+def test_replay_command_writes_outputs(direct, tmp_path):
+    _, _, recording = direct
+    io.write_recording(tmp_path / "run.npz", recording)
+    out = tmp_path / "replayed"
+    assert cli.main(["replay", "--input", str(tmp_path / "run.npz"), "--out", str(out)]) == 0
+    assert (out / "summary.json").exists() and (out / "errors.png").exists()
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert cli.main(["replay", "--input", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
