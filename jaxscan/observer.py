@@ -516,6 +516,13 @@ def step(
     Propagates the estimate to ii, predicts the four ranges of u(ii), and applies `update` to
     the estimate propagated one more step. An inactive (padding) input returns `state`.
     """
+    return step_with_estimate(state, inputs, config, gains)[0]
+
+
+def step_with_estimate(
+    state: ObserverState, inputs: UpdateInputs, config: ObserverConfig, gains: Gains
+) -> tuple[ObserverState, ObserverState]:
+    """`step`, also returning the estimate X[ii] it predicted with (before the update)."""
     at_step = estimate(state, inputs.step, config)
     if config.predictions == "current":
         predicted = predict_ranges(
@@ -549,7 +556,8 @@ def step(
                 _push(state.history_step, new_step),
             ),
         )
-    return jax.tree.map(lambda new, old: jnp.where(inputs.active, new, old), new_state, state)
+    new_state = jax.tree.map(lambda new, old: jnp.where(inputs.active, new, old), new_state, state)
+    return new_state, at_step
 
 
 def _push(history: Array, newest: Array) -> Array:

@@ -430,8 +430,7 @@ def _observe(
     def body(carry, xs):
         update_inputs, index = xs
         state, acc = carry
-        before = obs.estimate(state, update_inputs.step, config)
-        after = obs.step(state, update_inputs, config, gains)
+        after, before = obs.step_with_estimate(state, update_inputs, config, gains)
         sampled = acc
         sampled = _accumulate(
             sampled,

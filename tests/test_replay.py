@@ -72,3 +72,24 @@ def test_replay_command_writes_outputs(direct, tmp_path):
     bad.write_bytes(b"not a zip")
     assert cli.main(["replay", "--input", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_replay_of_a_ros_bag_is_close_to_the_direct_run(direct, tmp_path):
+    from jaxscan import rosbag
+
+    scenario, result, recording = direct
+    rosbag.write_bag(tmp_path / "run.bag", recording, format="ros1")
+    loaded = replay.load(tmp_path / "run.bag", target_size=0.1)
+    replayed = replay.replay(loaded, GAINS, initial="truth", initial_error=scenario.initial_error)
+    # A bag holds whole revolutions (the last one padded with no-returns), and LaserScan
+    # stores float32 ranges, so the estimates agree to float32 rounding on the common steps.
+    n = scenario.n_steps
+    assert loaded.n_steps >= n
+    np.testing.assert_array_equal(replayed.is_target[:n], result.is_target)
+    assert not np.any(replayed.is_target[n:])
+    np.testing.assert_allclose(replayed.history.size[:n], result.history.size, atol=1e-5)
+    np.testing.assert_allclose(
+        np.rad2deg(replayed.summary.final_orientation_error),
+        np.rad2deg(result.summary.final_orientation_error),
+        atol=0.05,
+    )
