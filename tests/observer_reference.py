@@ -2,9 +2,9 @@
 over every time step, with scipy's matrix exponential and a NumPy Möller-Trumbore.
 
 It implements section 4.1.5 with the decisions of THESIS-NOTES literally, step by step (one
-exp(dt T) per step, predictions for every in-view step, Algorithm 3 sequentially), and shares
-no code with `jaxscan.observer`. The tests compare the two; the simulation benchmark uses it
-as the thesis-style baseline.
+closed-form exp(dt T) per step, predictions for every in-view step, Algorithm 3
+sequentially), and shares no code with `jaxscan.observer`. The tests compare the two; the
+simulation benchmark uses it as the thesis-style baseline.
 """
 
 from __future__ import annotations
@@ -17,15 +17,30 @@ def _hat(w):
     return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
 
 
-def _se3_exp(xi):
-    matrix = np.zeros((4, 4))
-    matrix[:3, :3] = _hat(xi[:3])
-    matrix[:3, 3] = xi[3:]
-    return expm(matrix)
-
-
 def _so3_exp(w):
-    return expm(_hat(w))
+    """Rodrigues (eq. 2.19); scipy's expm for tiny angles."""
+    theta = np.linalg.norm(w)
+    if theta < 1e-6:
+        return expm(_hat(w))
+    K = _hat(w / theta)
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+
+
+def _se3_exp(xi):
+    """Closed-form SE(3) exponential (the V matrix); scipy's expm for tiny angles."""
+    w, v = xi[:3], xi[3:]
+    theta = np.linalg.norm(w)
+    out = np.eye(4)
+    if theta < 1e-6:
+        matrix = np.zeros((4, 4))
+        matrix[:3, :3] = _hat(w)
+        matrix[:3, 3] = v
+        return expm(matrix)
+    K = _hat(w / theta)
+    out[:3, :3] = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    V = np.eye(3) + (1 - np.cos(theta)) / theta * K + (theta - np.sin(theta)) / theta * K @ K
+    out[:3, 3] = V @ v
+    return out
 
 
 def cast(origin, direction, vertices, triangles, eps=1e-12):
