@@ -117,14 +117,6 @@ def best_time(fn, repeats):
     return min(times)
 
 
-def time_jax(fn, args, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = best_time(lambda: jax.block_until_ready(fn(*args)), repeats)
-    return first, best
-
-
 def machine_info():
     cpu = platform.processor() or ""
     try:
@@ -219,11 +211,16 @@ def main(argv=None):
         o_np, d_np = hokuyo_rays(n_req)
         n_t = n_req // N_TRAJ
         reps = repeats_for(n_req)
+        # (impl, dtype, layout, n_rays, callable returning when done, first-call seconds)
+        cases = []
 
-        ref_reps = max(1, min(reps, 5 if n_req >= 10**6 else reps))
         ref = numpy_moller_trumbore(o_np, d_np, v64, f32i)
-        t_np = best_time(lambda o=o_np, d=d_np: numpy_moller_trumbore(o, d, v64, f32i), ref_reps)
-        record("numpy-mt", "float64", "flat", n_req, None, t_np, ref_reps)
+        cases.append(
+            (
+                "numpy-mt", "float64", "flat", n_req,
+                lambda o=o_np, d=d_np: numpy_moller_trumbore(o, d, v64, f32i), None,
+            )
+        )  # fmt: skip
 
         if o3d is not None:
             o3_scene = o3d.t.geometry.RaycastingScene()
@@ -234,8 +231,12 @@ def main(argv=None):
                 )
             rays_t = o3d.core.Tensor(np.concatenate([o_np, d_np], axis=1).astype(np.float32))
             out = o3_scene.cast_rays(rays_t)  # first call builds the BVH
-            t_o3 = best_time(lambda s=o3_scene, r=rays_t: s.cast_rays(r)["t_hit"].numpy(), reps)
-            record("open3d-embree", "float32", "flat", n_req, None, t_o3, reps)
+            cases.append(
+                (
+                    "open3d-embree", "float32", "flat", n_req,
+                    lambda s=o3_scene, r=rays_t: s.cast_rays(r)["t_hit"].numpy(), None,
+                )
+            )  # fmt: skip
             r_o3 = out["t_hit"].numpy()
             checks[f"open3d_vs_numpy_max_abs_m@{n_req}"] = float(
                 np.nanmax(np.abs(np.where(np.isinf(r_o3), np.nan, r_o3) - ref[0]))
@@ -246,8 +247,27 @@ def main(argv=None):
             d = jnp.asarray(d_np, dt)
             v = jnp.asarray(v64, dt)
             f = jnp.asarray(f32i)
-            first, best = time_jax(cast_flat, (o, d, v, f), reps)
-            record("jax-raycast", dt, "flat", n_req, first, best, reps)
+            ot = o[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
+            dtr = d[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
+            sc = mesh.thesis_scene(dtype=dt)
+            # One target pose a trajectory: the cube shifted a few mm along y each.
+            poses = np.broadcast_to(np.asarray(sc.target_pose), (N_TRAJ, 4, 4)).copy()
+            poses[:, 1, 3] = np.linspace(-0.01, 0.01, N_TRAJ)
+            poses = jnp.asarray(poses, dt)[:, None]
+            jax_cases = [
+                ("jax-raycast", "flat", n_req, cast_flat, (o, d, v, f)),
+                ("jax-raycast-rti", "flat", n_req, cast_rti, (o, d, v, f)),
+                ("jax-raycast", f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, cast_traj, (ot, dtr, v, f)),
+                ("jax-cast_scene", "flat", n_req, scene_flat, (sc, o, d, sc.target_pose)),
+                ("jax-cast_scene", f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, scene_traj,
+                 (sc, ot, dtr, poses)),
+            ]  # fmt: skip
+            for impl, layout, n, fn, fargs in jax_cases:
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*fargs))  # compile + first run
+                first = time.perf_counter() - t0
+                run = lambda fn=fn, a=fargs: jax.block_until_ready(fn(*a))  # noqa: E731
+                cases.append((impl, dt, layout, n, run, first))
             hits = cast_flat(o, d, v, f)
             checks[f"raycast_{dt}_vs_numpy_max_abs_m@{n_req}"] = float(
                 np.nanmax(np.abs(np.asarray(hits.range, np.float64) - ref[0]))
@@ -256,23 +276,19 @@ def main(argv=None):
                 np.mean(np.asarray(hits.triangle) != ref[1])
             )
 
-            first, best = time_jax(cast_rti, (o, d, v, f), reps)
-            record("jax-raycast-rti", dt, "flat", n_req, first, best, reps)
-
-            ot = o[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
-            dtr = d[: N_TRAJ * n_t].reshape(N_TRAJ, n_t, 3)
-            first, best = time_jax(cast_traj, (ot, dtr, v, f), reps)
-            record("jax-raycast", dt, f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, first, best, reps)
-
-            sc = mesh.thesis_scene(dtype=dt)
-            first, best = time_jax(scene_flat, (sc, o, d, sc.target_pose), reps)
-            record("jax-cast_scene", dt, "flat", n_req, first, best, reps)
-            # One target pose a trajectory: the cube shifted a few mm along y each.
-            poses = np.broadcast_to(np.asarray(sc.target_pose), (N_TRAJ, 4, 4)).copy()
-            poses[:, 1, 3] = np.linspace(-0.01, 0.01, N_TRAJ)
-            poses = jnp.asarray(poses, dt)[:, None]
-            first, best = time_jax(scene_traj, (sc, ot, dtr, poses), reps)
-            record("jax-cast_scene", dt, f"{N_TRAJ}x{n_t}", N_TRAJ * n_t, first, best, reps)
+        # Round robin: every implementation is timed once a round, so that load from other
+        # jobs on the shared machine falls on all of them alike; the best round counts.
+        times = [[] for _ in cases]
+        for r in range(reps):
+            for k, case in enumerate(cases):
+                if case[0] == "numpy-mt" and r >= max(1, min(reps, 3 if n_req >= 10**6 else 10)):
+                    continue  # NumPy at 1e6 rays takes about a second a run
+                t0 = time.perf_counter()
+                case[4]()
+                times[k].append(time.perf_counter() - t0)
+        for case, ts in zip(cases, times, strict=True):
+            impl, dt, layout, n, _, first = case
+            record(impl, dt, layout, n, first, min(ts), len(ts))
 
     # Ratios against the references measured in the same run, at the same requested size.
     def ref_rate(impl, n):
@@ -311,11 +327,16 @@ def render_markdown(records, info, checks):
         f"{info['load_average_1min']:.1f} at the start (the machine is shared).",
         "",
         "Generated by `benchmarks/bench_raycast.py`. Rays from the origin over a panned "
-        "Hokuyo fan. Steady state is the best of `repeats` runs (the machine is shared with "
-        "other jobs); `first call` includes compilation. Ratios are against the NumPy "
-        "float64 Möller–Trumbore and Open3D Embree measured in the same run at the same "
-        "number of rays. JAX returns the full `Hits` (range, triangle, incidence, point, "
-        "normal, hit).",
+        "Hokuyo fan. All implementations at one size are timed round robin, one run each a "
+        "round, so that load from other jobs on the shared machine falls on all alike; "
+        "steady state is the best round (`repeats` rounds; NumPy fewer at 1e6). `first "
+        "call` includes compilation. Ratios are against the NumPy float64 Möller–Trumbore "
+        "and Open3D Embree (float32, multi-threaded) measured in the same run at the same "
+        "number of rays. `jax-raycast` returns the full `Hits` (range, triangle, incidence, "
+        "point, normal, hit); `jax-raycast-rti` only range, triangle and incidence (what "
+        "the simulator consumes; XLA drops the rest); `jax-cast_scene` the full `SceneHits` "
+        "with the cube posed by a 4x4 pose (one pose a trajectory in the 64x batch). "
+        "Open3D returns t_hit, ids, uvs and normals.",
         "",
         "| implementation | dtype | layout | rays | first call (s) | steady (ms) | rays/s "
         "| x NumPy | x Open3D |",
@@ -329,6 +350,20 @@ def render_markdown(records, info, checks):
             f"| {r['impl']} | {r['dtype']} | {r['layout']} | {r['n_rays']} | {first} | "
             f"{r['best_s'] * 1e3:.3f} | {r['rays_per_s']:.3e} | {xn} | {xo} |"
         )
+    lines += [
+        "",
+        "Targets (issue 3): at least 1.0x Open3D at 1e5 and 1e6 rays and at least 8x NumPy.",
+        "",
+        "| implementation | dtype | layout | rays | >= 1.0x Open3D | >= 8x NumPy |",
+        "|---|---|---|---:|---|---|",
+    ]
+    for r in records:
+        if r["impl"].startswith("jax") and r["n_rays"] >= 10**5 - N_TRAJ:
+            o3 = "n/a" if r.get("x_open3d") is None else ("yes" if r["x_open3d"] >= 1 else "no")
+            xn = "n/a" if r.get("x_numpy") is None else ("yes" if r["x_numpy"] >= 8 else "no")
+            lines.append(
+                f"| {r['impl']} | {r['dtype']} | {r['layout']} | {r['n_rays']} | {o3} | {xn} |"
+            )
     lines += ["", "Agreement checks (metres; fraction of rays for mismatches):", ""]
     lines += [f"- `{k}`: {v:.3g}" for k, v in checks.items()]
     return "\n".join(lines) + "\n"

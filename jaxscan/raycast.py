@@ -19,25 +19,38 @@ triangle index (lines 32-35 with m for t). Decisions taken where the draft is si
   because winding is inconsistent; the returned unit normal is oriented towards the ray's
   origin (n . d < 0).
 
-Implementation. The nearest triangle is found by a kernel that never divides: with
-sgn = sign(delta) the tests alpha >= 0, beta >= 0, alpha + beta <= 1, s > min_range become
-sgn * (numerators) compared with |delta|, and the running minimum keeps s as a fraction
-(numerator, |delta|) compared by cross-multiplication. Divisions in the loop would be
-materialised by XLA as one array per triangle (it does not duplicate a divide into several
-consumers), which costs 4x. Rays stay in their own (..., ) layout with the triangle data as
-scalars, so each triangle is a few dozen fused, vectorised scalar operations over the rays
-(no (N, T, 3) arrays, no reductions over size-3 axes, no gathers). Meshes of up to
-`_UNROLL_MAX` triangles are unrolled; larger ones run a `lax.scan` over unrolled chunks.
+Implementation (measured on the 2-core benchmark machine; see benchmarks/bench_raycast.py):
 
-Only the integer index comes out of that kernel. Range, point, normal and incidence are then
-recomputed, differentiably, from the selected triangle (one gather a ray). The index is
-piecewise constant, so this gives exact gradients of the range with respect to vertices,
-origins and directions. Misses use triangle 0 and a unit determinant in the differentiable
-branch ("double where"), so their cotangents are zero rather than NaN although the primal
-range is NaN.
+- The nearest triangle is found by a kernel that never divides: with sgn = sign(delta) the
+  tests alpha >= 0, beta >= 0, alpha + beta <= 1, s > min_range compare sgn * numerator
+  with |delta|, and the running minimum keeps s as the fraction (numerator, |delta|),
+  compared by cross-multiplication (an exact tie keeps the earlier, lower index). XLA does
+  not duplicate a divide into several consumers, so divisions in the loop were stored as
+  one array per triangle: 4x slower.
+- Rays are (*batch) component arrays and the triangle data scalars, so each test is a few
+  dozen fused, vectorised elementwise operations: no (N, T, 3) arrays, no reductions over
+  size-3 axes (slow, and the pattern jaxlib 0.10.2 miscompiles), no gathers. Up to
+  `_UNROLL_MAX` triangles are unrolled into one loop over the rays; larger meshes run a
+  `lax.scan` over unrolled chunks of `_CHUNK`.
+- The kernel has exactly one output, s + i * index packed as a complex number, stored by
+  `_materialised`: XLA:CPU duplicates a cheap producer into every consumer fusion, and a
+  kernel with several outputs, or one read by several consumers, ran once per output or
+  consumer (up to 100x slower, 10 s compiles).
+- Everything else is cheap elementwise work on (s, index): range, point, normal (one gather
+  from the (T, 3) normals) and incidence (a vectorisable atan, `_atan_unit`: XLA's atan2 is
+  a scalar library call that cost more than the whole cast).
+
+Gradients: the index is piecewise constant, so the exact derivative of the range is that
+of s for the selected triangle. `_selected_range` returns the kernel's s forward and, only
+when differentiated, recomputes s from the gathered triangle (Algorithm 2 lines 14-24) for
+its tangent. Misses use triangle 0 and a unit determinant in that branch ("double where"),
+so their cotangents are zero rather than NaN although the primal range is NaN. Point,
+normal and incidence are differentiable through s, the rays and the vertices.
 """
 
 from __future__ import annotations
+
+import functools
 
 import equinox as eqx
 import jax
@@ -180,28 +193,51 @@ def _pack(best_num, best_den, best_idx):
     return jax.lax.complex(best_num / best_den, best_idx.astype(dtype))
 
 
-def _nearest(ray, tri, batch_shape):
+def _nearest(groups, batch_shape):
     """Nearest hit of each ray: complex array s + i * index (index -1 and s = inf: none).
 
-    ray, tri: as in `_test`. The triangle count T is static: up to `_UNROLL_MAX` the tests
-    are unrolled into one fused loop over the rays; beyond, a `lax.scan` runs over chunks of
-    `_CHUNK` triangles and carries only the packed (s, index) (one output, see `_pack`).
+    groups: sequence of (ray, tri) as in `_test`, each triangle set tested with its own
+    rays (`cast_scene`: the target with rays in {B}, the background with rays in {F}; the
+    distances are comparable as both directions are unit). Indices count through the
+    groups in order, so ties go to the earlier group. Triangle counts are static: up to
+    `_UNROLL_MAX` in all, the tests are unrolled into one fused loop over the rays; else
+    each group is cast on its own (a `lax.scan` over chunks of `_CHUNK` triangles, carrying
+    only the packed (s, index), when it is large) and the results are merged.
     """
-    dtype = ray[0].dtype
+    dtype = groups[0][0][0].dtype
     # best = 1 / 0 = +inf: the first valid hit always wins the comparison in `_test`.
     none = (
         jnp.ones(batch_shape, dtype),
         jnp.zeros(batch_shape, dtype),
         jnp.full(batch_shape, -1, jnp.int32),
     )
-    v0, e1, e2, threshold, min_range = tri
-    n_tri = threshold.shape[-1]
-    if n_tri <= _UNROLL_MAX:
+    sizes = [tri[3].shape[-1] for _, tri in groups]
+    offsets = np.cumsum([0] + sizes[:-1]).tolist()
+    if sum(sizes) <= _UNROLL_MAX:
         state = none
-        for t in range(n_tri):
-            state = _test(ray, tri, t, *state, jnp.int32(t))
+        for (ray, tri), offset, size in zip(groups, offsets, sizes, strict=True):
+            for t in range(size):
+                state = _test(ray, tri, t, *state, jnp.int32(offset + t))
         return _materialised(_pack(*state))
 
+    packed = None
+    for (ray, tri), offset, size in zip(groups, offsets, sizes, strict=True):
+        if size <= _UNROLL_MAX:
+            state = none
+            for t in range(size):
+                state = _test(ray, tri, t, *state, jnp.int32(offset + t))
+            new = _materialised(_pack(*state))
+        else:
+            new = _nearest_chunked(ray, tri, offset, none)
+        # Strict: an exact tie keeps the earlier group (lower index).
+        packed = new if packed is None else jnp.where(jnp.real(new) < jnp.real(packed), new, packed)
+    return packed
+
+
+def _nearest_chunked(ray, tri, offset, none):
+    """`_nearest` for one large triangle set: a scan over chunks of `_CHUNK` triangles."""
+    v0, e1, e2, threshold, min_range = tri
+    n_tri = threshold.shape[-1]
     # Pad with empty triangles (zero edges, threshold 0: |delta| = 0 is never > 0).
     n_chunks = -(-n_tri // _CHUNK)
     pad = n_chunks * _CHUNK - n_tri
@@ -214,7 +250,7 @@ def _nearest(ray, tri, batch_shape):
         tuple(chunked(c) for c in e1),
         tuple(chunked(c) for c in e2),
         chunked(threshold),
-        jnp.arange(n_chunks, dtype=jnp.int32) * _CHUNK,
+        offset + jnp.arange(n_chunks, dtype=jnp.int32) * _CHUNK,
     )
 
     def body(packed, x):
@@ -240,22 +276,21 @@ def _materialised(x: Array) -> Array:
     `optimization_barrier` (expanded before fusion) nor an expensive root op stops it: the
     division-free kernel then ran once per consumer of its result (measured 5-100x slower
     and 10 s compiles for `cast_scene`). A loop boundary cannot be fused across. The loop
-    starts at i = min(int(x[0]) + 1, 0) and runs while i < 0: zero trips, as x[0] is an
-    index >= -1 (imaginary part) or a range >= 0 (real part), but this is derived from x's
-    own runtime value, so the compiler can neither fold it (constant inputs included) nor
-    drop the loop. The body, never run, must not be an identity (that would be elided).
+    runs while x[0] > +inf, which is false for every value (NaN included) but depends on
+    x's runtime value, so the compiler can neither fold it nor drop the loop. Correctness
+    never depends on this: the body cannot run; were the loop ever folded away, only the
+    speed would suffer. The body must not be an identity (that would be elided).
     """
     if x.size == 0:
         return x
     probe = x.reshape(-1)[0]
     probe = jnp.imag(probe) if jnp.iscomplexobj(probe) else probe
-    # NaN -> 0 via the comparison, so a NaN probe also gives zero trips.
-    start = jnp.where(probe >= -1, 0, -1).astype(jnp.int32)
+    never = probe > jnp.inf
 
     def body(c):
-        return c[0] + 1, c[1] + jnp.ones((), c[1].dtype)
+        return jnp.zeros_like(c[0]), c[1] + jnp.ones((), c[1].dtype)
 
-    _, out = jax.lax.while_loop(lambda c: c[0] < 0, body, (start, x))
+    _, out = jax.lax.while_loop(lambda c: c[0], body, (never, x))
     return out
 
 
@@ -292,29 +327,39 @@ def _recompute_s(ray, v0, e1, e2, hit):
     return jnp.where(hit, s_num / jnp.where(hit, det, 1), 0)
 
 
-@jax.custom_jvp
-def _selected_range(s_fast, ray, frames3, index):
+def _select_ray(rays, index, offsets):
+    """Per ray, the components of the group's ray that `index` belongs to."""
+    out = rays[0]
+    for ray, first in zip(rays[1:], offsets[1:], strict=True):
+        out = tuple(jnp.where(index >= first, r, c) for r, c in zip(ray, out, strict=True))
+    return out
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _selected_range(s_fast, rays, frames3, index, offsets):
     """s of the nearest hit: the kernel's value forward, exact derivative backward.
 
     The kernel (not differentiable: its output is selected by comparisons) gives s; the
     tangent comes from re-deriving s from the selected triangle, whose index is piecewise
     constant, so it is the exact derivative wherever the hit triangle does not change.
+    rays: one ray tuple a group; frames3: (V1, E1, E2) of all groups' triangles, (T, 3)
+    each; offsets: first triangle index of each group (static).
     """
     return s_fast
 
 
 @_selected_range.defjvp
-def _selected_range_jvp(primals, tangents):
-    s_fast, ray, frames3, index = primals
-    _, d_ray, d_frames3, _ = tangents
+def _selected_range_jvp(offsets, primals, tangents):
+    s_fast, rays, frames3, index = primals
+    _, d_rays, d_frames3, _ = tangents
     hit = index >= 0
     safe = jnp.where(hit, index, 0)
 
-    def s_of(ray, frames3):
+    def s_of(rays, frames3):
         v0, e1, e2 = (jnp.take(f, safe, axis=0) for f in frames3)
-        return _recompute_s(ray, v0, e1, e2, hit)
+        return _recompute_s(_select_ray(rays, index, offsets), v0, e1, e2, hit)
 
-    _, ds = jax.jvp(s_of, (ray, frames3), (d_ray, d_frames3))
+    _, ds = jax.jvp(s_of, (rays, frames3), (d_rays, d_frames3))
     return s_fast, jnp.where(hit, ds, 0)
 
 
@@ -423,32 +468,39 @@ def _unit_rays(o, d, batch_shape):
     return (ox, oy, oz, *(d_unit[..., k] for k in range(3))), d_unit
 
 
-def _cast_selected(ray, vertices, triangles, eps, min_range, batch_shape):
-    """Kernel + differentiable range: (s, index, n_hat_table) for one triangle set.
+def _cast_selected(groups, eps, min_range, batch_shape):
+    """Kernel + differentiable range for triangle sets each cast with its own rays.
 
-    s: (*batch) range of the nearest hit (0 on a miss), differentiable in rays and
-    vertices; index: (*batch) int32 triangle index, -1 on a miss; n_hat_table: (T, 3) unit
-    normals (differentiable in the vertices).
+    groups: sequence of (ray, vertices, triangles). Returns (s, index, n_hat, offsets): s
+    (*batch) range of the nearest hit (0 on a miss), differentiable in rays and vertices;
+    index (*batch) int32 into the groups' triangles in order, -1 on a miss; n_hat (T, 3)
+    unit normals of all triangles (each in its group's frame); offsets, the first index of
+    each group.
     """
-    dtype = ray[0].dtype
-    v0, e1, e2, n_hat, n_len = _triangle_frames(vertices, triangles.astype(jnp.int32))
-    # The selection is piecewise constant: the kernel sees no tangents at all.
-    sv0, se1, se2, sn_len = jax.lax.stop_gradient((v0, e1, e2, n_len))
+    dtype = groups[0][0][0].dtype
+    frames = [_triangle_frames(v, f.astype(jnp.int32)) for _, v, f in groups]
     components = lambda x: tuple(x[..., k] for k in range(3))  # noqa: E731
-    packed = _nearest(
-        jax.lax.stop_gradient(ray),
-        (
+    kernel_groups = []
+    for (ray, _, _), (v0, e1, e2, _, n_len) in zip(groups, frames, strict=True):
+        # The selection is piecewise constant: the kernel sees no tangents at all.
+        sv0, se1, se2, sn_len = jax.lax.stop_gradient((v0, e1, e2, n_len))
+        tri = (
             components(sv0),
             components(se1),
             components(se2),
             eps * sn_len,
             jnp.asarray(min_range, dtype),
-        ),
-        batch_shape,
-    )
+        )
+        kernel_groups.append((jax.lax.stop_gradient(ray), tri))
+    packed = _nearest(kernel_groups, batch_shape)
     index = jnp.imag(packed).astype(jnp.int32)
     s_fast = jnp.where(index >= 0, jnp.real(packed), 0)
-    return _selected_range(s_fast, ray, (v0, e1, e2), index), index, n_hat
+    offsets = tuple(np.cumsum([0] + [f.shape[0] for _, _, f in groups[:-1]]).tolist())
+    frames3 = tuple(jnp.concatenate([fr[k] for fr in frames]) for k in range(3))
+    rays = tuple(ray for ray, _, _ in groups)
+    s = _selected_range(s_fast, rays, frames3, index, offsets)
+    n_hat = jnp.concatenate([fr[3] for fr in frames])
+    return s, index, n_hat, offsets
 
 
 def _finish(o, d_unit, s, index, n_sel):
@@ -482,7 +534,7 @@ def _cast(o, d, vertices, triangles, eps, min_range, what):
     _check_mesh_arrays(vertices, triangles, what)
     eps, min_range = _resolve_tolerances(o.dtype, eps, min_range)
     ray, d_unit = _unit_rays(o, d, batch_shape)
-    s, index, n_hat = _cast_selected(ray, vertices, triangles, eps, min_range, batch_shape)
+    s, index, n_hat, _ = _cast_selected([(ray, vertices, triangles)], eps, min_range, batch_shape)
     n_sel = jnp.take(n_hat, jnp.where(index >= 0, index, 0), axis=0)
     return Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
 
@@ -548,8 +600,9 @@ def cast_scene(
 
     The target is cast in its body frame: the rays are moved into {B} with the inverse pose
     (o_B = R^T (o - p), d_B = R^T d), which leaves distances and angles unchanged, so a pose
-    per ray or per step needs no per-step vertex arrays. Background meshes are cast in {F} as
-    one concatenated triangle set.
+    per ray or per step needs no per-step vertex arrays. The background meshes are one
+    concatenated triangle set in {F}; both are tested in the same kernel (24 triangles for
+    the thesis scene), the target's triangles first.
 
     Arguments:
         scene: `Scene`; meshes[0] the target in {B}, the rest in {F}.
@@ -601,39 +654,27 @@ def cast_scene(
     target = scene.target
     label = f"cast_scene (mesh {target.name!r})"
     _check_mesh_arrays(target.vertices, target.triangles, label)
-    s_t, idx_t, n_hat_t = _cast_selected(
-        ray_b, target.vertices.astype(dtype), target.triangles, eps, min_range, batch_shape
+    groups = [(ray_b, target.vertices.astype(dtype), target.triangles)]
+    if scene.background:
+        # All background meshes as one triangle set in {F}, cast in the same kernel.
+        bg = concatenate(scene.background, name="background")
+        _check_mesh_arrays(bg.vertices, bg.triangles, "cast_scene (background)")
+        groups.append((ray, bg.vertices.astype(dtype), bg.triangles))
+    s, index, n_hat, _ = _cast_selected(groups, eps, min_range, batch_shape)
+    hit = index >= 0
+    n_target = target.n_triangles
+    on_target = hit & (index < n_target)
+    n_sel = jnp.take(n_hat, jnp.where(hit, index, 0), axis=0)
+    # The target's normals are in {B}: back to {F} with R n_B.
+    n_rot = jnp.stack(
+        [sum(rot[..., k, j] * n_sel[..., j] for j in range(3)) for k in range(3)], axis=-1
     )
-    hit_t = idx_t >= 0
-    n_b_frame = jnp.take(n_hat_t, jnp.where(hit_t, idx_t, 0), axis=0)
-    n_t = jnp.stack(  # the target's normal back in {F}: R n_B
-        [sum(rot[..., k, j] * n_b_frame[..., j] for j in range(3)) for k in range(3)], axis=-1
-    )
-
-    if not scene.background:
-        fields = _finish(o, d_unit, s_t, idx_t, n_t)
-        return SceneHits(triangle=idx_t, mesh=jnp.where(hit_t, 0, -1).astype(jnp.int32), **fields)
-
-    bg = concatenate(scene.background, name="background")
-    _check_mesh_arrays(bg.vertices, bg.triangles, "cast_scene (background)")
-    s_b, idx_b, n_hat_b = _cast_selected(
-        ray, bg.vertices.astype(dtype), bg.triangles, eps, min_range, batch_shape
-    )
-    hit_b = idx_b >= 0
-    n_b = jnp.take(n_hat_b, jnp.where(hit_b, idx_b, 0), axis=0)
-    # Which background mesh a concatenated triangle index belongs to (static offsets).
-    starts = np.cumsum([0] + [m.n_triangles for m in scene.background[:-1]])
-    mesh_b = jnp.zeros(batch_shape, jnp.int32)
-    for k, first in enumerate(starts[1:], start=1):
-        mesh_b = jnp.where(idx_b >= int(first), k, mesh_b)
-    local_b = idx_b - jnp.asarray(starts, jnp.int32)[mesh_b]
-
-    # Nearest over meshes on the primal ranges; a tie goes to the target (lower index).
-    use_t = hit_t & (~hit_b | (s_t <= s_b))
-    s = jnp.where(use_t, s_t, s_b)
-    index = jnp.where(use_t, idx_t, jnp.where(hit_b, local_b, -1))
-    mesh_id = jnp.where(use_t, 0, jnp.where(hit_b, mesh_b + 1, -1)).astype(jnp.int32)
-    n_sel = jnp.where(use_t[..., None], n_t, n_b)
-    # `_finish` masks with index >= 0, i.e. a hit on any mesh.
-    fields = _finish(o, d_unit, s, jnp.where(use_t | hit_b, 0, -1), n_sel)
-    return SceneHits(triangle=index, mesh=mesh_id, **fields)
+    n_sel = jnp.where(on_target[..., None], n_rot, n_sel)
+    # Mesh of each triangle index (static offsets): 0 the target, then the background's.
+    firsts = np.cumsum([0] + [m.n_triangles for m in scene.meshes[:-1]])
+    mesh_id = jnp.where(hit, 0, -1).astype(jnp.int32)
+    for k, first in enumerate(firsts[1:], start=1):
+        mesh_id = jnp.where(index >= int(first), k, mesh_id)
+    local = index - jnp.asarray(firsts, jnp.int32)[jnp.maximum(mesh_id, 0)]
+    fields = _finish(o, d_unit, s, index, n_sel)
+    return SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)

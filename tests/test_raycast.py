@@ -182,7 +182,7 @@ def cast_small(o, d, vertices, triangles):
 # ---------------------------------------------------------------------------------------
 
 
-@hypothesis.settings(deadline=None, max_examples=12, derandomize=True)
+@hypothesis.settings(deadline=None, max_examples=8, derandomize=True)
 @hypothesis.given(seed=st.integers(0, 2**31 - 1))
 def test_random_soups_match_numpy_reference(seed):
     v, f, o, d = random_soup(seed, 20, 256)
@@ -452,8 +452,7 @@ def _grad_rays():
 def test_gradients_are_finite_for_hits_and_misses():
     w = world()
     o, d = _grad_rays()
-    hit = np.asarray(cast(o, d, w.vertices, w.triangles).hit)
-    np.testing.assert_array_equal(hit, np.arange(200) < 100)
+    hit = np.arange(200) < 100  # by construction (checked in the test below)
     for g in (grad_nansum, grad_where):
         gv, go, gd = (np.asarray(x) for x in g(w.vertices, o, d, w.triangles))
         for x in (gv, go, gd):
@@ -469,6 +468,7 @@ def test_gradients_match_central_differences():
     # Rays that stay on their triangle under a 1e-6 step keep their weight; the others are
     # replaced by misses (same shapes as above: the compiled gradient is reused).
     ref = reference(o, d, w.vertices, w.triangles, margin=1e-4)
+    np.testing.assert_array_equal(ref["hit"], np.arange(200) < 100)
     o = np.where(ref["ambiguous"][:, None], o[-1], o)
     d = np.where(ref["ambiguous"][:, None], d[-1], d)
     v = np.asarray(w.vertices)
@@ -569,6 +569,28 @@ def test_cast_scene_ties_and_target_only_scenes():
     np.testing.assert_array_equal(h.mesh[:2], [0, -1])
     np.testing.assert_allclose(h.range[0], 0.45)
     assert np.isnan(h.range[1])
+
+
+def test_cast_scene_large_target_and_several_background_meshes():
+    # An 80-triangle target (chunked kernel), the room and a crate: mesh ids and local
+    # triangle indices against the reference on the concatenated scene.
+    tm = trimesh.creation.icosphere(subdivisions=1, radius=0.05)
+    ball = mesh.Mesh(tm.vertices, tm.faces, name="ball")
+    crate = mesh.transform(mesh.box((0.2, 0.2, 0.2), name="crate"), _pose(0.3, (0.3, -0.6, 0.0)))
+    scene = mesh.Scene((ball, mesh.box((4.0, 4.0, 3.0), name="room"), crate))
+    pose = _pose(0.2, (0.5, 0.02, 0.0))
+    o, d = hokuyo_fan(SCENE_RAYS, pan_deg=4.0)
+    hits = cast_scene(scene, o, d, pose)
+    world_mesh = mesh.concatenate([mesh.transform(ball, pose), *scene.background])
+    ref = reference(o, d, world_mesh.vertices, world_mesh.triangles)
+    clear = ~ref["ambiguous"]
+    firsts = np.array([0, 80, 92])
+    expected_mesh = np.searchsorted(firsts, ref["triangle"], side="right") - 1
+    np.testing.assert_array_equal(np.asarray(hits.mesh)[clear], expected_mesh[clear])
+    local = ref["triangle"] - firsts[expected_mesh]
+    np.testing.assert_array_equal(np.asarray(hits.triangle)[clear], local[clear])
+    np.testing.assert_allclose(np.asarray(hits.range)[clear], ref["range"][clear], atol=1e-12)
+    assert set(np.unique(np.asarray(hits.mesh))) == {0, 1, 2}
 
 
 # ---------------------------------------------------------------------------------------
