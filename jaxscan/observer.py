@@ -421,6 +421,8 @@ def update(
     Returns:
         The corrected (RigidState, size).
     """
+    # Gains follow the estimate's precision (a float64 gain must not promote a float32 carry).
+    gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
     measured_present = jnp.isfinite(inputs.measured)
     predicted_present = jnp.isfinite(predicted)
     measured = jnp.where(measured_present, inputs.measured, 0.0)

@@ -118,3 +118,36 @@ def test_bad_arguments_raise():
         dataclasses.replace(scenario, n_steps=0)
     with pytest.raises(ValueError, match="max_updates"):
         jax.jit(lambda g: sim.simulate(scenario, g, save="summary").summary.n_updates)(obs.Gains())
+
+
+def test_float32_batch_matches_float64():
+    from jaxscan import config as config_lib
+
+    results = {}
+    for dtype in ("float32", "float64"):
+        config = config_lib.config_from_dict(
+            {
+                "run": {"duration": 0.5, "dtype": dtype},
+                "scanner": {"sweep_time": 0.25},
+                "noise": {"model": "none"},
+            }
+        )
+        scenario, gains = config_lib.build(config)
+        errors = sim.InitialError(
+            rotation=jnp.array([[0.3, 0.0, 0.1], [0.0, -0.2, 0.2]], dtype),
+            position=jnp.zeros((2, 3), dtype),
+            size=jnp.array([0.3, -0.2], dtype),
+            twist=jnp.zeros((2, 6), dtype),
+            wrench=jnp.zeros((2, 6), dtype),
+        )
+        batch = sim.simulate_batch(scenario, gains, initial_errors=errors)
+        assert batch.summary.final_orientation_error.dtype == jnp.dtype(dtype)
+        results[dtype] = batch.summary
+    single, double = results["float32"], results["float64"]
+    np.testing.assert_allclose(
+        np.rad2deg(single.final_orientation_error),
+        np.rad2deg(double.final_orientation_error),
+        atol=0.2,
+    )
+    np.testing.assert_allclose(single.final_size_error, double.final_size_error, atol=5e-3)
+    np.testing.assert_array_equal(single.n_updates, double.n_updates)
