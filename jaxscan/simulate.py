@@ -188,12 +188,22 @@ class GroundTruth(eqx.Module):
     target_pose: Float[Array, "n 4 4"]
 
 
-def ground_truth(scenario: Scenario) -> GroundTruth:
-    """Cast every step's ray against the true scene (Algorithm 1 lines 6-10)."""
+def scenario_rays(scenario: Scenario):
+    """Every step's ray: origins (n,3) and unit directions (n,3) in {F}, in-view mask (n,)."""
+    steps = jnp.arange(scenario.n_steps, dtype=jnp.int32)
+    return scanner_lib.rays(scenario.scanner, steps, dtype=scenario.motion.S.dtype)
+
+
+def ground_truth(scenario: Scenario, rays=None) -> GroundTruth:
+    """Cast every step's ray against the true scene (Algorithm 1 lines 6-10).
+
+    `rays` (from `scenario_rays`) may be given: `simulate` computes them outside its `jit`,
+    op by op, exactly as `jaxscan.io.recording_rays` rebuilds them from a recording, so that a
+    replayed recording sees the same rays to the bit.
+    """
     config = scenario.scanner
     steps = jnp.arange(scenario.n_steps, dtype=jnp.int32)
-    dtype = scenario.motion.S.dtype
-    origins, directions, in_view = scanner_lib.rays(config, steps, dtype=dtype)
+    origins, directions, in_view = scenario_rays(scenario) if rays is None else rays
     true_pose = obs.propagate(scenario.motion, steps, config.dt).S
     target = Mesh(
         vertices=scenario.true_size * scenario.target.vertices,
@@ -550,8 +560,8 @@ def _is_traced(*trees) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
 
 
-def _prepare_impl(scenario: Scenario):
-    truth = ground_truth(scenario)
+def _prepare_impl(scenario: Scenario, rays=None):
+    truth = ground_truth(scenario, rays)
     measured = measure(scenario, truth, scenario.key)
     return truth, measured, identify(scenario, measured)
 
@@ -562,7 +572,14 @@ _prepare = eqx.filter_jit(_prepare_impl)
 def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[Array, " n"]]:
     """The scenario's ground truth, measured ranges (n,) (m, NaN: no measurement) and the
     target flags c of Algorithm 3 (n,), as `simulate` computes them (jitted)."""
-    return _prepare(scenario)
+    return _prepare(scenario, _eager_rays(scenario))
+
+
+def _eager_rays(scenario: Scenario):
+    """The rays computed outside any jit (None while tracing: computed inside then)."""
+    if _is_traced(scenario):
+        return None
+    return scenario_rays(scenario)
 
 
 def _static_length(max_updates, is_target, name: str, *trees) -> int:
@@ -603,7 +620,7 @@ def simulate(
         SimResult.
     """
     _check_save(save, save_every)
-    truth, measured, is_target = _prepare(scenario)
+    truth, measured, is_target = _prepare(scenario, _eager_rays(scenario))
     return _run(
         scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress
     )
@@ -698,7 +715,7 @@ def simulate_batch(
         initial_errors = jax.tree.map(
             lambda x: jnp.broadcast_to(x, (batch,) + x.shape), scenario.initial_error
         )
-    truth, measured, is_target = _prepare_batch(scenario, keys)
+    truth, measured, is_target = _prepare_batch(scenario, keys, _eager_rays(scenario))
     max_updates = _static_length(
         max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
     )
@@ -718,8 +735,8 @@ def simulate_batch(
 
 
 @eqx.filter_jit
-def _prepare_batch(scenario, keys):
-    truth = ground_truth(scenario)
+def _prepare_batch(scenario, keys, rays=None):
+    truth = ground_truth(scenario, rays)
 
     def one(key):
         measured = measure(scenario, truth, key)

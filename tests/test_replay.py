@@ -1,5 +1,6 @@
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -33,12 +34,13 @@ def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
     loaded = replay.load(tmp_path / "run.npz")
     replayed = replay.replay(loaded, GAINS, initial="truth", initial_error=scenario.initial_error)
     np.testing.assert_array_equal(replayed.is_target, result.is_target)
-    # Rays are rebuilt from the recorded angles and poses, so they agree to rounding only.
-    np.testing.assert_allclose(replayed.history.pose, result.history.pose, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(replayed.history.size, result.history.size, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(
-        replayed.summary.final_orientation_error, result.summary.final_orientation_error, atol=1e-9
-    )
+    # Bitwise: the same rays, ranges and observer.
+    np.testing.assert_array_equal(replayed.history.pose, result.history.pose)
+    np.testing.assert_array_equal(replayed.history.size, result.history.size)
+    for a, b in zip(
+        jax.tree.leaves(replayed.summary), jax.tree.leaves(result.summary), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_auto_initial_estimate_is_near_the_cube(direct):
