@@ -231,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--walk-step", type=float, default=0.0, help="surface random-walk step to store (m)"
     )
     fit_noise.set_defaults(func=_fit_noise)
+
+    from experiments.sweep import add_sweep_parser
+
+    add_sweep_parser(commands)
     return parser
 
 

@@ -1,0 +1,158 @@
+"""jaxscan.batch: device sharding (2 forced CPU devices against 1), the zero noise model,
+chunked resumable runs."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxscan import batch
+from jaxscan import config as config_lib
+from jaxscan import simulate as sim
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "scanner": {"sweep_time": 0.25},
+    "noise": {"model": "none"},
+    "run": {"duration": 0.3},
+}
+
+
+def test_zero_noise_model_measures_exactly_the_true_ranges():
+    scenario, _ = config_lib.build(config_lib.config_from_dict(TINY))
+    zero = batch.with_noise_model(scenario)
+    assert scenario.noise is None and zero.noise is not None
+    _, m1, c1 = sim.prepare(scenario)
+    _, m2, c2 = sim.prepare(zero)
+    np.testing.assert_array_equal(np.asarray(m1), np.asarray(m2))
+    np.testing.assert_array_equal(np.asarray(c1), np.asarray(c2))
+    noisy, _ = config_lib.build(config_lib.config_from_dict({**TINY, "noise": {}}))
+    assert batch.with_noise_model(noisy) is noisy
+
+
+_TWO_DEVICES = textwrap.dedent(
+    """
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from experiments import sweep
+    from jaxscan import batch
+    assert jax.device_count() == 2, jax.devices()
+    spec, config, _ = sweep.sweep_from_dict(json.loads(sys.argv[1]))
+    out = sys.argv[2]
+    one = sweep.run_sweep(config, spec, out + "/one", progress=False,
+                          mesh=batch.device_mesh(jax.devices()[:1]))
+    two = sweep.run_sweep(config, spec, out + "/two", progress=False)
+    report = {}
+    for name in one:
+        if isinstance(one[name], np.ndarray) and one[name].dtype != object:
+            a, b = one[name], two[name]
+            if a.dtype.kind == "U":
+                continue
+            report[name] = bool(np.array_equal(a, b, equal_nan=True))
+    print(json.dumps(report))
+    """
+)
+
+
+def test_two_devices_give_the_single_device_grid(tmp_path):
+    # 3 x 2 = 6 cells in chunks of 3: each chunk is padded to 4 for 2 devices.
+    data = {
+        **TINY,
+        "noise": {"model": "hokuyo_ubg04lx"},
+        "sweep": {"angles_deg": [10.0, 25.0, 40.0], "size_errors": [-0.2, 0.3], "chunk_size": 3},
+    }
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    result = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICES, json.dumps(data), str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=240,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report and all(report.values()), report
+    one = np.load(tmp_path / "one" / "sweep.npz")
+    assert one["settling_orientation_s"].shape == (3, 2)
+    assert int(one["n_updates"].min()) > 0
+
+
+def _compute(calls):
+    def compute(start, stop):
+        calls.append((start, stop))
+        items = np.arange(start, stop)
+        return {"square": items.astype(float) ** 2, "pair": np.stack([items, -items], 1)}
+
+    return compute
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_run_chunks_resumes_without_recomputing(tmp_path):
+    calls = []
+    reference, stats = batch.run_chunks(_compute(calls), 10, 4, tmp_path / "a", progress=False)
+    assert calls == [(0, 4), (4, 8), (8, 10)] and stats.computed == (0, 1, 2)
+    np.testing.assert_array_equal(reference["square"], np.arange(10.0) ** 2)
+    assert reference["pair"].shape == (10, 2)
+
+    def stop_after_first(index):
+        if index == 0:
+            raise Interrupted
+
+    calls.clear()
+    with pytest.raises(Interrupted):
+        batch.run_chunks(
+            _compute(calls), 10, 4, tmp_path / "b", progress=False, on_chunk=stop_after_first
+        )
+    first = batch.chunk_path(tmp_path / "b", 0)
+    assert first.exists() and not batch.chunk_path(tmp_path / "b", 1).exists()
+    written = first.stat().st_mtime_ns
+    calls.clear()
+    resumed, stats = batch.run_chunks(_compute(calls), 10, 4, tmp_path / "b", resume=True)
+    assert calls == [(4, 8), (8, 10)]
+    assert stats.skipped == (0,) and stats.computed == (1, 2)
+    assert first.stat().st_mtime_ns == written
+    for name in reference:
+        np.testing.assert_array_equal(resumed[name], reference[name])
+
+
+def test_run_chunks_refuses_foreign_or_unasked_chunks(tmp_path):
+    batch.run_chunks(_compute([]), 6, 3, tmp_path, fingerprint="abc", progress=False)
+    with pytest.raises(ValueError, match="already holds 2 finished chunk"):
+        batch.run_chunks(_compute([]), 6, 3, tmp_path, fingerprint="abc", progress=False)
+    with pytest.raises(ValueError, match="fingerprint"):
+        batch.run_chunks(_compute([]), 6, 3, tmp_path, fingerprint="xyz", resume=True)
+    with pytest.raises(ValueError, match="chunk_size"):
+        batch.run_chunks(_compute([]), 6, 2, tmp_path, fingerprint="abc", resume=True)
+    calls = []
+    done, stats = batch.run_chunks(
+        _compute(calls), 6, 3, tmp_path, fingerprint="abc", resume=True, progress=False
+    )
+    assert calls == [] and stats.skipped == (0, 1)
+    np.testing.assert_array_equal(done["square"], np.arange(6.0) ** 2)
+
+
+def test_run_chunks_checks_what_compute_returns(tmp_path):
+    with pytest.raises(ValueError, match="leading axis must be 3"):
+        batch.run_chunks(lambda a, b: {"x": np.zeros(2)}, 3, 3, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="chunk_size"):
+        batch.run_chunks(lambda a, b: {}, 3, 0, tmp_path, progress=False)
+
+
+def test_max_updates_helpers():
+    assert batch.default_max_updates(1.0) % 64 == 0
+    assert batch.default_max_updates(1.0) >= 1000
+    assert batch.exact_max_updates(np.array([3, 130])) == 192
+    assert batch.exact_max_updates(0) == 64
