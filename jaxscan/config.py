@@ -79,7 +79,10 @@ class InitialErrorSection:
 
 @dataclass(frozen=True)
 class ObserverSection:
-    """[observer]: separation (Algorithm 3), predictions and update-rule options."""
+    """[observer]: separation (Algorithm 3), predictions and update-rule options.
+
+    `bias_compensation` subtracts the [noise] model's mean bias from measured ranges;
+    `min_size` (m) floors the estimated size, 0 disables it (the thesis)."""
 
     difference_assumption: bool = True
     range_assumption: bool = True
@@ -90,6 +93,8 @@ class ObserverSection:
     quarter_pi_rule: bool = True
     size_signs: tuple[float, float] = (1.0, -1.0)
     variant: str = "thesis"
+    bias_compensation: bool = False
+    min_size: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -242,6 +247,13 @@ def _validate(config: SimulationConfig) -> None:
         "must be two values from -1, +1",
     )
     _check("[observer] variant", o.variant == "thesis", o.variant, "allowed 'thesis'")
+    _check("[observer] min_size", o.min_size >= 0, o.min_size, "must be >= 0 m (0: no floor)")
+    _check(
+        "[observer] bias_compensation",
+        not (o.bias_compensation and config.noise.model == "none"),
+        o.bias_compensation,
+        "needs a [noise] model (model = 'none' gives no bias to subtract)",
+    )
     _check(
         "[observer] difference_assumption / range_assumption",
         o.difference_assumption or o.range_assumption,
@@ -452,6 +464,8 @@ def build(config: SimulationConfig):
         quarter_pi_rule=o.quarter_pi_rule,
         size_signs=tuple(float(v) for v in o.size_signs),
         variant=o.variant,
+        bias_model=noise_model if o.bias_compensation else None,
+        min_size=o.min_size if o.min_size > 0 else None,
     )
     scenario = Scenario(
         scanner=scan,

@@ -55,9 +55,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxscan import noise as noise_lib
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import se3_exp, so3_exp
 from jaxscan.mesh import Mesh
+from jaxscan.noise import NoiseModel
 from jaxscan.raycast import raycast
 
 _EPS = 1e-12
@@ -115,6 +117,10 @@ class ObserverConfig(eqx.Module):
         quarter_pi_rule: the sign switch of eq. 4.27.
         size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see module doc).
         variant: the update rules; "thesis" is section 4.1.5.3 with the fixes above.
+        bias_model: when given, measured ranges are corrected by its mean mu(r, theta) at the
+            predicted incidence before the update (`compensate_bias`); None: the thesis.
+        min_size: a floor on the estimated size (m); None: none (the thesis, whose size can
+            be driven negative by strong gains).
     """
 
     target: Mesh
@@ -129,6 +135,8 @@ class ObserverConfig(eqx.Module):
     quarter_pi_rule: bool = eqx.field(default=True, static=True)
     size_signs: tuple[float, float] = eqx.field(default=(1.0, -1.0), static=True)
     variant: Literal["thesis"] = eqx.field(default="thesis", static=True)
+    bias_model: NoiseModel | None = None
+    min_size: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if not self.dt > 0:
@@ -156,6 +164,8 @@ class ObserverConfig(eqx.Module):
             raise ValueError(
                 f"ObserverConfig.size_signs = {self.size_signs!r}: must be two of +1.0/-1.0"
             )
+        if self.min_size is not None and not self.min_size >= 0:
+            raise ValueError(f"ObserverConfig.min_size = {self.min_size!r}: must be >= 0 m")
         if self.variant != "thesis":
             raise ValueError(f"ObserverConfig.variant = {self.variant!r}: allowed 'thesis'")
 
@@ -387,6 +397,17 @@ def predict_ranges(
 
     `pose`/`size` may carry the rays' leading axes (one estimate per ray).
     """
+    return predict_hits(pose, size, origins, directions, target)[0]
+
+
+def predict_hits(
+    pose: Float[Array, "4 4"],
+    size: Float[Array, ""],
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    target: Mesh,
+) -> tuple[Float[Array, "*rays"], Float[Array, "*rays"]]:
+    """`predict_ranges` and the predicted incidence angles (rad; NaN: miss)."""
     rotation = pose[..., :3, :3]
     position = pose[..., :3, 3]
     # Rays into {B}: ranges and incidence are invariant under the rigid transform.
@@ -395,12 +416,14 @@ def predict_ranges(
     size = jnp.broadcast_to(size, origins.shape[:-1])
 
     def cast_one(origin, direction, scale):
-        return raycast(origin, direction, scale * target.vertices, target.triangles).range
+        hits = raycast(origin, direction, scale * target.vertices, target.triangles)
+        return hits.range, hits.incidence
 
-    flat = jax.vmap(cast_one)(
+    ranges, incidence = jax.vmap(cast_one)(
         origins_body.reshape(-1, 3), directions_body.reshape(-1, 3), size.reshape(-1)
     )
-    return flat.reshape(origins.shape[:-1])
+    shape = origins.shape[:-1]
+    return ranges.reshape(shape), incidence.reshape(shape)
 
 
 def update(
@@ -493,7 +516,23 @@ def update(
     twist = propagated.T + jnp.concatenate([gains.omega * r_body, gains.v * p_body])
     wrench = propagated.W + jnp.concatenate([gains.alpha * r_body, gains.a * p_body])
     new_size = size + gains.s * size_update
+    if config.min_size is not None:
+        new_size = jnp.maximum(new_size, config.min_size)
     return RigidState(S=pose, T=twist, W=wrench), new_size
+
+
+def compensate_bias(
+    measured: Float[Array, "*rays"], incidence: Float[Array, "*rays"], model: NoiseModel
+) -> Float[Array, "*rays"]:
+    """Measured ranges less the noise model's mean bias mu(r, theta) (eq. 5.2).
+
+    theta is the *predicted* incidence of the same ray (the measurement carries none); where
+    the prediction misses (theta NaN) the range is left as measured, since mu depends
+    strongly on theta (-18 mm head-on, +7 mm at 1 rad for table 5.1 at 0.5 m).
+    """
+    known = jnp.isfinite(measured) & jnp.isfinite(incidence)
+    bias = noise_lib.mean(model, jnp.where(known, measured, 0.0), jnp.where(known, incidence, 0.0))
+    return jnp.where(known, measured - bias, measured)
 
 
 def _estimates_at(state: ObserverState, steps: Int[Array, "4"], config: ObserverConfig):
@@ -527,13 +566,21 @@ def step_with_estimate(
     """`step`, also returning the estimate X[ii] it predicted with (before the update)."""
     at_step = estimate(state, inputs.step, config)
     if config.predictions == "current":
-        predicted = predict_ranges(
+        predicted, incidence = predict_hits(
             at_step.estimate.S, at_step.size, inputs.origins, inputs.directions, config.target
         )
     else:
         u_steps = inputs.step - jnp.array([0, 1, config.n_scans, config.n_scans + 1])
         poses, sizes = _estimates_at(at_step, u_steps, config)
-        predicted = predict_ranges(poses, sizes, inputs.origins, inputs.directions, config.target)
+        predicted, incidence = predict_hits(
+            poses, sizes, inputs.origins, inputs.directions, config.target
+        )
+    if config.bias_model is not None:
+        inputs = eqx.tree_at(
+            lambda i: i.measured,
+            inputs,
+            compensate_bias(inputs.measured, incidence, config.bias_model),
+        )
     propagated = propagate(at_step.estimate, 1, config.dt)
     corrected, new_size = update(propagated, at_step.size, inputs, predicted, config, gains)
     new_step = inputs.step + 1

@@ -176,3 +176,32 @@ def test_gradient_with_respect_to_gains_is_finite():
     values = np.array([getattr(grads, name) for name in obs.Gains.names()])
     assert np.all(np.isfinite(values))
     assert np.abs(values[[0, 6]]).min() > 0  # R and s do change the loss
+
+
+def test_compensate_bias_subtracts_the_model_mean_at_the_predicted_incidence():
+    from jaxscan import noise
+
+    model = noise.hokuyo_ubg04lx()
+    measured = jnp.array([0.48, 0.5, jnp.nan, 0.52])
+    incidence = jnp.array([0.0, 0.5, 0.3, jnp.nan])
+    corrected = obs.compensate_bias(measured, incidence, model)
+    expected = measured[:2] - noise.mean(model, measured[:2], incidence[:2])
+    np.testing.assert_allclose(corrected[:2], expected)
+    assert np.isnan(corrected[2])
+    assert corrected[3] == measured[3]  # no predicted incidence: left as measured
+    # Table 5.1 at 0.5 m head-on is about -18 mm: the correction lengthens the range.
+    assert 0.01 < float(corrected[0] - measured[0]) < 0.03
+    grad = jax.grad(lambda m: jnp.nansum(obs.compensate_bias(m, incidence, model)))(measured)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_min_size_floors_the_size_under_any_gains():
+    scenario = _short_scenario(duration=0.3, noise=True, size=0.3)
+    floor = 0.05
+    config = dataclasses.replace(scenario.observer, min_size=floor)
+    scenario = eqx.tree_at(lambda s: s.observer, scenario, config)
+    for gain in (0.3, 3.0, 30.0):
+        result = sim.simulate(scenario, obs.Gains(R=0.0, s=gain), save="decimated", save_every=7)
+        assert float(np.min(np.asarray(result.history.size))) >= floor
+    with pytest.raises(ValueError, match="min_size"):
+        dataclasses.replace(scenario.observer, min_size=-1.0)

@@ -151,3 +151,27 @@ def test_float32_batch_matches_float64():
     )
     np.testing.assert_allclose(single.final_size_error, double.final_size_error, atol=5e-3)
     np.testing.assert_array_equal(single.n_updates, double.n_updates)
+
+
+def test_bias_compensation_removes_the_one_face_size_bias():
+    from jaxscan import config as config_lib
+
+    finals = {}
+    for compensate in (False, True):
+        config = config_lib.config_from_dict(
+            {
+                "scene": {"faces_visible": 1},
+                "noise": {"walk": False},
+                "observer": {"bias_compensation": compensate},
+                "initial_error": {"rotation_deg": 0.0, "size": 0.3},
+                "gains": {"R": 0.0, "s": 0.003},
+                "run": {"duration": 4.0},
+            }
+        )
+        scenario, gains = config_lib.build(config)
+        finals[compensate] = float(
+            sim.simulate(scenario, gains, save="summary").summary.final_size_error
+        )
+    # Table 5.1's -18 mm head-on bias makes the face look nearer, the cube bigger.
+    assert finals[False] > 0.10
+    assert abs(finals[True]) < 0.005
