@@ -95,6 +95,7 @@ class ObserverSection:
     variant: str = "thesis"
     bias_compensation: bool = False
     min_size: float = 0.0
+    window_size: int = 0
 
 
 @dataclass(frozen=True)
@@ -246,7 +247,20 @@ def _validate(config: SimulationConfig) -> None:
         o.size_signs,
         "must be two values from -1, +1",
     )
-    _check("[observer] variant", o.variant == "thesis", o.variant, "allowed 'thesis'")
+    from jaxscan.observer import VARIANTS
+
+    _check(
+        "[observer] variant",
+        o.variant in VARIANTS,
+        o.variant,
+        "allowed " + ", ".join(repr(v) for v in VARIANTS),
+    )
+    _check(
+        "[observer] window_size",
+        0 <= o.window_size <= 4096,
+        o.window_size,
+        "must be in [0, 4096] (0: no window)",
+    )
     _check("[observer] min_size", o.min_size >= 0, o.min_size, "must be >= 0 m (0: no floor)")
     _check(
         "[observer] bias_compensation",
@@ -466,6 +480,7 @@ def build(config: SimulationConfig):
         variant=o.variant,
         bias_model=noise_model if o.bias_compensation else None,
         min_size=o.min_size if o.min_size > 0 else None,
+        window_size=o.window_size,
     )
     scenario = Scenario(
         scanner=scan,

@@ -48,7 +48,8 @@ double-`where` pattern, so `jax.grad` of a loss with respect to `Gains` is finit
 
 from __future__ import annotations
 
-from typing import Literal
+import dataclasses
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -116,7 +117,13 @@ class ObserverConfig(eqx.Module):
             n_scans + 2 steps (about 40 for a 0.1 m cube at 0.5 m).
         quarter_pi_rule: the sign switch of eq. 4.27.
         size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see module doc).
-        variant: the update rules; "thesis" is section 4.1.5.3 with the fixes above.
+        variant: the update rules. "thesis" is section 4.1.5.3 with the fixes above (this
+            module); "robust" (`jaxscan.robust`), "gauss_newton" (`jaxscan.gauss_newton`) and
+            "ekf" (`jaxscan.ekf`) are the observers beyond the thesis, each in its own module.
+        window_size: how many of the most recent target rays (update steps, newest first) each
+            update sees in `UpdateInputs.window`; 0: none (the thesis uses u(ii) only).
+        options: the variant's own options (`robust.RobustOptions`,
+            `gauss_newton.GaussNewtonOptions`, `ekf.EKFOptions`); None: that variant's defaults.
         bias_model: when given, measured ranges are corrected by its mean mu(r, theta) at the
             predicted incidence before the update (`compensate_bias`); None: the thesis.
         min_size: a floor on the estimated size (m); None: none (the thesis, whose size can
@@ -134,9 +141,13 @@ class ObserverConfig(eqx.Module):
     history_size: int = eqx.field(default=64, static=True)
     quarter_pi_rule: bool = eqx.field(default=True, static=True)
     size_signs: tuple[float, float] = eqx.field(default=(1.0, -1.0), static=True)
-    variant: Literal["thesis"] = eqx.field(default="thesis", static=True)
+    variant: Literal["thesis", "robust", "gauss_newton", "ekf"] = eqx.field(
+        default="thesis", static=True
+    )
     bias_model: NoiseModel | None = None
     min_size: float | None = eqx.field(default=None, static=True)
+    window_size: int = eqx.field(default=0, static=True)
+    options: Any = None
 
     def __check_init__(self):
         if not self.dt > 0:
@@ -166,8 +177,27 @@ class ObserverConfig(eqx.Module):
             )
         if self.min_size is not None and not self.min_size >= 0:
             raise ValueError(f"ObserverConfig.min_size = {self.min_size!r}: must be >= 0 m")
+        if self.variant not in VARIANTS:
+            raise ValueError(
+                f"ObserverConfig.variant = {self.variant!r}: allowed "
+                + ", ".join(repr(v) for v in VARIANTS)
+            )
+        if not (isinstance(self.window_size, int) and 0 <= self.window_size <= 4096):
+            raise ValueError(
+                f"ObserverConfig.window_size = {self.window_size!r}: must be an int in [0, 4096]"
+            )
         if self.variant != "thesis":
-            raise ValueError(f"ObserverConfig.variant = {self.variant!r}: allowed 'thesis'")
+            _variant_module(self.variant).check_config(self)
+
+
+VARIANTS = ("thesis", "robust", "gauss_newton", "ekf")
+
+
+def _variant_module(variant: str):
+    """The module implementing a non-thesis variant (imported lazily: they import this one)."""
+    import importlib
+
+    return importlib.import_module(f"jaxscan.{variant}")
 
 
 class ObserverState(eqx.Module):
@@ -179,6 +209,8 @@ class ObserverState(eqx.Module):
         step: the time step the estimate refers to, X[step] of Algorithm 1 (int32).
         history_*: for `predictions="stored"` only, the estimates after the most recent
             updates (newest first) and the steps they refer to (-1 for an empty slot).
+        covariance: (C, C) the error covariance of variant "ekf" (see `jaxscan.ekf`);
+            (0, 0) for the other variants.
     """
 
     estimate: RigidState
@@ -189,6 +221,23 @@ class ObserverState(eqx.Module):
     history_wrench: Float[Array, "H 6"]
     history_size: Float[Array, " H"]
     history_step: Int[Array, " H"]
+    covariance: Float[Array, "C C"]
+
+
+class Window(eqx.Module):
+    """The most recent target rays (update steps), newest first: what windowed variants fit.
+
+    Arguments:
+        steps: (W,) the time step of each ray (int32; -1 where absent).
+        origins: (W,3) ray origins in {F}, m.
+        directions: (W,3) unit ray directions in {F}.
+        measured: (W,) measured ranges, m; NaN where absent (before the first update).
+    """
+
+    steps: Int[Array, " W"]
+    origins: Float[Array, "W 3"]
+    directions: Float[Array, "W 3"]
+    measured: Float[Array, " W"]
 
 
 class UpdateInputs(eqx.Module):
@@ -202,6 +251,8 @@ class UpdateInputs(eqx.Module):
         measured: (4,) measured ranges, m; NaN where the index is negative, out of view,
             missing or not identified as the target.
         in_view: (4,) whether each index exists and is in the field of view.
+        window: the recent target rays (`Window`) when `ObserverConfig.window_size` > 0, set by
+            `with_window` inside the observer's scan; None otherwise.
     """
 
     step: Int[Array, ""]
@@ -210,6 +261,7 @@ class UpdateInputs(eqx.Module):
     directions: Float[Array, "4 3"]
     measured: Float[Array, "4"]
     in_view: Bool[Array, "4"]
+    window: Window | None = None
 
 
 def init_state(estimate: RigidState, size, config: ObserverConfig, step=0) -> ObserverState:
@@ -227,6 +279,11 @@ def init_state(estimate: RigidState, size, config: ObserverConfig, step=0) -> Ob
         history_wrench=jnp.broadcast_to(estimate.W, (history, 6)),
         history_size=jnp.broadcast_to(size, (history,)),
         history_step=empty.at[0].set(step),
+        covariance=(
+            _variant_module("ekf").initial_covariance(config, estimate.S.dtype)
+            if config.variant == "ekf"
+            else jnp.zeros((0, 0), estimate.S.dtype)
+        ),
     )
 
 
@@ -348,6 +405,39 @@ def gather_inputs(
         measured=jnp.where(target, measured[safe_index], jnp.nan),
         in_view=view,
     )
+
+
+def pad_for_window(inputs: UpdateInputs, window_size: int) -> Window:
+    """The update rays of a whole run (rays ii of stacked `UpdateInputs`, axis K), with
+    `window_size` absent entries in front, so `with_window` can slice any index."""
+    dtype = inputs.origins.dtype
+    active = inputs.active
+    steps = jnp.where(active, inputs.step, -1).astype(jnp.int32)
+    measured = jnp.where(active, inputs.measured[..., 0], jnp.nan)
+    pad = window_size
+    return Window(
+        steps=jnp.concatenate([jnp.full((pad,), -1, jnp.int32), steps]),
+        origins=jnp.concatenate([jnp.zeros((pad, 3), dtype), inputs.origins[..., 0, :]]),
+        directions=jnp.concatenate([jnp.zeros((pad, 3), dtype), inputs.directions[..., 0, :]]),
+        measured=jnp.concatenate([jnp.full((pad,), jnp.nan, dtype), measured]),
+    )
+
+
+def with_window(inputs: UpdateInputs, padded: Window, index, window_size: int) -> UpdateInputs:
+    """`inputs` of update `index` with its window: update rays index, index-1, ...,
+    index-window_size+1 of `padded` (from `pad_for_window`), newest first."""
+
+    def recent(values):
+        block = jax.lax.dynamic_slice_in_dim(values, index + 1, window_size, axis=0)
+        return jnp.flip(block, axis=0)
+
+    window = Window(
+        steps=recent(padded.steps),
+        origins=recent(padded.origins),
+        directions=recent(padded.directions),
+        measured=recent(padded.measured),
+    )
+    return dataclasses.replace(inputs, window=window)
 
 
 def _safe_norm(x: Array, axis: int = -1) -> Array:
@@ -565,6 +655,12 @@ def step_with_estimate(
 ) -> tuple[ObserverState, ObserverState]:
     """`step`, also returning the estimate X[ii] it predicted with (before the update)."""
     at_step = estimate(state, inputs.step, config)
+    if config.variant != "thesis":
+        new_state = _variant_module(config.variant).update(state, at_step, inputs, config, gains)
+        new_state = jax.tree.map(
+            lambda new, old: jnp.where(inputs.active, new, old), new_state, state
+        )
+        return new_state, at_step
     if config.predictions == "current":
         predicted, incidence = predict_hits(
             at_step.estimate.S, at_step.size, inputs.origins, inputs.directions, config.target

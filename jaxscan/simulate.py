@@ -436,10 +436,14 @@ def _observe(
         outside=jax.tree.map(lambda e: jnp.zeros(e.shape, bool), errors0),
     )
     keep_states = save != "summary"
+    window_size = config.window_size
+    padded = obs.pad_for_window(inputs, window_size) if window_size > 0 else None
 
     def body(carry, xs):
         update_inputs, index = xs
         state, acc = carry
+        if window_size > 0:
+            update_inputs = obs.with_window(update_inputs, padded, index, window_size)
         after, before = obs.step_with_estimate(state, update_inputs, config, gains)
         sampled = acc
         sampled = _accumulate(
