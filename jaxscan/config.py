@@ -99,6 +99,18 @@ class ObserverSection:
 
 
 @dataclass(frozen=True)
+class ObserverOptionsSection:
+    """[observer_options]: the options of a variant beyond the thesis (`[observer] variant`),
+    a free table checked by that variant's `options_from_dict` (its module documents the
+    keys); it must be empty for variant "thesis"."""
+
+    values: tuple[tuple[str, Any], ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.values)
+
+
+@dataclass(frozen=True)
 class GainsSection:
     """[gains]: the gain scales of the update paths (zero disables a path)."""
 
@@ -141,6 +153,7 @@ class SimulationConfig:
     noise: NoiseSection = field(default_factory=NoiseSection)
     initial_error: InitialErrorSection = field(default_factory=InitialErrorSection)
     observer: ObserverSection = field(default_factory=ObserverSection)
+    observer_options: ObserverOptionsSection = field(default_factory=ObserverOptionsSection)
     gains: GainsSection = field(default_factory=GainsSection)
     run: RunSection = field(default_factory=RunSection)
     replay: ReplaySection = field(default_factory=ReplaySection)
@@ -255,6 +268,15 @@ def _validate(config: SimulationConfig) -> None:
         o.variant,
         "allowed " + ", ".join(repr(v) for v in VARIANTS),
     )
+    if o.variant == "thesis":
+        _check(
+            "[observer_options]",
+            not config.observer_options.values,
+            config.observer_options.as_dict(),
+            "must be empty for [observer] variant = 'thesis'",
+        )
+    else:
+        _variant_options(config)
     _check(
         "[observer] window_size",
         0 <= o.window_size <= 4096,
@@ -296,6 +318,17 @@ def _validate(config: SimulationConfig) -> None:
     _check(
         "[run] dtype", r.dtype in ("float32", "float64"), r.dtype, "allowed 'float32', 'float64'"
     )
+
+
+def _variant_options(config: SimulationConfig):
+    """The variant's options object from [observer_options] (errors name the key)."""
+    from jaxscan.observer import _variant_module
+
+    module = _variant_module(config.observer.variant)
+    try:
+        return module.options_from_dict(config.observer_options.as_dict())
+    except ValueError as error:
+        raise ValueError(f"[observer_options] {error}") from None
 
 
 def _parse_value(where: str, value: Any, default: Any, annotation: str) -> Any:
@@ -346,6 +379,17 @@ def config_from_dict(
         if not isinstance(section_data, dict):
             raise ValueError(f"[{section_name}]: must be a table")
         current = getattr(base, section_name)
+        if section_name == "observer_options":
+            for key, value in section_data.items():
+                _check(
+                    f"[observer_options] {key}",
+                    isinstance(value, bool | str) or _finite(value),
+                    value,
+                    "must be a number, true/false or a string",
+                )
+            merged = {**current.as_dict(), **section_data}
+            updates[section_name] = ObserverOptionsSection(tuple(sorted(merged.items())))
+            continue
         fields = {f.name: f for f in dataclasses.fields(current)}
         values = {}
         for key, value in section_data.items():
@@ -381,6 +425,8 @@ def config_to_dict(config: SimulationConfig) -> dict[str, Any]:
     """Nested plain dict (TOML-writable: None values are left out)."""
 
     def clean(section):
+        if isinstance(section, ObserverOptionsSection):
+            return section.as_dict()
         out = {}
         for key, value in dataclasses.asdict(section).items():
             if value is None:
@@ -481,6 +527,7 @@ def build(config: SimulationConfig):
         bias_model=noise_model if o.bias_compensation else None,
         min_size=o.min_size if o.min_size > 0 else None,
         window_size=o.window_size,
+        options=None if o.variant == "thesis" else _variant_options(config),
     )
     scenario = Scenario(
         scanner=scan,
