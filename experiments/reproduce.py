@@ -185,7 +185,7 @@ def _case_run(member, summary: dict[str, Any], symmetry, axis) -> CaseRun:
 
 
 def _describe(config: config_lib.SimulationConfig) -> dict[str, str]:
-    m, g = config.motion, config.gains
+    m = config.motion
     if m.kind == "stationary":
         motion = "stationary"
     else:
@@ -199,8 +199,7 @@ def _describe(config: config_lib.SimulationConfig) -> dict[str, str]:
     noise = config.noise.model
     if noise != "none":
         noise = "Hokuyo" + ("" if config.noise.walk else " (no walk)")
-    names = config_lib.GainsSection.__dataclass_fields__
-    gains = ", ".join(f"{k}={getattr(g, k):g}" for k in names if getattr(g, k) != 0)
+    gains = ", ".join(f"{k}={v:g}" for k, v in config_lib.resolved_gains(config).items() if v != 0)
     return {
         "target": config.scene.target,
         "faces": str(config.scene.faces_visible)

@@ -81,8 +81,12 @@ class InitialErrorSection:
 class ObserverSection:
     """[observer]: separation (Algorithm 3), predictions and update-rule options.
 
-    `bias_compensation` subtracts the [noise] model's mean bias from measured ranges;
-    `min_size` (m) floors the estimated size, 0 disables it (the thesis)."""
+    `variant` is "robust" by default (the best observer the experiments support, see
+    `jaxscan.robust`); "thesis" is section 4.1.5.3. `bias_compensation` subtracts the [noise]
+    model's mean bias from measured ranges (on by default; it does nothing without a noise
+    model; the thesis experiments turn it off); `min_size` (m) floors the estimated size, 0
+    disables it (the thesis); `window_size` is the number of recent target rays a windowed
+    variant fits, 0 meaning the variant's default (none for "thesis")."""
 
     difference_assumption: bool = True
     range_assumption: bool = True
@@ -92,8 +96,8 @@ class ObserverSection:
     history_size: int = 64
     quarter_pi_rule: bool = True
     size_signs: tuple[float, float] = (1.0, -1.0)
-    variant: str = "thesis"
-    bias_compensation: bool = False
+    variant: str = "robust"
+    bias_compensation: bool = True
     min_size: float = 0.0
     window_size: int = 0
 
@@ -112,15 +116,16 @@ class ObserverOptionsSection:
 
 @dataclass(frozen=True)
 class GainsSection:
-    """[gains]: the gain scales of the update paths (zero disables a path)."""
+    """[gains]: the gain scales of the update paths (zero disables a path). A gain left out
+    takes the default of the [observer] variant (`jaxscan.observer.default_gains`)."""
 
-    R: float = 0.005
-    omega: float = 0.0
-    alpha: float = 0.0
-    p: float = 0.0
-    v: float = 0.0
-    a: float = 0.0
-    s: float = 0.003
+    R: float | None = None
+    omega: float | None = None
+    alpha: float | None = None
+    p: float | None = None
+    v: float | None = None
+    a: float | None = None
+    s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -285,12 +290,6 @@ def _validate(config: SimulationConfig) -> None:
     )
     _check("[observer] min_size", o.min_size >= 0, o.min_size, "must be >= 0 m (0: no floor)")
     _check(
-        "[observer] bias_compensation",
-        not (o.bias_compensation and config.noise.model == "none"),
-        o.bias_compensation,
-        "needs a [noise] model (model = 'none' gives no bias to subtract)",
-    )
-    _check(
         "[observer] difference_assumption / range_assumption",
         o.difference_assumption or o.range_assumption,
         (o.difference_assumption, o.range_assumption),
@@ -298,7 +297,8 @@ def _validate(config: SimulationConfig) -> None:
     )
     for name in ("R", "omega", "alpha", "p", "v", "a", "s"):
         value = getattr(config.gains, name)
-        _check(f"[gains] {name}", value >= 0, value, "must be >= 0")
+        if value is not None:
+            _check(f"[gains] {name}", value >= 0, value, "must be >= 0")
     _check(
         "[replay] initial",
         config.replay.initial in ("auto", "truth"),
@@ -333,6 +333,9 @@ def _variant_options(config: SimulationConfig):
 
 def _parse_value(where: str, value: Any, default: Any, annotation: str) -> Any:
     """Coerce a TOML value to the field's type (ints accepted for floats); errors name it."""
+    if "tuple" not in annotation:
+        # TOML has no null: an optional scalar field given a value has the scalar's type.
+        annotation = annotation.removesuffix(" | None")
     if "tuple" in annotation:
         if value is None and "None" in annotation:
             return None
@@ -434,7 +437,9 @@ def config_to_dict(config: SimulationConfig) -> dict[str, Any]:
             out[key] = list(value) if isinstance(value, tuple) else value
         return out
 
-    return {f.name: clean(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    out = {f.name: clean(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    out["gains"] = resolved_gains(config)
+    return out
 
 
 def default_config_toml() -> str:
@@ -526,7 +531,7 @@ def build(config: SimulationConfig):
         variant=o.variant,
         bias_model=noise_model if o.bias_compensation else None,
         min_size=o.min_size if o.min_size > 0 else None,
-        window_size=o.window_size,
+        window_size=o.window_size or observer.default_window_size(o.variant),
         options=None if o.variant == "thesis" else _variant_options(config),
     )
     scenario = Scenario(
@@ -542,11 +547,18 @@ def build(config: SimulationConfig):
         observer=observer_config,
         symmetry=symmetry.astype(dtype),
     )
-    g = config.gains
-    gains = observer.Gains(
-        **{name: jnp.asarray(getattr(g, name), dtype) for name in observer.Gains.names()}
-    )
+    gains = resolved_gains(config)
+    gains = observer.Gains(**{name: jnp.asarray(value, dtype) for name, value in gains.items()})
     return scenario, gains
+
+
+def resolved_gains(config: SimulationConfig) -> dict[str, float]:
+    """The [gains] of `config` with the ones left out taken from the variant's defaults."""
+    from jaxscan import observer
+
+    defaults = observer.default_gains(config.observer.variant).to_dict()
+    given = {name: getattr(config.gains, name) for name in observer.Gains.names()}
+    return {name: defaults[name] if value is None else value for name, value in given.items()}
 
 
 def _cast_mesh(target, dtype):

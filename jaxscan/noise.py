@@ -268,6 +268,7 @@ def surface_walk(
     step: Float[ArrayLike, ""],
     *,
     dtype: Any = None,
+    restart: Bool[ArrayLike, "*lines steps"] | None = None,
 ) -> Float[Array, "*lines steps"]:
     """The surface random walk of eq. 5.4, accumulated along the last axis.
 
@@ -282,6 +283,9 @@ def surface_walk(
             consecutive mirror steps of one line. A scalar shape `()` is a line of one step.
         step: the step `a` in m.
         dtype: floating dtype of the result (default: the default float type).
+        restart: optional bool array of `shape`: the walk also restarts at these elements
+            (their value is their own step alone), e.g. where the scan line reaches a new
+            surface. None: only at the start of each line.
 
     Returns:
         The walk in m, of `shape`. Its values are exact integer multiples of `step` times
@@ -294,6 +298,13 @@ def surface_walk(
     # step before the single multiplication by `step`.
     signs = jax.random.rademacher(key, line_shape, dtype=jnp.int32)
     counts = jnp.cumsum(signs, axis=-1)
+    if restart is not None:
+        restart = jnp.broadcast_to(jnp.asarray(restart, bool).reshape(line_shape), line_shape)
+        index = jnp.arange(line_shape[-1], dtype=jnp.int32)
+        # Segmented sum: subtract the partial sum just before the latest restart.
+        latest = jax.lax.cummax(jnp.where(restart, index, 0), axis=len(line_shape) - 1)
+        before = jnp.take_along_axis(counts - signs, latest, axis=-1)
+        counts = counts - before
     walk = counts.astype(dtype) * jnp.asarray(step, dtype)
     return walk.reshape(shape)
 
@@ -305,6 +316,7 @@ def sample(
     incidence: Float[ArrayLike, "*#lines #steps"],
     *,
     walk: bool = True,
+    restart: Bool[ArrayLike, "*lines steps"] | None = None,
 ) -> Float[Array, "*lines steps"]:
     """Noisy range measurements from true ranges (eq. 4.21, 5.1-5.4).
 
@@ -324,6 +336,8 @@ def sample(
         ranges: true ranges in m; NaN marks a miss. Broadcasts with `incidence`.
         incidence: incidence angles in rad, in [0, pi/2].
         walk: add the surface random walk.
+        restart: where the walk restarts besides each line's start (see `surface_walk`);
+            `jaxscan.simulate` restarts it where the scan line reaches a new surface.
 
     Returns:
         Measured ranges in m, broadcast shape, dtype of the inputs (float32 or float64). NaN
@@ -343,7 +357,11 @@ def sample(
     z = jax.random.normal(key_normal, r.shape, dtype)
     measured = r_safe + mean(model, r_safe, theta_safe) + std(model, r_safe, theta_safe) * z
     if walk:
-        measured = measured + surface_walk(key_walk, r.shape, model.walk_step, dtype=dtype)
+        if restart is not None:
+            restart = jnp.broadcast_to(jnp.asarray(restart, bool), r.shape)
+        measured = measured + surface_walk(
+            key_walk, r.shape, model.walk_step, dtype=dtype, restart=restart
+        )
     return jnp.where(_valid(model, finite, r_safe, theta_safe, measured), measured, jnp.nan)
 
 

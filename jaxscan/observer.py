@@ -193,6 +193,21 @@ class ObserverConfig(eqx.Module):
 VARIANTS = ("thesis", "robust", "gauss_newton", "ekf")
 
 
+def default_gains(variant: str = "thesis") -> Gains:
+    """The default gains of a variant: `Gains()` (THESIS-NOTES's R = 0.005, s = 0.003) for
+    "thesis", the variant module's `default_gains()` otherwise."""
+    if variant == "thesis":
+        return Gains()
+    return _variant_module(variant).default_gains()
+
+
+def default_window_size(variant: str = "thesis") -> int:
+    """The window of recent target rays a variant uses by default (0 for "thesis")."""
+    if variant == "thesis":
+        return 0
+    return getattr(_variant_module(variant), "DEFAULT_WINDOW", 0)
+
+
 def _variant_module(variant: str):
     """The module implementing a non-thesis variant (imported lazily: they import this one)."""
     import importlib
@@ -232,12 +247,20 @@ class Window(eqx.Module):
         origins: (W,3) ray origins in {F}, m.
         directions: (W,3) unit ray directions in {F}.
         measured: (W,) measured ranges, m; NaN where absent (before the first update).
+        edge_present: (W,2) whether the scan line leaves the target between this ray and the
+            previous (column 0) / next (column 1) mirror step (`window_source`).
+        edge_origins, edge_directions: (W,2,3) the mid-rays between them, in {F}.
+        edge_known_at: (W,2) the step at which each edge is known (the neighbour's step).
     """
 
     steps: Int[Array, " W"]
     origins: Float[Array, "W 3"]
     directions: Float[Array, "W 3"]
     measured: Float[Array, " W"]
+    edge_present: Bool[Array, "W 2"]
+    edge_origins: Float[Array, "W 2 3"]
+    edge_directions: Float[Array, "W 2 3"]
+    edge_known_at: Int[Array, "W 2"]
 
 
 class UpdateInputs(eqx.Module):
@@ -407,36 +430,65 @@ def gather_inputs(
     )
 
 
-def pad_for_window(inputs: UpdateInputs, window_size: int) -> Window:
-    """The update rays of a whole run (rays ii of stacked `UpdateInputs`, axis K), with
-    `window_size` absent entries in front, so `with_window` can slice any index."""
-    dtype = inputs.origins.dtype
-    active = inputs.active
-    steps = jnp.where(active, inputs.step, -1).astype(jnp.int32)
-    measured = jnp.where(active, inputs.measured[..., 0], jnp.nan)
+def window_source(
+    update_steps: Int[Array, " K"],
+    active: Bool[Array, " K"],
+    origins: Float[Array, "n 3"],
+    directions: Float[Array, "n 3"],
+    measured: Float[Array, " n"],
+    is_target: Bool[Array, " n"],
+    in_view: Bool[Array, " n"],
+    window_size: int,
+) -> Window:
+    """The rays of every update step of a run (axis K), with `window_size` absent entries in
+    front so that `with_window` can slice the window of any update.
+
+    Each entry also carries its two *edge rays*: the mid-rays between the update ray ii and
+    its neighbours ii-1 and ii+1 where that neighbour is in view and not the target (the
+    scan line crosses the target's silhouette between them). The edge after ii becomes
+    known at step ii+1 (`Window.edge_known_at`).
+    """
+    n = origins.shape[0]
+    dtype = origins.dtype
+    index = jnp.clip(update_steps, 0, n - 1)
+
+    def edge(offset):
+        neighbour = update_steps + offset
+        exists = (neighbour >= 0) & (neighbour < n)
+        safe = jnp.clip(neighbour, 0, n - 1)
+        present = active & exists & in_view[safe] & ~is_target[safe]
+        mid_direction = directions[index] + directions[safe]
+        mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
+        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
+
+    before, after = edge(-1), edge(1)
     pad = window_size
+
+    def padded(values, fill):
+        block = jnp.full((pad,) + values.shape[1:], fill, values.dtype)
+        return jnp.concatenate([block, values], axis=0)
+
     return Window(
-        steps=jnp.concatenate([jnp.full((pad,), -1, jnp.int32), steps]),
-        origins=jnp.concatenate([jnp.zeros((pad, 3), dtype), inputs.origins[..., 0, :]]),
-        directions=jnp.concatenate([jnp.zeros((pad, 3), dtype), inputs.directions[..., 0, :]]),
-        measured=jnp.concatenate([jnp.full((pad,), jnp.nan, dtype), measured]),
+        steps=padded(jnp.where(active, update_steps, -1).astype(jnp.int32), -1),
+        origins=padded(origins[index], 0.0),
+        directions=padded(directions[index], 0.0),
+        measured=padded(jnp.where(active, measured[index], jnp.nan).astype(dtype), jnp.nan),
+        edge_present=padded(jnp.stack([before[0], after[0]], axis=1), False),
+        edge_origins=padded(jnp.stack([before[1], after[1]], axis=1), 0.0),
+        edge_directions=padded(jnp.stack([before[2], after[2]], axis=1), 0.0),
+        edge_known_at=padded(jnp.stack([before[3], after[3]], axis=1).astype(jnp.int32), -1),
     )
 
 
 def with_window(inputs: UpdateInputs, padded: Window, index, window_size: int) -> UpdateInputs:
     """`inputs` of update `index` with its window: update rays index, index-1, ...,
-    index-window_size+1 of `padded` (from `pad_for_window`), newest first."""
+    index-window_size+1 of `padded` (from `window_source`), newest first."""
 
     def recent(values):
         block = jax.lax.dynamic_slice_in_dim(values, index + 1, window_size, axis=0)
         return jnp.flip(block, axis=0)
 
-    window = Window(
-        steps=recent(padded.steps),
-        origins=recent(padded.origins),
-        directions=recent(padded.directions),
-        measured=recent(padded.measured),
-    )
+    window = jax.tree.map(recent, padded)
     return dataclasses.replace(inputs, window=window)
 
 

@@ -118,14 +118,20 @@ def default_scenario(
     rotation_error_deg: float = 20.0,
     size_error: float = 0.3,
     key: int = 0,
+    variant: str = "robust",
 ) -> Scenario:
     """The built-in default: a stationary 0.1 m cube at 0.5 m, three faces visible, Hokuyo
     UBG-04LX scanner (pan +-12 deg about y, 1 s a sweep) and noise, the estimate 20 deg and
-    +30% off, corrected in orientation and size through the screw (the default `Gains`)."""
+    +30% off, corrected in orientation and size through the screw (`default_gains(variant)`).
+
+    `variant` picks the observer: "robust" (the default of `jaxscan simulate`, with its
+    default window and the noise model's bias subtracted) or "thesis" (section 4.1.5.3, no
+    window, no compensation); "gauss_newton" and "ekf" likewise with their defaults."""
     from jaxscan.mesh import thesis_scene
 
     scanner = scanner_lib.hokuyo_ubg04lx()
     scene = thesis_scene()
+    noise_model = noise_lib.hokuyo_ubg04lx() if noise else None
     return Scenario(
         scanner=scanner,
         target=cube(1.0),
@@ -136,14 +142,21 @@ def default_scenario(
             W=jnp.zeros(6),
         ),
         true_size=jnp.asarray(0.1),
-        noise=noise_lib.hokuyo_ubg04lx() if noise else None,
+        noise=noise_model,
         initial_error=InitialError(
             rotation=jnp.deg2rad(rotation_error_deg) * _unit((1.0, 2.0, 3.0)),
             size=size_error,
         ),
         key=jax.random.key(key),
         n_steps=int(round(duration / scanner.dt)),
-        observer=obs.ObserverConfig(target=cube(1.0), dt=scanner.dt, n_scans=scanner.n_scans),
+        observer=obs.ObserverConfig(
+            target=cube(1.0),
+            dt=scanner.dt,
+            n_scans=scanner.n_scans,
+            variant=variant,
+            window_size=obs.default_window_size(variant),
+            bias_model=None if variant == "thesis" else noise_model,
+        ),
         symmetry=metrics.cube_rotations(),
     )
 
@@ -228,7 +241,11 @@ def ground_truth(scenario: Scenario, rays=None) -> GroundTruth:
 def measure(scenario: Scenario, truth: GroundTruth, key: PRNGKeyArray) -> Float[Array, " n"]:
     """Measured ranges (Algorithm 1 line 11, `addnoise`): NaN where there is no measurement.
 
-    The surface random walk of the noise model runs along each revolution's scan line.
+    The surface random walk of the noise model runs along each revolution's scan line and
+    restarts wherever the line reaches a new surface (the mesh hit changes, a miss included):
+    the draft fits it to "small objects like the cube" and notes it "can get too large" over
+    1 m surfaces, which a walk accumulated from the start of the field of view would already
+    be on the cube (about 17 mm after the ~340 steps before it; docs/conventions.md).
     """
     if scenario.noise is None:
         return truth.ranges
@@ -240,7 +257,17 @@ def measure(scenario: Scenario, truth: GroundTruth, key: PRNGKeyArray) -> Float[
     def lines(x):
         return jnp.pad(x, (0, pad), constant_values=jnp.nan).reshape(n_lines, n_scans)
 
-    measured = noise_lib.sample(scenario.noise, key, lines(truth.ranges), lines(truth.incidence))
+    mesh_lines = jnp.pad(truth.mesh, (0, pad), constant_values=-1).reshape(n_lines, n_scans)
+    new_surface = jnp.concatenate(
+        [jnp.ones((n_lines, 1), bool), mesh_lines[:, 1:] != mesh_lines[:, :-1]], axis=1
+    )
+    measured = noise_lib.sample(
+        scenario.noise,
+        key,
+        lines(truth.ranges),
+        lines(truth.incidence),
+        restart=new_surface,
+    )
     measured = measured.reshape(-1)[:n]
     config = scenario.scanner
     inside = (measured >= config.r_min) & (measured <= config.r_max)
@@ -437,7 +464,18 @@ def _observe(
     )
     keep_states = save != "summary"
     window_size = config.window_size
-    padded = obs.pad_for_window(inputs, window_size) if window_size > 0 else None
+    padded = None
+    if window_size > 0:
+        padded = obs.window_source(
+            update_steps.astype(jnp.int32),
+            active,
+            truth.origins,
+            truth.directions,
+            measured,
+            is_target,
+            truth.in_view,
+            window_size,
+        )
 
     def body(carry, xs):
         update_inputs, index = xs
@@ -654,7 +692,7 @@ _identify_jit = eqx.filter_jit(identify)
 
 
 def _run(scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress):
-    gains = obs.Gains() if gains is None else gains
+    gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     max_updates = _static_length(max_updates, is_target, "simulate", scenario, gains)
     arguments = (scenario, gains, truth, measured, is_target, max_updates, save, save_every)
     if not progress:
@@ -700,7 +738,7 @@ def simulate_batch(
         SimResult with a leading axis B.
     """
     _check_save(save, save_every)
-    gains = obs.Gains() if gains is None else gains
+    gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     sizes = []
     if keys is not None:
         sizes.append(jnp.shape(jax.random.key_data(keys))[0])
@@ -786,7 +824,7 @@ def simulate_many(
     _check_save(save, save_every)
     if not scenarios:
         raise ValueError("simulate_many: scenarios is empty")
-    gains = obs.Gains() if gains is None else gains
+    gains = obs.default_gains(scenarios[0].observer.variant) if gains is None else gains
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
     prepared = _prepare_many(stacked)
     max_updates = _static_length(max_updates, prepared[2], "simulate_many", stacked, gains)

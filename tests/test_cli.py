@@ -91,4 +91,4 @@ def test_print_config_is_the_full_default(capsys):
 
     assert cli.main(["simulate", "--print-config"]) == 0
     parsed = config.config_from_dict(tomllib.loads(capsys.readouterr().out))
-    assert parsed == config.SimulationConfig()
+    assert config.config_to_dict(parsed) == config.config_to_dict(config.SimulationConfig())

@@ -8,7 +8,30 @@ from jaxscan import config as config_lib
 def test_default_toml_round_trips():
     text = config_lib.default_config_toml()
     parsed = config_lib.config_from_dict(tomllib.loads(text))
-    assert parsed == config_lib.SimulationConfig()
+    default = config_lib.SimulationConfig()
+    # The printed config states the variant's default gains, which the default leaves implicit.
+    assert config_lib.config_to_dict(parsed) == config_lib.config_to_dict(default)
+    assert config_lib.resolved_gains(default) == {
+        "R": 0.02,
+        "omega": 0.0,
+        "alpha": 0.0,
+        "p": 0.0,
+        "v": 0.0,
+        "a": 0.0,
+        "s": 0.02,
+    }
+
+
+def test_gains_left_out_take_the_variants_defaults():
+    thesis = config_lib.config_from_dict({"observer": {"variant": "thesis"}, "gains": {"R": 0.1}})
+    assert config_lib.resolved_gains(thesis)["R"] == 0.1
+    assert config_lib.resolved_gains(thesis)["s"] == 0.003
+    with pytest.raises(ValueError, match=r"\[observer_options\]"):
+        config_lib.config_from_dict(
+            {"observer": {"variant": "thesis"}, "observer_options": {"window": 3}}
+        )
+    with pytest.raises(ValueError, match=r"\[observer_options\] colour: unknown"):
+        config_lib.config_from_dict({"observer_options": {"colour": 1}})
 
 
 @pytest.mark.parametrize(
@@ -52,14 +75,19 @@ def test_build_makes_a_consistent_scenario():
     scenario, gains = config_lib.build(config)
     assert scenario.n_steps == round(0.5 / scenario.scanner.dt)
     assert float(scenario.motion.T[2]) == pytest.approx(0.17)
-    assert float(gains.R) == pytest.approx(0.005)
+    # The default variant is "robust", with its window and the noise model's bias subtracted.
+    assert float(gains.R) == pytest.approx(0.02)
+    assert scenario.observer.variant == "robust"
+    assert scenario.observer.window_size == 1024
+    assert scenario.observer.bias_model is not None
 
 
 def test_gains_file(tmp_path):
     path = tmp_path / "gains.toml"
     path.write_text("[gains]\nR = 0.01\ns = 0.002\n")
     gains = config_lib.gains_from_toml(path)
-    assert gains.R == 0.01 and gains.s == 0.002 and gains.p == 0.0
+    # A gain left out is None: it takes the variant's default when the config is built.
+    assert gains.R == 0.01 and gains.s == 0.002 and gains.p is None
     path.write_text("[gains]\nQ = 1.0\n")
     with pytest.raises(ValueError, match=r"gains.toml: unknown key \[gains\] Q"):
         config_lib.gains_from_toml(path)

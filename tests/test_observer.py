@@ -101,7 +101,7 @@ def test_propagate_matches_stepwise_exponentials():
 
 
 def _short_scenario(duration=0.25, noise=False, predictions="current", **error):
-    scenario = sim.default_scenario(noise=noise, duration=duration)
+    scenario = sim.default_scenario(noise=noise, duration=duration, variant="thesis")
     # A fast pan crosses the cube several times in a short run.
     scanner = dataclasses.replace(scenario.scanner, sweep_time=0.1)
     scenario = dataclasses.replace(scenario, scanner=scanner)

@@ -13,7 +13,7 @@ GAINS = Gains(R=0.01, s=0.003, p=0.0003)
 
 @pytest.fixture(scope="module")
 def direct():
-    scenario = sim.default_scenario(noise=True, duration=0.4)
+    scenario = sim.default_scenario(noise=True, duration=0.4, variant="thesis")
     scenario = dataclasses.replace(
         scenario, scanner=dataclasses.replace(scenario.scanner, sweep_time=0.25)
     )
@@ -48,9 +48,10 @@ def test_auto_initial_estimate_is_near_the_cube(direct):
     pose = replay.auto_initial_pose(recording, scenario.observer, 0.1)
     true_centre = np.asarray(scenario.motion.S[:3, 3])
     # The first revolution that sees the cube crosses it near an edge (the pan comes from
-    # above), so only its range and lateral position are close; the height is within a size.
+    # above), so only its range and lateral position are close (within half a size, the
+    # points being near an edge); the height is within a size.
     offset = pose[:3, 3] - true_centre
-    assert np.linalg.norm(offset[:2]) < 0.03
+    assert np.linalg.norm(offset[:2]) < 0.05
     assert abs(offset[2]) < 0.1
 
 

@@ -12,7 +12,7 @@ from jaxscan import simulate as sim
 
 def _scenario(duration, noise=False, sweep_time=0.25, **error):
     """The default scene with a faster pan (short runs see the cube) and the given error."""
-    scenario = sim.default_scenario(noise=noise, duration=duration)
+    scenario = sim.default_scenario(noise=noise, duration=duration, variant="thesis")
     scanner = dataclasses.replace(scenario.scanner, sweep_time=sweep_time)
     scenario = dataclasses.replace(scenario, scanner=scanner)
     return eqx.tree_at(lambda s: s.initial_error, scenario, sim.InitialError(**error))
@@ -162,7 +162,7 @@ def test_bias_compensation_removes_the_one_face_size_bias():
             {
                 "scene": {"faces_visible": 1},
                 "noise": {"walk": False},
-                "observer": {"bias_compensation": compensate},
+                "observer": {"variant": "thesis", "bias_compensation": compensate},
                 "initial_error": {"rotation_deg": 0.0, "size": 0.3},
                 "gains": {"R": 0.0, "s": 0.003},
                 "run": {"duration": 4.0},

@@ -1,0 +1,74 @@
+"""Planar faces of a triangle mesh: which triangles share a plane, with outward normals.
+
+The robust and Gauss-Newton observers fit one plane per face of the target (a cube has 6
+faces of 2 triangles each), so they need each triangle's face label. The labels are computed
+with array operations from the vertices (no Python loop, no concrete values needed), so they
+work on a mesh that is a `jit` argument.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from jaxscan.mesh import Mesh
+
+
+class Faces(eqx.Module):
+    """The planes of a mesh at unit size, in the mesh's frame {B}.
+
+    Attributes:
+        label: (T,) for each triangle, the lowest index of a triangle in the same plane
+            (triangles with label t form face t; labels are triangle indices, so a mesh
+            has at most T faces).
+        normal: (T, 3) unit outward normal of each triangle's face (pointing away from the
+            mesh's vertex centroid).
+        offset: (T,) the face's plane n . x = offset at unit size, m (scales with the size).
+    """
+
+    label: Int[Array, " T"]
+    normal: Float[Array, "T 3"]
+    offset: Float[Array, " T"]
+
+
+def mesh_faces(mesh: Mesh, *, tolerance: float = 1e-6) -> Faces:
+    """Group the triangles of `mesh` into planar faces.
+
+    Two triangles are in one face when their outward unit normals agree to `tolerance` and
+    their planes' offsets agree to `tolerance` times the mesh's extent. The normal is made
+    outward with respect to the vertex centroid, which is right for convex meshes (the
+    targets of the thesis); a triangle whose plane contains the centroid keeps its winding's
+    normal.
+
+    Arguments:
+        mesh: the target at unit size.
+    Returns:
+        Faces with one entry per triangle.
+    """
+    vertices = mesh.vertices
+    corners = vertices[mesh.triangles]  # (T, 3, 3)
+    cross = jnp.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = jnp.linalg.norm(cross, axis=-1, keepdims=True)
+    normal = cross / jnp.where(length > 0, length, 1.0)
+    centroid = jnp.mean(vertices, axis=0)
+    side = jnp.sum(normal * (corners[:, 0] - centroid), axis=-1)
+    normal = jnp.where((side < 0)[:, None], -normal, normal)
+    offset = jnp.sum(normal * corners[:, 0], axis=-1)
+    extent = jnp.max(jnp.linalg.norm(vertices - centroid, axis=-1))
+    same_normal = jnp.all(jnp.abs(normal[:, None, :] - normal[None, :, :]) <= tolerance, axis=-1)
+    same_offset = jnp.abs(offset[:, None] - offset[None, :]) <= tolerance * extent
+    same = same_normal & same_offset
+    label = jnp.argmax(same, axis=1).astype(jnp.int32)
+    return Faces(label=label, normal=normal, offset=offset)
+
+
+def tangent_basis(normal: Float[Array, "*batch 3"]) -> Float[Array, "*batch 2 3"]:
+    """Two unit vectors orthogonal to each unit `normal` and to each other."""
+    # The coordinate axis least aligned with the normal gives a well-conditioned cross product.
+    axis_index = jnp.argmin(jnp.abs(normal), axis=-1)
+    axis = jnp.eye(3, dtype=normal.dtype)[axis_index]
+    first = jnp.cross(normal, axis)
+    first = first / jnp.linalg.norm(first, axis=-1, keepdims=True)
+    second = jnp.cross(normal, first)
+    return jnp.stack([first, second], axis=-2)

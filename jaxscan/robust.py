@@ -1,0 +1,343 @@
+"""Variant "robust": the thesis observer's structure with updates that survive sensor noise.
+
+The thesis (eq. 4.25-4.39) takes a plane normal from three points of u(ii), a few millimetres
+apart, and compares ranges of four rays. Under the Hokuyo noise (sigma ~ 2 mm, a -18 mm
+head-on bias) such normals are mostly noise (THESIS-NOTES, "Measured on a reference
+implementation"). This variant keeps the thesis's shape (one correction per update step,
+through the screw, twist and wrench, scaled by the same gains R, omega, alpha, p, v, a, s) and
+changes what the corrections are computed from:
+
+- **A window of measured points.** Each update sees the `window_size` most recent target
+  rays (`UpdateInputs.window`, newest first; set `ObserverConfig.window_size`;
+  `DEFAULT_WINDOW` = 1024 from a config file: about 30 revolutions of a 0.1 m cube at
+  0.5 m). Each ray is put into the estimated body frame {B} at *its own* time step: the
+  estimate propagated back with its own twist (`observer.propagate` with a negative step
+  count), so a moving target's points line up as well as its estimated motion allows.
+- **Bias compensation.** With `ObserverConfig.bias_model` set, measured ranges are corrected
+  by the model's mean mu(r, theta) at the predicted incidence (`observer.compensate_bias`).
+- **Faces from the prediction.** Each ray is assigned to the face (`faces.mesh_faces`: the
+  coplanar triangles) that the estimate's ray cast hits; rays the estimate misses are left
+  out.
+- **Least-squares normals.** Per face, the measured plane is fitted to its points by least
+  squares: the normal is the predicted face normal n tilted by delta in its tangent plane,
+  minimising sum ((n + delta) . (q - c))^2 about the centroid c, with a damping of
+  `flat_length`^2 so a direction along which the points do not spread (a single scan line)
+  does not tilt the normal. A second, reweighted pass (Cauchy weights of scale
+  `outlier_scale`) discounts points that belong to a neighbouring face (near edges, with the
+  estimate off). The fitted normal's error shrinks like 1/sqrt(points).
+- **Orientation** from all faces at once: the body-frame rotation theta that turns each
+  predicted normal into its fitted one, in least squares, solves
+  sum_f w_f (I - n_f n_f^T) theta = sum_f w_f n_f x m_f (w_f: the face's point count; one
+  face leaves the rotation about its normal unobserved, and the damping keeps it at 0).
+  R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), omega += omega_gain theta,
+  alpha += alpha_gain theta. The pi/4 rule of eq. 4.27 (`ObserverConfig.quarter_pi_rule`)
+  applies per face: a fitted normal more than 45 deg from its predicted one flips that
+  face's correction. With least-squares normals this only fires for large errors, where it
+  turns the estimate towards the nearest symmetric equivalent, as the thesis intends; with
+  noise it no longer fires at the true pose (the thesis's 3-point normals did, 18% of
+  updates), so it is kept on.
+- **Position and size from the measurement model.** A face's plane at size s is
+  n_f . x = s h_f in {B}; moving the target by dp (in {B}) and growing it by ds moves the
+  measured plane offset by e_f = n_f . dp + h_f ds (h_f = d offset / d s, the derivative of
+  the range model with respect to size per unit of n_f . d; replaces the case-dependent signs
+  of eq. 4.37/4.38). (dp, ds) solve the weighted least squares over faces, with the frozen
+  ones (zero gains) left out. p += p_gain R dp, v += v_gain dp, a += a_gain dp,
+  s += s_gain ds. With three faces seen from one side, position along their common diagonal
+  and size are not separable from planes alone (a larger cube moved away fits the same
+  planes): then the damping splits the correction; `jaxscan.gauss_newton` adds the
+  silhouette information that separates them.
+- **A size floor**: s >= `ObserverConfig.min_size` if set, else `RobustOptions.min_size`.
+
+Gains are fractions of the least-squares correction applied per update: 1 applies all of it;
+about 926 updates per second on the default scene, so 0.02 is a time constant of ~50 ms.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxscan import observer as obs
+from jaxscan.faces import Faces, mesh_faces, tangent_basis
+from jaxscan.kinematics import RigidState
+from jaxscan.lie import so3_exp
+from jaxscan.raycast import Hits, raycast
+
+
+class RobustOptions(eqx.Module):
+    """Options of variant "robust" (see the module docstring).
+
+    Arguments:
+        min_face_points: points a face needs before its plane is used.
+        flat_length: m; point spread below which a direction does not tilt a fitted normal.
+        outlier_scale: m; Cauchy scale of the reweighted plane fit (0: one unweighted pass).
+        damping: relative damping of the orientation and position/size least squares.
+        min_size: m; the size floor when `ObserverConfig.min_size` is None.
+    """
+
+    min_face_points: int = eqx.field(default=6, static=True)
+    flat_length: float = eqx.field(default=0.003, static=True)
+    outlier_scale: float = eqx.field(default=0.005, static=True)
+    damping: float = eqx.field(default=1e-3, static=True)
+    min_size: float = eqx.field(default=0.005, static=True)
+
+    def __check_init__(self):
+        if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
+            raise ValueError(
+                f"RobustOptions.min_face_points = {self.min_face_points!r}: must be an int >= 3"
+            )
+        for name in ("flat_length", "damping", "min_size"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"RobustOptions.{name} = {value!r}: must be > 0")
+        if not self.outlier_scale >= 0:
+            raise ValueError(
+                f"RobustOptions.outlier_scale = {self.outlier_scale!r}: must be >= 0 m"
+            )
+
+
+DEFAULT_WINDOW = 1024
+"""About 30 revolutions of a 0.1 m cube at 0.5 m (measured: 0.16 deg / -0.03 % at 5 s with
+Hokuyo noise without the walk, against 0.24 deg with 512 and 0.97 deg with 256)."""
+
+
+def default_gains() -> obs.Gains:
+    """Orientation and size through the screw, 2% of the least-squares correction an update."""
+    return obs.Gains(R=0.02, omega=0.0, alpha=0.0, p=0.0, v=0.0, a=0.0, s=0.02)
+
+
+def options_from_dict(values: dict) -> RobustOptions:
+    """RobustOptions from an `[observer_options]` table (unknown keys are errors)."""
+    allowed = {"min_face_points": int, "flat_length": float, "outlier_scale": float}
+    allowed |= {"damping": float, "min_size": float}
+    parsed = {}
+    for key, value in values.items():
+        if key not in allowed:
+            raise ValueError(f"{key}: unknown for variant 'robust'; allowed {', '.join(allowed)}")
+        if allowed[key] is int:
+            if not (isinstance(value, int) and not isinstance(value, bool)):
+                raise ValueError(f"{key} = {value!r}: must be an integer")
+        elif isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{key} = {value!r}: must be a number")
+        parsed[key] = allowed[key](value)
+    try:
+        return RobustOptions(**parsed)
+    except ValueError as error:
+        raise ValueError(str(error).removeprefix("RobustOptions.")) from None
+
+
+def check_config(config: obs.ObserverConfig) -> None:
+    """Raise ValueError unless `config` can run this variant."""
+    if config.options is not None and not isinstance(config.options, RobustOptions):
+        raise ValueError(
+            f"ObserverConfig.options = {type(config.options).__name__}: variant 'robust' "
+            "takes RobustOptions or None"
+        )
+    if config.window_size < 1:
+        raise ValueError(
+            f"ObserverConfig.window_size = {config.window_size}: variant 'robust' needs a "
+            f"window of recent target rays, >= 1 (e.g. {DEFAULT_WINDOW})"
+        )
+    if config.predictions != "current":
+        raise ValueError(
+            f"ObserverConfig.predictions = {config.predictions!r}: variant 'robust' predicts "
+            "against the current estimate only ('current')"
+        )
+
+
+class WindowPoints(eqx.Module):
+    """The window's rays seen from the estimate: body-frame points and their faces.
+
+    Attributes:
+        points: (W,3) measured points in {B} of the estimate at each ray's step, m (0 where
+            absent).
+        present: (W,) the ray is measured, predicted to hit, and not padding.
+        face: (W,) the face label (`Faces.label`) of the predicted hit (0 where absent).
+        hits: the prediction's `Hits` in {B}, (W,).
+        origins, directions: (W,3) the rays in {B}.
+        measured: (W,) the measured ranges used (bias-compensated if asked), m.
+    """
+
+    points: Float[Array, "W 3"]
+    present: Bool[Array, " W"]
+    face: Int[Array, " W"]
+    hits: Hits
+    origins: Float[Array, "W 3"]
+    directions: Float[Array, "W 3"]
+    measured: Float[Array, " W"]
+
+
+def window_poses(
+    estimate: RigidState, now: Int[Array, ""], steps: Int[Array, " W"], dt: float
+) -> Float[Array, "W 4 4"]:
+    """The estimated pose at each of `steps`, propagated from `now` with its own motion."""
+    count = steps.shape[0]
+    broadcast = jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), estimate)
+    return obs.propagate(broadcast, steps - now, dt).S
+
+
+def window_points(
+    at_step: obs.ObserverState, window: obs.Window, config: obs.ObserverConfig, faces: Faces
+) -> WindowPoints:
+    """Put the window's rays into {B} at their own steps, predict, and measure points."""
+    poses = window_poses(at_step.estimate, at_step.step, window.steps, config.dt)
+    rotation = poses[:, :3, :3]
+    position = poses[:, :3, 3]
+    origins = jnp.einsum("wji,wj->wi", rotation, window.origins - position)
+    directions = jnp.einsum("wji,wj->wi", rotation, window.directions)
+    hits = raycast(
+        origins, directions, at_step.size * config.target.vertices, config.target.triangles
+    )
+    measured = window.measured
+    if config.bias_model is not None:
+        measured = obs.compensate_bias(measured, hits.incidence, config.bias_model)
+    present = jnp.isfinite(measured) & hits.hit & (window.steps >= 0)
+    safe = jnp.where(present, measured, 0.0)
+    points = origins + safe[:, None] * directions
+    face = faces.label[jnp.maximum(hits.triangle, 0)]
+    return WindowPoints(
+        points=jnp.where(present[:, None], points, 0.0),
+        present=present,
+        face=jnp.where(present, face, 0),
+        hits=hits,
+        origins=origins,
+        directions=directions,
+        measured=measured,
+    )
+
+
+class FacePlanes(eqx.Module):
+    """Least-squares planes of the measured points of each face (one entry per triangle
+    slot; only face representatives, `Faces.label[t] == t`, can have points).
+
+    Attributes:
+        weight: (T,) sum of the points' weights (the point count for unit weights).
+        centroid: (T,3) weighted centroid of the face's points in {B}, m.
+        normal: (T,3) fitted unit normal, the predicted face normal tilted.
+        tilt_angle: (T,) angle between fitted and predicted normal, rad.
+    """
+
+    weight: Float[Array, " T"]
+    centroid: Float[Array, "T 3"]
+    normal: Float[Array, "T 3"]
+    tilt_angle: Float[Array, " T"]
+
+
+def fit_planes(
+    points: Float[Array, "W 3"],
+    membership: Float[Array, "W T"],
+    face_normals: Float[Array, "T 3"],
+    flat_length: float,
+    outlier_scale: float = 0.0,
+) -> FacePlanes:
+    """Fit one plane per face to the points with `membership` weights (see module doc).
+
+    Arguments:
+        points: (W,3) points, m.
+        membership: (W,T) weight of point w in face t (0/1 for a hard assignment).
+        face_normals: (T,3) predicted unit normals (the linearisation point of the fit).
+        flat_length: m, the damping length of the tilt.
+        outlier_scale: m, Cauchy scale of a second, reweighted pass (0: none).
+    """
+    basis = tangent_basis(face_normals)  # (T, 2, 3)
+    dtype = points.dtype
+    eye2 = jnp.eye(2, dtype=dtype)
+
+    def solve(weights):
+        total = jnp.sum(weights, axis=0)
+        safe_total = jnp.maximum(total, 1e-12)
+        centroid = jnp.einsum("wt,wk->tk", weights, points) / safe_total[:, None]
+        deviation = points[:, None, :] - centroid[None, :, :]  # (W, T, 3)
+        along_normal = jnp.einsum("wtk,tk->wt", deviation, face_normals)
+        along_tangent = jnp.einsum("wtk,tjk->wtj", deviation, basis)
+        spread = jnp.einsum("wt,wti,wtj->tij", weights, along_tangent, along_tangent)
+        coupling = jnp.einsum("wt,wti,wt->ti", weights, along_tangent, along_normal)
+        spread = spread / safe_total[:, None, None] + flat_length**2 * eye2
+        coupling = coupling / safe_total[:, None]
+        delta = -jnp.linalg.solve(spread, coupling[..., None])[..., 0]  # (T, 2)
+        tilted = face_normals + jnp.einsum("ti,tik->tk", delta, basis)
+        normal = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
+        tilt = jnp.arctan(jnp.sqrt(jnp.sum(delta * delta, axis=-1)))
+        residual = jnp.einsum("wtk,tk->wt", deviation, normal)
+        return FacePlanes(weight=total, centroid=centroid, normal=normal, tilt_angle=tilt), residual
+
+    planes, residual = solve(membership)
+    if outlier_scale > 0:
+        cauchy = 1.0 / (1.0 + (residual / outlier_scale) ** 2)
+        planes, _ = solve(membership * jax.lax.stop_gradient(cauchy))
+    return planes
+
+
+def _gains_like(gains: obs.Gains, dtype) -> obs.Gains:
+    return jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
+
+
+def update(
+    previous: obs.ObserverState,
+    at_step: obs.ObserverState,
+    inputs: obs.UpdateInputs,
+    config: obs.ObserverConfig,
+    gains: obs.Gains,
+) -> obs.ObserverState:
+    """X[ii+1] from X[ii] (`at_step`) with the window's face planes (module docstring)."""
+    del previous
+    options = config.options if config.options is not None else RobustOptions()
+    dtype = at_step.estimate.S.dtype
+    gains = _gains_like(gains, dtype)
+    faces = mesh_faces(config.target)
+    seen = window_points(at_step, inputs.window, config, faces)
+    n_slots = faces.label.shape[0]
+    membership = (seen.face[:, None] == jnp.arange(n_slots)[None, :]) & seen.present[:, None]
+    planes = fit_planes(
+        seen.points,
+        membership.astype(dtype),
+        faces.normal,
+        options.flat_length,
+        options.outlier_scale,
+    )
+    count = jnp.sum(membership, axis=0)
+    used = count >= options.min_face_points
+    weight = jnp.where(used, planes.weight, 0.0)
+    total = jnp.sum(weight)
+    eye3 = jnp.eye(3, dtype=dtype)
+
+    # Orientation: sum_f w_f (I - n n^T) theta = sum_f w_f n x m.
+    correction = jnp.cross(faces.normal, planes.normal)
+    if config.quarter_pi_rule:
+        correction = jnp.where((planes.tilt_angle <= jnp.pi / 4)[:, None], correction, -correction)
+    projector = eye3 - faces.normal[:, :, None] * faces.normal[:, None, :]
+    normal_matrix = jnp.einsum("t,tij->ij", weight, projector)
+    normal_matrix = normal_matrix + (options.damping * total + 1e-12) * eye3
+    theta = jnp.linalg.solve(normal_matrix, jnp.einsum("t,tk->k", weight, correction))
+
+    # Position and size: e_f = n_f . dp + h_f ds.
+    offset_error = jnp.einsum("tk,tk->t", faces.normal, planes.centroid)
+    offset_error = offset_error - at_step.size * faces.offset
+    jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
+    moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
+    grows = gains.s != 0
+    active = jnp.stack([moves, moves, moves, grows]).astype(dtype)
+    jacobian = jacobian * active[None, :]
+    system = jnp.einsum("t,ti,tj->ij", weight, jacobian, jacobian)
+    system = system + jnp.diag(options.damping * total * active + (1.0 - active) + 1e-12)
+    solution = jnp.linalg.solve(system, jnp.einsum("t,ti,t->i", weight, jacobian, offset_error))
+    position_body = solution[:3]
+    size_step = solution[3]
+
+    propagated = obs.propagate(at_step.estimate, 1, config.dt)
+    rotation = propagated.S[:3, :3]
+    position = propagated.S[:3, 3]
+    new_rotation = rotation @ so3_exp(gains.R * theta)
+    new_position = position + gains.p * (rotation @ position_body)
+    pose = propagated.S.at[:3, :3].set(new_rotation).at[:3, 3].set(new_position)
+    twist = propagated.T + jnp.concatenate([gains.omega * theta, gains.v * position_body])
+    wrench = propagated.W + jnp.concatenate([gains.alpha * theta, gains.a * position_body])
+    floor = config.min_size if config.min_size is not None else options.min_size
+    new_size = jnp.maximum(at_step.size + gains.s * size_step, floor)
+    return eqx.tree_at(
+        lambda s: (s.estimate, s.size, s.step),
+        at_step,
+        (RigidState(S=pose, T=twist, W=wrench), new_size, inputs.step + 1),
+    )

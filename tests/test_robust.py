@@ -1,0 +1,144 @@
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxscan import config as config_lib
+from jaxscan import observer as obs
+from jaxscan import robust
+from jaxscan import simulate as sim
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", previous)
+
+
+def _scenario(duration=1.0, noise=False, window=256, sweep_time=0.25, **error):
+    """The default scene with the robust observer, a fast pan and the given initial error."""
+    scenario = sim.default_scenario(noise=noise, duration=duration, variant="robust")
+    scanner = dataclasses.replace(scenario.scanner, sweep_time=sweep_time)
+    config = dataclasses.replace(scenario.observer, window_size=window)
+    scenario = dataclasses.replace(scenario, scanner=scanner, observer=config)
+    return eqx.tree_at(lambda s: s.initial_error, scenario, sim.InitialError(**error))
+
+
+def _noisy_plane(key, count, sigma):
+    """`count` points on the plane z = 0.05 over a 40 mm square, range noise along z."""
+    k1, k2 = jax.random.split(key)
+    xy = jax.random.uniform(k1, (count, 2), minval=-0.02, maxval=0.02)
+    z = 0.05 + sigma * jax.random.normal(k2, (count,))
+    return jnp.concatenate([xy, z[:, None]], axis=1)
+
+
+def test_fitted_normal_is_exact_without_noise_and_improves_with_points():
+    tilted = jnp.array([[0.1, -0.05, 1.0]]) / jnp.linalg.norm(jnp.array([0.1, -0.05, 1.0]))
+    true = jnp.array([0.0, 0.0, 1.0])
+    # Without noise: exact, even linearised about a normal 6 degrees off.
+    points = _noisy_plane(jax.random.key(0), 200, 0.0)
+    planes = robust.fit_planes(points, jnp.ones((200, 1)), tilted, flat_length=1e-9)
+    cosine = float(planes.normal[0] @ true)
+    assert 1 - cosine < 1e-4  # one linearised step: second order in the 6 degree offset
+    planes = robust.fit_planes(points, jnp.ones((200, 1)), true[None], flat_length=1e-9)
+    np.testing.assert_allclose(planes.normal[0], true, atol=1e-12)
+    # With 2 mm noise: the mean angular error shrinks with the neighbourhood's size.
+    errors = []
+    for count in (10, 40, 160, 640):
+        angles = []
+        for trial in range(20):
+            points = _noisy_plane(jax.random.key(100 * count + trial), count, 0.002)
+            planes = robust.fit_planes(points, jnp.ones((count, 1)), true[None], 1e-6)
+            angles.append(float(jnp.arccos(jnp.clip(planes.normal[0] @ true, -1, 1))))
+        errors.append(np.mean(angles))
+    assert all(later < earlier for earlier, later in zip(errors, errors[1:], strict=False))
+    # Least squares: the error falls like 1/sqrt(points) (x4 points -> about /2).
+    assert errors[-1] < errors[0] / 5
+
+
+def test_exact_initial_estimate_stays_exact_without_noise():
+    result = sim.simulate(_scenario(duration=0.5), save="summary")
+    assert result.summary.n_updates > 50
+    assert float(result.summary.final_orientation_error) < 1e-6
+    assert abs(float(result.summary.final_size_error)) < 1e-9
+
+
+def test_zero_gains_is_pure_prediction():
+    scenario = _scenario(duration=0.5, rotation=jnp.array([0.1, 0.2, 0.0]), size=0.2)
+    result = sim.simulate(scenario, obs.Gains.zeros(), save="summary")
+    estimate, size = sim.initial_estimate(scenario)
+    expected = obs.propagate(estimate, result.final.step, scenario.scanner.dt)
+    np.testing.assert_allclose(result.final.estimate.S, expected.S, atol=1e-12)
+    np.testing.assert_allclose(result.final.size, size, atol=1e-15)
+
+
+def test_converges_from_20_degrees_and_30_percent_without_noise():
+    rotation = jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / jnp.sqrt(14.0)
+    result = sim.simulate(_scenario(duration=1.5, rotation=rotation, size=0.3), save="summary")
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.2
+    assert abs(float(result.summary.final_size_error)) < 0.005
+
+
+def test_size_never_drops_below_its_floor():
+    scenario = _scenario(duration=0.5, size=-0.5)
+    gains = obs.Gains(R=5.0, omega=0.0, alpha=0.0, p=5.0, v=0.0, a=0.0, s=50.0)
+    result = sim.simulate(scenario, gains, save="full")
+    floor = robust.RobustOptions().min_size
+    assert float(jnp.min(result.history.size)) >= floor
+    assert bool(jnp.all(jnp.isfinite(result.history.size)))
+
+
+def test_bias_compensation_removes_the_one_face_size_bias():
+    def final_size_error(compensate):
+        config = config_lib.config_from_dict(
+            {
+                "scene": {"faces_visible": 1},
+                "noise": {"walk": False},
+                "observer": {"variant": "robust", "bias_compensation": compensate},
+                "gains": {"R": 0.0, "s": 0.02},
+                "scanner": {"sweep_time": 0.25},
+                "initial_error": {"rotation_deg": 0.0, "size": 0.1},
+                "run": {"duration": 1.5},
+            }
+        )
+        scenario, gains = config_lib.build(config)
+        scenario = dataclasses.replace(
+            scenario, observer=dataclasses.replace(scenario.observer, window_size=256)
+        )
+        return float(sim.simulate(scenario, gains, save="summary").summary.final_size_error)
+
+    # Head-on, table 5.1's mean is about -18 mm: the face looks 18 mm nearer, the cube larger.
+    assert final_size_error(False) > 0.1
+    assert abs(final_size_error(True)) < 0.005
+
+
+def test_gradient_with_respect_to_gains_is_finite():
+    rotation = jnp.deg2rad(10.0) * jnp.array([0.0, 0.0, 1.0])
+    scenario = _scenario(duration=0.2, rotation=rotation, size=0.1)
+
+    def loss(gains):
+        summary = sim.simulate(scenario, gains, save="summary", max_updates=512).summary
+        return summary.mean_orientation_error + summary.mean_size_error
+
+    gradient = jax.grad(loss)(robust.default_gains())
+    values = np.array(list(gradient.to_dict().values()))
+    assert np.all(np.isfinite(values))
+    assert gradient.R != 0 and gradient.s != 0
+
+
+def test_options_and_config_are_validated():
+    with pytest.raises(ValueError, match="colour: unknown for variant 'robust'"):
+        robust.options_from_dict({"colour": 1})
+    with pytest.raises(ValueError, match="min_face_points = 2"):
+        robust.options_from_dict({"min_face_points": 2})
+    assert robust.options_from_dict({"damping": 0.01}).damping == 0.01
+    scenario = sim.default_scenario(noise=False, duration=0.1)
+    with pytest.raises(ValueError, match="window_size = 0: variant 'robust' needs"):
+        dataclasses.replace(scenario.observer, window_size=0)
+    with pytest.raises(ValueError, match="predictions = 'stored'"):
+        dataclasses.replace(scenario.observer, predictions="stored")
