@@ -1,16 +1,19 @@
 """Variant "gauss_newton": a damped Gauss-Newton (Levenberg-Marquardt) step on pose and size.
 
-Each update takes one damped Gauss-Newton step on the 7 parameters of a correction of the
-current estimate, x = (theta, delta, ds): R <- R exp(theta^) (body frame), p <- p + R delta,
-s <- s + ds, that reduces a weighted sum of squares over a sliding window of the most recent
-target rays (`ObserverConfig.window_size`, `DEFAULT_WINDOW` = 512 from a config file, about
+Each update takes one damped Gauss-Newton step on the 13 parameters of a correction of the
+current estimate, x = (theta, delta, ds, domega, dv): R <- R exp(theta^) (body frame),
+p <- p + R delta, s <- s + ds, T <- T + (domega, dv) (the body twist), that reduces a
+weighted sum of squares over a sliding window of the most recent target rays
+(`ObserverConfig.window_size`, `DEFAULT_WINDOW` = 512 from a config file, about
 half a pan sweep of a 0.1 m cube at 0.5 m: one revolution's ~35 target rays do not pin the
 pose):
 
 - **range residuals** (measured - predicted) / sigma for every window ray the estimate hits,
   each predicted against the corrected estimate propagated back to the ray's own step with
-  its own twist (as in `jaxscan.robust`); the measured ranges are bias-compensated when
-  `ObserverConfig.bias_model` is set, and sigma is that model's sigma(r, theta) at the
+  its own (corrected) twist, as in `jaxscan.robust`: the rays of different times are what
+  make the twist observable, so the window is a sliding-window fit of pose, size and twist;
+  the measured ranges are bias-compensated when `ObserverConfig.bias_model` is set, and sigma
+  is that model's sigma(r, theta) at the
   predicted incidence (floored at `range_sigma_floor`), else `range_sigma`;
 - **silhouette residuals**: where the scan line leaves the target between two mirror steps
   (`Window.edge_*`: the mid-ray between the last target ray and the first non-target one),
@@ -24,11 +27,12 @@ Both residuals are Cauchy-weighted (scale `outlier_scale` in units of sigma) so 
 neighbouring face, or a miss-assigned edge, does not dominate. The Jacobians come from
 `jax.jacfwd` through the ray cast (`jaxscan.raycast` has exact range derivatives). The step
 solves (J^T J + lambda diag(J^T J) + mu I) dx = -J^T r with the columns of frozen parameters
-removed: orientation is corrected iff R, omega or alpha is nonzero, position iff p, v or a,
-size iff s. The gains scale the step like the thesis's gains scale its corrections:
-R <- R exp(R_gain theta), p += p_gain R delta, s += s_gain ds, omega += omega_gain theta,
-v += v_gain delta, alpha += alpha_gain theta, a += a_gain delta (body frame); a gain of 1
-applies the whole Gauss-Newton step. The size is floored at `ObserverConfig.min_size`, else
+removed: orientation is corrected iff R is nonzero, position iff p, size iff s, the angular
+twist iff omega and the linear twist iff v. The gains scale the step:
+R <- R exp(R_gain theta), p += p_gain R delta, s += s_gain ds, omega += omega_gain domega,
+v += v_gain dv (body frame), and the wrench, which the window does not fit, takes the
+thesis's form alpha += alpha_gain theta, a += a_gain delta; a gain of 1 applies the whole
+Gauss-Newton step. The size is floored at `ObserverConfig.min_size`, else
 `GaussNewtonOptions.min_size`.
 """
 
@@ -156,7 +160,10 @@ def chord(
     return jnp.where(jnp.any(outside, axis=-1), distance, exit_ - entry)
 
 
-def _corrected(estimate: RigidState, size, x: Float[Array, "7"]) -> tuple[RigidState, Array]:
+N_PARAMETERS = 13
+
+
+def _corrected(estimate: RigidState, size, x: Float[Array, "13"]) -> tuple[RigidState, Array]:
     rotation = estimate.S[:3, :3]
     pose = (
         estimate.S.at[:3, :3]
@@ -164,7 +171,7 @@ def _corrected(estimate: RigidState, size, x: Float[Array, "7"]) -> tuple[RigidS
         .at[:3, 3]
         .set(estimate.S[:3, 3] + rotation @ x[3:6])
     )
-    return RigidState(S=pose, T=estimate.T, W=estimate.W), size + x[6]
+    return RigidState(S=pose, T=estimate.T + x[7:13], W=estimate.W), size + x[6]
 
 
 class Residuals(eqx.Module):
@@ -175,7 +182,7 @@ class Residuals(eqx.Module):
 
 
 def residuals(
-    x: Float[Array, "7"],
+    x: Float[Array, "13"],
     at_step: obs.ObserverState,
     window: obs.Window,
     config: obs.ObserverConfig,
@@ -238,29 +245,36 @@ def gauss_newton_step(
     config: obs.ObserverConfig,
     gains: obs.Gains,
     options: GaussNewtonOptions,
-) -> Float[Array, "7"]:
-    """The damped Gauss-Newton correction x = (theta, delta, ds) for the window."""
+) -> Float[Array, "13"]:
+    """The damped Gauss-Newton correction x = (theta, delta, ds, domega, dv) for the window."""
     dtype = at_step.estimate.S.dtype
     faces = mesh_faces(config.target)
-    zero = jnp.zeros(7, dtype)
+    zero = jnp.zeros(N_PARAMETERS, dtype)
     base = residuals(zero, at_step, window, config, faces, options)
     present = base.present
 
     def whitened(x):
         return residuals(x, at_step, window, config, faces, options, present).values
 
-    jacobian = jax.jacfwd(whitened)(zero)  # (M, 7)
+    jacobian = jax.jacfwd(whitened)(zero)  # (M, 13)
     values = base.values
     if options.outlier_scale > 0:
         weight = 1.0 / (1.0 + (values / options.outlier_scale) ** 2)
         weight = jax.lax.stop_gradient(jnp.where(present, weight, 0.0))
     else:
         weight = present.astype(dtype)
-    turns = (gains.R != 0) | (gains.omega != 0) | (gains.alpha != 0)
-    moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
-    grows = gains.s != 0
+
+    def block(gain, width):
+        return jnp.broadcast_to(gain != 0, (width,))
+
     active = jnp.concatenate(
-        [jnp.broadcast_to(turns, (3,)), jnp.broadcast_to(moves, (3,)), grows[None]]
+        [
+            block(gains.R, 3),
+            block(gains.p, 3),
+            block(gains.s, 1),
+            block(gains.omega, 3),
+            block(gains.v, 3),
+        ]
     ).astype(dtype)
     jacobian = jacobian * active[None, :]
     normal = jnp.einsum("m,mi,mj->ij", weight, jacobian, jacobian)
@@ -284,6 +298,7 @@ def update(
     gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
     step = gauss_newton_step(at_step, inputs.window, config, gains, options)
     theta, delta, size_step = step[:3], step[3:6], step[6]
+    twist_step = jnp.concatenate([gains.omega * step[7:10], gains.v * step[10:13]])
     propagated = obs.propagate(at_step.estimate, 1, config.dt)
     rotation = propagated.S[:3, :3]
     pose = (
@@ -292,7 +307,7 @@ def update(
         .at[:3, 3]
         .set(propagated.S[:3, 3] + gains.p * (rotation @ delta))
     )
-    twist = propagated.T + jnp.concatenate([gains.omega * theta, gains.v * delta])
+    twist = propagated.T + twist_step
     wrench = propagated.W + jnp.concatenate([gains.alpha * theta, gains.a * delta])
     floor = config.min_size if config.min_size is not None else options.min_size
     new_size = jnp.maximum(at_step.size + gains.s * size_step, floor)

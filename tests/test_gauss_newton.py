@@ -81,7 +81,7 @@ def test_jacobian_of_the_residuals_matches_finite_differences():
     state = obs.estimate(state, update_steps[index], scenario.observer)
     faces = mesh_faces(scenario.observer.target)
     options = gn.GaussNewtonOptions()
-    base = gn.residuals(jnp.zeros(7), state, window, scenario.observer, faces, options)
+    base = gn.residuals(jnp.zeros(13), state, window, scenario.observer, faces, options)
     assert int(jnp.sum(base.present)) > 100
 
     def values(x):
@@ -89,10 +89,10 @@ def test_jacobian_of_the_residuals_matches_finite_differences():
             x, state, window, scenario.observer, faces, options, base.present
         ).values
 
-    jacobian = jax.jacfwd(values)(jnp.zeros(7))
+    jacobian = jax.jacfwd(values)(jnp.zeros(13))
     step = 1e-7
-    for column in range(7):
-        delta = jnp.zeros(7).at[column].set(step)
+    for column in range(13):
+        delta = jnp.zeros(13).at[column].set(step)
         numeric = (values(delta) - values(-delta)) / (2 * step)
         np.testing.assert_allclose(jacobian[:, column], numeric, rtol=1e-4, atol=1e-3)
 

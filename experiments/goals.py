@@ -1,0 +1,437 @@
+"""The goals of the robust-observer and Gauss-Newton issues, measured (a benchmark, not a test).
+
+    python -m experiments.goals [--out DIR] [--quick] [--only ID ...]
+
+Every row runs the same scenario with the thesis observer (its THESIS-NOTES gains), the
+robust observer and the Gauss-Newton observer (their default gains on the same update paths),
+and the EKF baseline where it is available, and checks the row's goal on the variant the goal
+is about. "Noise" is the Hokuyo model of tables 5.1/5.2 with b_01 = 0 (the noise the goals
+were measured with, without the surface walk); rows marked "walk" add the surface random walk.
+
+Outputs (atomically): `DIR/goals.json` (every value and verdict), `DIR/GOALS.md` (the table,
+linked figures) and `DIR/figures/<row>.png` (error against time for each variant).
+
+Values: "late" is the mean over the last quarter of the run (the floor, not one noisy
+sample); settling times are the `jaxscan.simulate` ones (5 % band, inf: never).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxscan import _files
+from jaxscan import config as config_lib
+from jaxscan import simulate as sim
+
+ROTATION_10_DEG_S = [0.0, 0.0, math.radians(10.0), 0.0, 0.0, 0.0]
+POSITION_2CM = [0.02 / math.sqrt(3.0)] * 3
+
+# The gain paths of each row, per variant. Thesis values are THESIS-NOTES's (R 0.005, s 0.003,
+# p 0.0005); the others are the variants' defaults on the same paths.
+THESIS = {"R": 0.005, "omega": 0.0, "alpha": 0.0, "p": 0.0005, "v": 0.0, "a": 0.0, "s": 0.003}
+ROBUST = {"R": 0.02, "omega": 0.0, "alpha": 0.0, "p": 0.02, "v": 0.0, "a": 0.0, "s": 0.02}
+GAUSS_NEWTON = {"R": 0.1, "omega": 0.0, "alpha": 0.0, "p": 0.1, "v": 0.0, "a": 0.0, "s": 0.1}
+EKF = {"R": 1.0, "omega": 1.0, "alpha": 0.0, "p": 1.0, "v": 1.0, "a": 0.0, "s": 1.0}
+VARIANT_GAINS = {"thesis": THESIS, "robust": ROBUST, "gauss_newton": GAUSS_NEWTON, "ekf": EKF}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One goal: `metric` of `variant` must be <= `limit` (or >= for `at_least`)."""
+
+    variant: str
+    metric: str
+    limit: float
+    at_least: bool = False
+    text: str = ""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One scenario of the goal tables."""
+
+    id: str
+    issue: int
+    description: str
+    config: dict[str, Any]
+    paths: tuple[str, ...]
+    checks: tuple[Check, ...]
+    thesis_measured: str = ""
+    gain_overrides: dict[str, dict[str, float]] = field(default_factory=dict)
+    observer_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    duration: float = 5.0
+
+
+def _base(faces=3, noise=True, walk=False, motion=None, **error) -> dict[str, Any]:
+    initial = {"rotation_deg": 0.0, "position": [0.0, 0.0, 0.0], "size": 0.0}
+    initial.update(error)
+    return {
+        "scene": {"faces_visible": faces},
+        "motion": motion or {"kind": "stationary"},
+        "noise": {"model": "hokuyo_ubg04lx" if noise else "none", "walk": walk},
+        "initial_error": initial,
+    }
+
+
+ROWS = (
+    Row(
+        "orientation_3faces_noise",
+        8,
+        "orientation, 3 faces, noise, from 20 deg",
+        _base(rotation_deg=20.0),
+        ("R",),
+        (Check("robust", "late_orientation_deg", 0.5, text="<= 0.5 deg"),),
+        "floor 12.4 deg (2.5 deg with the pi/4 rule off)",
+    ),
+    Row(
+        "size_3faces_noise",
+        8,
+        "size, 3 faces, noise, from +30 %",
+        _base(size=0.3),
+        ("s",),
+        (Check("robust", "late_size_pct", 0.5, text="<= 0.5 %"),),
+        "2.5-4.2 %",
+    ),
+    Row(
+        "size_1face_noise",
+        8,
+        "size, 1 face head-on, noise, from +30 %",
+        _base(faces=1, size=0.3),
+        ("s",),
+        (Check("robust", "late_size_pct", 0.5, text="<= 0.5 %"),),
+        "+14 % (the -18 mm mean bias)",
+    ),
+    Row(
+        "position_1face_noise",
+        8,
+        "position, 1 face, noise, from 2 cm",
+        _base(faces=1, position=POSITION_2CM),
+        ("p",),
+        (Check("robust", "late_position_mm", 3.0, text="<= 3 mm"),),
+        "13.8 mm (bias)",
+    ),
+    Row(
+        "orientation_rotating_no_noise",
+        8,
+        "orientation, cube rotating 10 deg/s, no noise, from 20 deg",
+        _base(noise=False, motion={"kind": "twist", "twist": ROTATION_10_DEG_S}, rotation_deg=20.0),
+        ("R", "omega"),
+        (Check("robust", "second_half_mean_orientation_deg", 1.0, text="mean <= 1 deg"),),
+        "sawtooth 1.8-7.9 deg, mean 4.9 deg",
+        gain_overrides={
+            "thesis": {"omega": 0.0},
+            "robust": {"R": 0.05, "omega": 0.01},
+            "gauss_newton": {"omega": 0.1},
+        },
+        # A moving target: a short window (about 4 revolutions) keeps the lag small.
+        observer_overrides={"robust": {"window_size": 128}, "gauss_newton": {"window_size": 128}},
+    ),
+    Row(
+        "orientation_size_strong_gains",
+        8,
+        "orientation + size with strong gains (20x the defaults), noise, from 20 deg, -30 %",
+        _base(rotation_deg=20.0, size=-0.3),
+        ("R", "s"),
+        (Check("robust", "min_size_mm", 5.0, at_least=True, text="never below the 5 mm floor"),),
+        "size driven negative (-101 %)",
+        gain_overrides={
+            "thesis": {"R": 0.1, "s": 0.06},
+            "robust": {"R": 0.4, "s": 0.4},
+            "gauss_newton": {"R": 2.0, "s": 2.0},
+        },
+        duration=3.0,
+    ),
+    Row(
+        "pose_size_3faces_noise",
+        9,
+        "pose + size, 3 faces, noise, from 20 deg, 2 cm, +30 %",
+        _base(rotation_deg=20.0, position=POSITION_2CM, size=0.3),
+        ("R", "p", "s"),
+        (
+            Check("gauss_newton", "late_orientation_deg", 0.3, text="<= 0.3 deg"),
+            Check("gauss_newton", "late_position_mm", 1.0, text="<= 1 mm"),
+            Check("gauss_newton", "late_size_pct", 0.5, text="<= 0.5 %"),
+        ),
+        "position diverges (110-140 mm)",
+    ),
+    Row(
+        "pose_size_2faces_noise",
+        9,
+        "pose + size, 2 faces, noise, from 20 deg, 2 cm, +30 %",
+        _base(faces=2, rotation_deg=20.0, position=POSITION_2CM, size=0.3),
+        ("R", "p", "s"),
+        (
+            Check("gauss_newton", "late_orientation_deg", 0.5, text="<= 0.5 deg"),
+            Check("gauss_newton", "late_position_mm", 2.0, text="<= 2 mm"),
+            Check("gauss_newton", "late_size_pct", 0.5, text="<= 0.5 %"),
+        ),
+        "position diverges (110-140 mm)",
+    ),
+    Row(
+        "orientation_size_3faces_noise",
+        9,
+        "orientation + size, 3 faces, noise, from 20 deg, +30 %: settling",
+        _base(rotation_deg=20.0, size=0.3),
+        ("R", "s"),
+        (
+            Check("robust", "settling_orientation_s", 2.5, text="settles (<= 2.5 s)"),
+            Check("gauss_newton", "settling_orientation_s", 2.5, text="settles (<= 2.5 s)"),
+        ),
+        "",
+    ),
+    Row(
+        "orientation_size_3faces_walk",
+        8,
+        "orientation + size, 3 faces, noise with the surface walk, from 20 deg, +30 %",
+        _base(walk=True, rotation_deg=20.0, size=0.3),
+        ("R", "s"),
+        (),
+        "(the walk was not in the goals' noise)",
+    ),
+)
+
+
+def _gains(row: Row, variant: str) -> dict[str, float]:
+    base = VARIANT_GAINS[variant]
+    gains = {name: (base[name] if name in row.paths else 0.0) for name in base}
+    gains.update(row.gain_overrides.get(variant, {}))
+    return gains
+
+
+def _config(row: Row, variant: str, duration: float) -> config_lib.SimulationConfig:
+    data = copy.deepcopy(row.config)
+    data["observer"] = {"variant": variant}
+    if variant == "thesis":
+        data["observer"]["bias_compensation"] = False
+    data["observer"].update(row.observer_overrides.get(variant, {}))
+    data["gains"] = _gains(row, variant)
+    data["run"] = {"duration": duration, "save": "decimated", "save_every": 64}
+    return config_lib.config_from_dict(data)
+
+
+def _metrics(result: sim.SimResult, start_size: float) -> dict[str, float]:
+    history = result.history
+    times = np.asarray(history.times)
+    orientation = np.rad2deg(np.asarray(history.orientation_error))
+    position = 1e3 * np.asarray(history.position_error)
+    size = 100 * np.asarray(history.size_error)
+    late = times >= 0.75 * times[-1]
+    second_half = times >= 0.5 * times[-1]
+    summary = result.summary
+
+    def settling(value):
+        value = float(value)
+        return value if math.isfinite(value) else math.inf
+
+    return {
+        "final_orientation_deg": float(np.rad2deg(summary.final_orientation_error)),
+        "final_position_mm": 1e3 * float(summary.final_position_error),
+        "final_size_pct": 100 * float(summary.final_size_error),
+        "late_orientation_deg": float(np.mean(orientation[late])),
+        "late_position_mm": float(np.mean(position[late])),
+        "late_size_pct": float(np.mean(np.abs(size[late]))),
+        "second_half_mean_orientation_deg": float(np.mean(orientation[second_half])),
+        "min_size_mm": 1e3 * float(np.min(np.asarray(history.size))),
+        "settling_orientation_s": settling(summary.settling_orientation),
+        "settling_position_s": settling(summary.settling_position),
+        "settling_size_s": settling(summary.settling_size),
+    }
+
+
+def _available_variants() -> list[str]:
+    variants = ["thesis", "robust", "gauss_newton"]
+    try:
+        import jaxscan.ekf  # noqa: F401
+    except ImportError:
+        return variants
+    return variants + ["ekf"]
+
+
+def run_row(row: Row, variants: list[str], duration: float) -> dict[str, Any]:
+    """Simulate `row` with each variant; metrics, histories for the figure, wall times."""
+    out: dict[str, Any] = {"metrics": {}, "series": {}, "wall_time_s": {}, "gains": {}}
+    for variant in variants:
+        config = _config(row, variant, duration)
+        scenario, gains = config_lib.build(config)
+        started = time.perf_counter()
+        result = sim.simulate(scenario, gains, save="decimated", save_every=64)
+        result.summary.final_size_error.block_until_ready()
+        wall = time.perf_counter() - started
+        out["metrics"][variant] = _metrics(result, float(scenario.true_size))
+        out["wall_time_s"][variant] = wall
+        out["gains"][variant] = _gains(row, variant)
+        history = result.history
+        out["series"][variant] = {
+            "time": np.asarray(history.times),
+            "orientation_deg": np.rad2deg(np.asarray(history.orientation_error)),
+            "position_mm": 1e3 * np.asarray(history.position_error),
+            "size_pct": 100 * np.asarray(history.size_error),
+        }
+        print(
+            f"  {row.id} {variant}: "
+            + ", ".join(f"{k} {v:.3g}" for k, v in out["metrics"][variant].items())
+            + f" ({wall:.1f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+    return out
+
+
+def _verdicts(row: Row, metrics: dict[str, dict[str, float]]) -> list[dict[str, Any]]:
+    verdicts = []
+    for check in row.checks:
+        value = metrics.get(check.variant, {}).get(check.metric, math.nan)
+        ok = value >= check.limit if check.at_least else value <= check.limit
+        verdicts.append(
+            {
+                "variant": check.variant,
+                "metric": check.metric,
+                "limit": check.limit,
+                "at_least": check.at_least,
+                "goal": check.text,
+                "value": value,
+                "met": bool(ok),
+            }
+        )
+    return verdicts
+
+
+def _figure(path: Path, row: Row, series: dict[str, dict[str, np.ndarray]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        ("orientation_deg", "orientation error (deg)", "R" in row.paths or "omega" in row.paths)
+    ]
+    panels += [("position_mm", "position error (mm)", "p" in row.paths)]
+    panels += [("size_pct", "size error (%)", "s" in row.paths)]
+    panels = [p for p in panels if p[2]]
+    figure, axes = plt.subplots(len(panels), 1, figsize=(7, 2.6 * len(panels)), squeeze=False)
+    for axis, (key, label, _) in zip(axes[:, 0], panels, strict=True):
+        for variant, data in series.items():
+            axis.plot(data["time"], data[key], label=variant, linewidth=1)
+        axis.set_ylabel(label)
+        axis.set_yscale("symlog", linthresh=0.1)
+        axis.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 0].set_title(row.description, fontsize=9)
+    figure.tight_layout()
+    _files.write_figure(path, figure)
+    plt.close(figure)
+
+
+def _fmt(value: float) -> str:
+    if isinstance(value, float) and math.isinf(value):
+        return "never"
+    return f"{value:.3g}"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """GOALS.md: one table per issue, then the verdicts."""
+    lines = ["# Goals of the robust and Gauss-Newton observers, measured", ""]
+    lines.append(
+        f"Duration {results['duration_s']} s per run; noise = Hokuyo tables 5.1/5.2 (b_01 = 0) "
+        "without the surface walk unless the row says walk. 'late' = mean over the last "
+        "quarter of the run. Written by `python -m experiments.goals`."
+    )
+    lines.append("")
+    met = sum(v["met"] for r in results["rows"] for v in r["verdicts"])
+    total = sum(len(r["verdicts"]) for r in results["rows"])
+    lines.append(f"**{met} of {total} goals met.**")
+    lines.append("")
+    header = "| case | variant | orientation late (deg) | position late (mm) | size late (%) "
+    header += "| settling o/p/s (s) | min size (mm) | wall (s) |"
+    for issue in (8, 9):
+        lines += [f"## Issue {issue}", "", header, "|---|---|---|---|---|---|---|---|"]
+        for row in (r for r in results["rows"] if r["issue"] == issue):
+            for variant, m in row["metrics"].items():
+                settle = "/".join(
+                    _fmt(m[k])
+                    for k in ("settling_orientation_s", "settling_position_s", "settling_size_s")
+                )
+                lines.append(
+                    f"| {row['description']} | {variant} | {_fmt(m['late_orientation_deg'])} "
+                    f"| {_fmt(m['late_position_mm'])} | {_fmt(m['late_size_pct'])} | {settle} "
+                    f"| {_fmt(m['min_size_mm'])} | {row['wall_time_s'][variant]:.1f} |"
+                )
+        lines.append("")
+    lines += ["## Verdicts", "", "| case | thesis (reference) | goal | variant | value | met |"]
+    lines.append("|---|---|---|---|---|---|")
+    for row in results["rows"]:
+        for verdict in row["verdicts"]:
+            lines.append(
+                f"| {row['id']} | {row['thesis_measured']} | {verdict['goal']} "
+                f"| {verdict['variant']} | {_fmt(verdict['value'])} "
+                f"| {'yes' if verdict['met'] else '**no**'} |"
+            )
+    lines += ["", "## Figures", ""]
+    for row in results["rows"]:
+        lines.append(f"![{row['id']}](figures/{row['id']}.png)")
+    return "\n".join(lines) + "\n"
+
+
+def run(out: Path, *, quick: bool = False, only: list[str] | None = None) -> dict[str, Any]:
+    """Run every row (or those in `only`), write the outputs, return the results."""
+    rows = [row for row in ROWS if not only or row.id in only]
+    unknown = set(only or ()) - {row.id for row in ROWS}
+    if unknown:
+        raise ValueError(f"--only: unknown rows {sorted(unknown)}; allowed {[r.id for r in ROWS]}")
+    variants = _available_variants()
+    started = time.perf_counter()
+    results: dict[str, Any] = {"variants": variants, "quick": quick, "rows": []}
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    for row in rows:
+        duration = min(row.duration, 2.0) if quick else row.duration
+        measured = run_row(row, variants, duration)
+        _figure(out / "figures" / f"{row.id}.png", row, measured["series"])
+        results["rows"].append(
+            {
+                "id": row.id,
+                "issue": row.issue,
+                "description": row.description,
+                "duration_s": duration,
+                "thesis_measured": row.thesis_measured,
+                "metrics": measured["metrics"],
+                "gains": measured["gains"],
+                "wall_time_s": measured["wall_time_s"],
+                "verdicts": _verdicts(row, measured["metrics"]),
+            }
+        )
+    results["duration_s"] = "2 (quick)" if quick else "5 (3 for strong gains)"
+    results["wall_time_s"] = time.perf_counter() - started
+    _files.write_text(out / "goals.json", json.dumps(results, indent=2, default=float))
+    _files.write_text(out / "GOALS.md", markdown(results))
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.goals", description=__doc__)
+    parser.add_argument("--out", default="experiments/results/goals", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="2 s runs (a smoke test)")
+    parser.add_argument("--only", nargs="*", metavar="ID", help="run only these rows")
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    results = run(Path(args.out), quick=args.quick, only=args.only)
+    met = sum(v["met"] for r in results["rows"] for v in r["verdicts"])
+    total = sum(len(r["verdicts"]) for r in results["rows"])
+    print(f"{met} of {total} goals met -> {args.out}/GOALS.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
