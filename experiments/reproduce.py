@@ -66,6 +66,32 @@ def effective_config(config: config_lib.SimulationConfig, quick: bool):
     return replace(config, run=replace(run, duration=duration, save="decimated"))
 
 
+# The robust observer's gains on the paths a thesis case uses (`jaxscan.robust`: fractions of
+# the least-squares correction per update), and its window for a moving target.
+ROBUST_GAINS = {"R": 0.02, "omega": 0.01, "alpha": 0.0, "p": 0.02, "v": 0.01, "a": 0.0, "s": 0.02}
+ROBUST_MOVING_WINDOW = 128
+
+
+def robust_counterpart(config: config_lib.SimulationConfig) -> config_lib.SimulationConfig:
+    """The same case with the robust observer: variant "robust", bias compensation, its
+    default gains on the paths the thesis case uses (a zero thesis gain stays zero), its
+    default window for a stationary target and `ROBUST_MOVING_WINDOW` for a moving one."""
+    thesis_gains = config_lib.resolved_gains(config)
+    gains = {
+        name: ROBUST_GAINS[name] if value != 0 else 0.0 for name, value in thesis_gains.items()
+    }
+    gains = config_lib.GainsSection(**gains)
+    window = 0 if config.motion.kind == "stationary" else ROBUST_MOVING_WINDOW
+    observer = replace(
+        config.observer,
+        variant="robust",
+        bias_compensation=True,
+        predictions="current",
+        window_size=window,
+    )
+    return replace(config, observer=observer, gains=gains)
+
+
 def _structure_key(scenario, save_every: int):
     import jax
 
@@ -74,15 +100,19 @@ def _structure_key(scenario, save_every: int):
     return treedef, shapes, save_every
 
 
-def run_cases(cases: list[cases_lib.Case], *, quick: bool, mesh=None) -> dict[str, CaseRun]:
-    """Run every case, batching those with one static structure; {case name: CaseRun}."""
+def run_cases(
+    cases: list[cases_lib.Case], *, quick: bool, mesh=None, transform=None
+) -> dict[str, CaseRun]:
+    """Run every case, batching those with one static structure; {case name: CaseRun}.
+    `transform` (e.g. `robust_counterpart`) maps each case's configuration first."""
     import jax
 
     from jaxscan import batch, simulate
 
     groups: dict[Any, list] = defaultdict(list)
     for case in cases:
-        config = effective_config(case.config, quick)
+        config = case.config if transform is None else transform(case.config)
+        config = effective_config(config, quick)
         scenario, gains = config_lib.build(config)
         scenario = batch.with_noise_model(scenario)
         groups[_structure_key(scenario, config.run.save_every)].append((case, scenario, gains))
@@ -336,28 +366,33 @@ def check_symmetry() -> dict[str, Any]:
     return record
 
 
-def run_sweeps(out: Path, paths: list[Path], *, quick: bool, mesh=None) -> dict[str, Any]:
-    """Every sweep configuration (reduced with --quick); {name: sweep.json stats + paths}."""
+def run_sweeps(
+    out: Path, paths: list[Path], *, quick: bool, mesh=None, transform=None, folder="sweeps"
+) -> dict[str, Any]:
+    """Every sweep configuration (reduced with --quick); {name: sweep.json stats + paths}.
+    `transform` maps each sweep's base configuration first; results go to `out/folder`."""
     records = {}
     for path in paths:
         spec, config, meta = sweep_lib.load_sweep(path)
+        if transform is not None:
+            config = transform(config)
         if quick:
             spec = sweep_lib.reduced(spec, QUICK_SWEEP_CELLS)
             run = replace(config.run, duration=min(config.run.duration, QUICK_DURATION))
             config = replace(config, run=run)
-        folder = out / "sweeps" / meta["name"]
+        folder_path = out / folder / meta["name"]
         # The chunks are this report's own intermediate files: a new report starts afresh.
-        shutil.rmtree(folder / "chunks", ignore_errors=True)
+        shutil.rmtree(folder_path / "chunks", ignore_errors=True)
         start = time.perf_counter()
-        result = sweep_lib.run_sweep(config, spec, folder, progress=False, mesh=mesh)
+        result = sweep_lib.run_sweep(config, spec, folder_path, progress=False, mesh=mesh)
         a, s = spec.shape
         _log(f"sweep {meta['name']}: {a} x {s} cells in {time.perf_counter() - start:.1f} s")
         records[meta["name"]] = {
             **result["stats"],
             "duration_s": config.run.duration,
             "figure": meta["figure"],
-            "png": str((folder / "sweep.png").relative_to(out)),
-            "npz": str((folder / "sweep.npz").relative_to(out)),
+            "png": str((folder_path / "sweep.png").relative_to(out)),
+            "npz": str((folder_path / "sweep.npz").relative_to(out)),
         }
     return records
 
@@ -389,8 +424,10 @@ def report_markdown(
     sweeps: dict[str, Any],
     overlays: list,
     environment: dict[str, Any],
+    robust_runs: dict[str, CaseRun] | None = None,
+    robust_sweeps: dict[str, Any] | None = None,
 ) -> str:
-    """REPORT.md: claims, cases, figures, sweep."""
+    """REPORT.md: claims, cases, thesis vs robust, figures, sweeps (both observers)."""
     mode = (
         f"--quick: durations capped at {QUICK_DURATION:g} s, sweep {QUICK_SWEEP_CELLS} x "
         f"{QUICK_SWEEP_CELLS}; verdicts come from these shorter runs"
@@ -450,6 +487,8 @@ def report_markdown(
             f"{_fmt(st['position']['initial'])} -> {_fmt(1e3 * s['final_position_error_m'])} | "
             f"{_fmt(100 * s['final_size_error_rel'], '+.3g')} | {settling} | {s['n_updates']} |"
         )
+    if robust_runs:
+        lines += _robust_table(cases, runs, robust_runs)
     lines += ["", "## Figures of the thesis", ""]
     for case in sorted((c for c in cases if c.figure), key=lambda c: _figure_order(c.figure)):
         lines += [f"### Fig. {case.figure}: {case.description} (`{case.name}`)", ""]
@@ -460,12 +499,14 @@ def report_markdown(
             label = f"fig. {fig_no}, " if fig_no else ""
             lines += [f"### {stem} ({label}{', '.join(names)})", ""]
             lines += [f"![{stem}](figures/{path.name})", ""]
-    for name, record in sweeps.items():
+    labelled = [(name, record, "thesis") for name, record in sweeps.items()]
+    labelled += [(name, record, "robust") for name, record in (robust_sweeps or {}).items()]
+    for name, record, observer in labelled:
         f = record["fraction_converged"]
         a, s = record["shape"]
         lines += [
-            f"## Sweep{' ' + record['figure'] if record['figure'] else ''}: `{name}` "
-            f"({a} x {s} cells, {record['duration_s']:g} s)",
+            f"## Sweep{' ' + record['figure'] if record['figure'] else ''}: `{name}`, "
+            f"{observer} observer ({a} x {s} cells, {record['duration_s']:g} s)",
             "",
             f"Converged (settling time finite): orientation {f['orientation']:.0%}, size "
             f"{f['size']:.0%}, both {f['both']:.0%}. Median settling: orientation "
@@ -479,6 +520,43 @@ def report_markdown(
         ]
     lines += ["## Notes", "", *[f"- {note}" for note in NOTES], ""]
     return "\n".join(lines) + "\n"
+
+
+def _robust_table(cases, runs, robust_runs) -> list[str]:
+    """The thesis-vs-robust table: every case with both observers, final errors, settling."""
+    lines = [
+        "",
+        "## Thesis vs robust observer, every case",
+        "",
+        "The same scenario, initial error and noise with the robust observer "
+        "(`experiments.reproduce.robust_counterpart`: variant 'robust', bias compensation, its "
+        "gains on the paths the thesis case uses, window 1024 rays or 128 for a moving "
+        "target). Final errors; settling o / p / s in s.",
+        "",
+        "| case | noise | orientation deg thesis / robust | position mm thesis / robust "
+        "| size % thesis / robust | settling thesis | settling robust |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for case in cases:
+        thesis, robust = runs[case.name].summary, robust_runs[case.name].summary
+        d = _describe(case.config)
+
+        def settle(summary):
+            return " / ".join(
+                _fmt(summary["settling_time_s"][q], ".2f")
+                for q in ("orientation", "position", "size")
+            )
+
+        lines.append(
+            f"| {case.name} | {d['noise']} | {_fmt(thesis['final_orientation_error_deg'])} / "
+            f"{_fmt(robust['final_orientation_error_deg'])} | "
+            f"{_fmt(1e3 * thesis['final_position_error_m'])} / "
+            f"{_fmt(1e3 * robust['final_position_error_m'])} | "
+            f"{_fmt(100 * thesis['final_size_error_rel'], '+.3g')} / "
+            f"{_fmt(100 * robust['final_size_error_rel'], '+.3g')} | {settle(thesis)} | "
+            f"{settle(robust)} |"
+        )
+    return lines
 
 
 NOTES = (
@@ -548,6 +626,11 @@ def reproduce(
         write_case(out, case, runs[case.name], quick)
     overlays = overlay_figures(out, cases, runs)
     sweeps = run_sweeps(out, sweep_paths, quick=quick, mesh=mesh)
+    _log("the same cases and sweeps with the robust observer")
+    robust_runs = run_cases(cases, quick=quick, mesh=mesh, transform=robust_counterpart)
+    robust_sweeps = run_sweeps(
+        out, sweep_paths, quick=quick, mesh=mesh, transform=robust_counterpart, folder="robust"
+    )
     sweeps_and_checks = {**sweeps, "symmetry": check_symmetry()}
     case_records = {name: {"summary": r.summary, "stats": r.stats} for name, r in runs.items()}
     claims = claims_lib.evaluate(case_records, sweeps_and_checks)
@@ -581,11 +664,19 @@ def reproduce(
             sweeps=sweeps,
             overlays=overlays,
             environment=environment,
+            robust_runs=robust_runs,
+            robust_sweeps=robust_sweeps,
         ),
     )
     held = sum(c["holds"] is True for c in claims)
     _log(f"{held} of {len(claims)} claims hold; wall {wall:.0f} s -> {out}/REPORT.md")
-    return {"claims": claims, "runs": runs, "sweeps": sweeps}
+    return {
+        "claims": claims,
+        "runs": runs,
+        "sweeps": sweeps,
+        "robust_runs": robust_runs,
+        "robust_sweeps": robust_sweeps,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
