@@ -72,3 +72,29 @@ def tangent_basis(normal: Float[Array, "*batch 3"]) -> Float[Array, "*batch 2 3"
     first = first / jnp.linalg.norm(first, axis=-1, keepdims=True)
     second = jnp.cross(normal, first)
     return jnp.stack([first, second], axis=-2)
+
+
+def chord(
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    faces: Faces,
+    size: Float[Array, ""],
+) -> Float[Array, "*rays"]:
+    """Signed chord t_exit - t_entry of rays through the convex target (in {B}), m.
+
+    The target is the intersection of the half-spaces n_f . x <= size h_f of its faces; the
+    chord is positive when a ray passes through it and negative when it misses (by how much
+    the entry and exit parameters are apart). A ray parallel to a face and outside it gets
+    minus its distance from that face's plane.
+    """
+    along = jnp.einsum("...k,tk->...t", directions, faces.normal)
+    height = size * faces.offset - jnp.einsum("...k,tk->...t", origins, faces.normal)
+    parallel = jnp.abs(along) < 1e-9
+    t = height / jnp.where(parallel, 1.0, along)
+    large = jnp.asarray(1e3, origins.dtype)
+    entry = jnp.max(jnp.where(~parallel & (along < 0), t, -large), axis=-1)
+    exit_ = jnp.min(jnp.where(~parallel & (along > 0), t, large), axis=-1)
+    # A ray parallel to a face and outside its half-space never enters: minus its distance.
+    outside = parallel & (height < 0)
+    distance = jnp.min(jnp.where(outside, height, 0.0), axis=-1)
+    return jnp.where(jnp.any(outside, axis=-1), distance, exit_ - entry)

@@ -45,7 +45,7 @@ from jaxtyping import Array, Bool, Float
 
 from jaxscan import noise as noise_lib
 from jaxscan import observer as obs
-from jaxscan.faces import Faces, mesh_faces
+from jaxscan.faces import Faces, chord, mesh_faces
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import so3_exp
 from jaxscan.raycast import raycast
@@ -132,32 +132,6 @@ def check_config(config: obs.ObserverConfig) -> None:
             f"ObserverConfig.predictions = {config.predictions!r}: variant 'gauss_newton' "
             "predicts against the current estimate only ('current')"
         )
-
-
-def chord(
-    origins: Float[Array, "*rays 3"],
-    directions: Float[Array, "*rays 3"],
-    faces: Faces,
-    size: Float[Array, ""],
-) -> Float[Array, "*rays"]:
-    """Signed chord t_exit - t_entry of rays through the convex target (in {B}), m.
-
-    The target is the intersection of the half-spaces n_f . x <= size h_f of its faces; the
-    chord is positive when a ray passes through it and negative when it misses (by how much
-    the entry and exit parameters are apart). A ray parallel to a face and outside it gets
-    minus its distance from that face's plane.
-    """
-    along = jnp.einsum("...k,tk->...t", directions, faces.normal)
-    height = size * faces.offset - jnp.einsum("...k,tk->...t", origins, faces.normal)
-    parallel = jnp.abs(along) < 1e-9
-    t = height / jnp.where(parallel, 1.0, along)
-    large = jnp.asarray(1e3, origins.dtype)
-    entry = jnp.max(jnp.where(~parallel & (along < 0), t, -large), axis=-1)
-    exit_ = jnp.min(jnp.where(~parallel & (along > 0), t, large), axis=-1)
-    # A ray parallel to a face and outside its half-space never enters: minus its distance.
-    outside = parallel & (height < 0)
-    distance = jnp.min(jnp.where(outside, height, 0.0), axis=-1)
-    return jnp.where(jnp.any(outside, axis=-1), distance, exit_ - entry)
 
 
 N_PARAMETERS = 13

@@ -44,8 +44,13 @@ changes what the corrections are computed from:
   ones (zero gains) left out. p += p_gain R dp, v += v_gain dp, a += a_gain dp,
   s += s_gain ds. With three faces seen from one side, position along their common diagonal
   and size are not separable from planes alone (a larger cube moved away fits the same
-  planes): then the damping splits the correction; `jaxscan.gauss_newton` adds the
-  silhouette information that separates them.
+  planes), and with one face its lateral position is not observed at all; the **silhouette
+  rows** separate them: where the scan line leaves the target between two mirror steps
+  (`Window.edge_*`), the estimate's silhouette should pass through the mid-ray, i.e. that
+  ray's chord through the estimated target (`faces.chord`) should be 0. Its Jacobian with
+  respect to (dp, ds) is exact (`jax.jacfwd` of the chord, 12 planes, no ray cast). Plane
+  rows are weighted by point count / `range_sigma`^2, silhouette rows by 1 / `edge_sigma`^2
+  with Cauchy weights of 3 `edge_sigma`.
 - **A size floor**: s >= `ObserverConfig.min_size` if set, else `RobustOptions.min_size`.
 
 Gains are fractions of the least-squares correction applied per update: 1 applies all of it;
@@ -60,7 +65,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import observer as obs
-from jaxscan.faces import Faces, mesh_faces, tangent_basis
+from jaxscan.faces import Faces, chord, mesh_faces, tangent_basis
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import so3_exp
 from jaxscan.raycast import Hits, raycast
@@ -75,6 +80,9 @@ class RobustOptions(eqx.Module):
         outlier_scale: m; Cauchy scale of the reweighted plane fit (0: one unweighted pass).
         damping: relative damping of the orientation and position/size least squares.
         min_size: m; the size floor when `ObserverConfig.min_size` is None.
+        edges: add the silhouette rows to the position/size least squares.
+        range_sigma: m, the sigma of one measured point along its face's normal.
+        edge_sigma: m, the sigma of a silhouette chord (see `faces.chord`).
     """
 
     min_face_points: int = eqx.field(default=6, static=True)
@@ -82,13 +90,16 @@ class RobustOptions(eqx.Module):
     outlier_scale: float = eqx.field(default=0.005, static=True)
     damping: float = eqx.field(default=1e-3, static=True)
     min_size: float = eqx.field(default=0.005, static=True)
+    edges: bool = eqx.field(default=True, static=True)
+    range_sigma: float = eqx.field(default=0.002, static=True)
+    edge_sigma: float = eqx.field(default=0.004, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
             raise ValueError(
                 f"RobustOptions.min_face_points = {self.min_face_points!r}: must be an int >= 3"
             )
-        for name in ("flat_length", "damping", "min_size"):
+        for name in ("flat_length", "damping", "min_size", "range_sigma", "edge_sigma"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"RobustOptions.{name} = {value!r}: must be > 0")
@@ -111,12 +122,16 @@ def default_gains() -> obs.Gains:
 def options_from_dict(values: dict) -> RobustOptions:
     """RobustOptions from an `[observer_options]` table (unknown keys are errors)."""
     allowed = {"min_face_points": int, "flat_length": float, "outlier_scale": float}
-    allowed |= {"damping": float, "min_size": float}
+    allowed |= {"damping": float, "min_size": float, "edges": bool}
+    allowed |= {"range_sigma": float, "edge_sigma": float}
     parsed = {}
     for key, value in values.items():
         if key not in allowed:
             raise ValueError(f"{key}: unknown for variant 'robust'; allowed {', '.join(allowed)}")
-        if allowed[key] is int:
+        if allowed[key] is bool:
+            if not isinstance(value, bool):
+                raise ValueError(f"{key} = {value!r}: must be true or false")
+        elif allowed[key] is int:
             if not (isinstance(value, int) and not isinstance(value, bool)):
                 raise ValueError(f"{key} = {value!r}: must be an integer")
         elif isinstance(value, bool) or not isinstance(value, int | float):
@@ -158,6 +173,7 @@ class WindowPoints(eqx.Module):
         hits: the prediction's `Hits` in {B}, (W,).
         origins, directions: (W,3) the rays in {B}.
         measured: (W,) the measured ranges used (bias-compensated if asked), m.
+        rotation, position: (W,3,3), (W,3) the estimated pose at each ray's step.
     """
 
     points: Float[Array, "W 3"]
@@ -167,6 +183,8 @@ class WindowPoints(eqx.Module):
     origins: Float[Array, "W 3"]
     directions: Float[Array, "W 3"]
     measured: Float[Array, " W"]
+    rotation: Float[Array, "W 3 3"]
+    position: Float[Array, "W 3"]
 
 
 def window_poses(
@@ -205,6 +223,8 @@ def window_points(
         origins=origins,
         directions=directions,
         measured=measured,
+        rotation=rotation,
+        position=position,
     )
 
 
@@ -270,6 +290,39 @@ def fit_planes(
     return planes
 
 
+def _silhouette_rows(
+    at_step: obs.ObserverState,
+    window: obs.Window,
+    seen: WindowPoints,
+    faces: Faces,
+    options: RobustOptions,
+):
+    """Rows of the position/size least squares from the window's silhouette mid-rays: the
+    chord of each through the estimate should be 0 (`faces.chord`); Jacobian with respect to
+    (dp in {B}, ds), residual -chord, Cauchy weights of scale 3 edge sigmas."""
+    origins = jnp.einsum(
+        "wji,wej->wei", seen.rotation, window.edge_origins - seen.position[:, None]
+    )
+    directions = jnp.einsum("wji,wej->wei", seen.rotation, window.edge_directions)
+    present = (
+        window.edge_present & (window.edge_known_at <= at_step.step) & (window.steps >= 0)[:, None]
+    ).reshape(-1)
+    origins = origins.reshape(-1, 3)
+    directions = directions.reshape(-1, 3)
+
+    def chords(x):
+        # Moving the target by dp is moving the rays by -dp in its frame.
+        return chord(origins - x[:3], directions, faces, at_step.size + x[3])
+
+    zero = jnp.zeros(4, origins.dtype)
+    values = chords(zero)
+    jacobian = jax.jacfwd(chords)(zero)  # (E, 4)
+    error = jnp.where(present, -values, 0.0)
+    cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
+    weight = jnp.where(present, jax.lax.stop_gradient(cauchy), 0.0) / options.edge_sigma**2
+    return jnp.where(present[:, None], jacobian, 0.0), error, weight
+
+
 def _gains_like(gains: obs.Gains, dtype) -> obs.Gains:
     return jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
 
@@ -312,17 +365,26 @@ def update(
     normal_matrix = normal_matrix + (options.damping * total + 1e-12) * eye3
     theta = jnp.linalg.solve(normal_matrix, jnp.einsum("t,tk->k", weight, correction))
 
-    # Position and size: e_f = n_f . dp + h_f ds.
+    # Position and size: e_f = n_f . dp + h_f ds, and the silhouette chords.
     offset_error = jnp.einsum("tk,tk->t", faces.normal, planes.centroid)
     offset_error = offset_error - at_step.size * faces.offset
     jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
+    row_weight = weight / options.range_sigma**2
+    if options.edges:
+        edge_jacobian, edge_error, edge_weight = _silhouette_rows(
+            at_step, inputs.window, seen, faces, options
+        )
+        jacobian = jnp.concatenate([jacobian, edge_jacobian], axis=0)
+        offset_error = jnp.concatenate([offset_error, edge_error])
+        row_weight = jnp.concatenate([row_weight, edge_weight])
     moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
     grows = gains.s != 0
     active = jnp.stack([moves, moves, moves, grows]).astype(dtype)
     jacobian = jacobian * active[None, :]
-    system = jnp.einsum("t,ti,tj->ij", weight, jacobian, jacobian)
-    system = system + jnp.diag(options.damping * total * active + (1.0 - active) + 1e-12)
-    solution = jnp.linalg.solve(system, jnp.einsum("t,ti,t->i", weight, jacobian, offset_error))
+    system = jnp.einsum("t,ti,tj->ij", row_weight, jacobian, jacobian)
+    scale = options.damping * total / options.range_sigma**2
+    system = system + jnp.diag(scale * active + (1.0 - active) + 1e-12)
+    solution = jnp.linalg.solve(system, jnp.einsum("t,ti,t->i", row_weight, jacobian, offset_error))
     position_body = solution[:3]
     size_step = solution[3]
 

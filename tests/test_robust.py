@@ -62,8 +62,16 @@ def test_fitted_normal_is_exact_without_noise_and_improves_with_points():
 
 
 def test_exact_initial_estimate_stays_exact_without_noise():
-    result = sim.simulate(_scenario(duration=0.5), save="summary")
+    scenario = _scenario(duration=0.5)
+    result = sim.simulate(scenario, save="summary")
     assert result.summary.n_updates > 50
+    assert float(result.summary.final_orientation_error) < 1e-6
+    # The silhouette rows place each edge at the mid-ray between two mirror steps, which is
+    # up to half a step (1.5 mm) off the true silhouette: their mean is nearly, not exactly, 0.
+    assert abs(float(result.summary.final_size_error)) < 1e-3
+    # Without them (planes only), the exact estimate is a fixed point to rounding.
+    planes_only = dataclasses.replace(scenario.observer, options=robust.RobustOptions(edges=False))
+    result = sim.simulate(dataclasses.replace(scenario, observer=planes_only), save="summary")
     assert float(result.summary.final_orientation_error) < 1e-6
     assert abs(float(result.summary.final_size_error)) < 1e-9
 
