@@ -201,6 +201,140 @@ ROWS = (
 )
 
 
+# Issue 9's comparison: every observer and sweep-wise ICP, 1-3 faces, three motions, noise.
+TRANSLATION_5MM_S = [0.0, 0.0, 0.0, 0.0, 0.005, 0.0]
+COMPARISON_MOTIONS = {
+    "stationary": {"kind": "stationary"},
+    "rotating": {"kind": "twist", "twist": ROTATION_10_DEG_S},
+    "translating": {"kind": "twist", "twist": TRANSLATION_5MM_S},
+}
+COMPARISON_DURATION = 3.0
+# Pose, size and (where it moves) the twist: the paths each observer corrects.
+COMPARISON_GAINS = {
+    "thesis": {"R": 0.005, "p": 0.0005, "s": 0.003, "omega": 0.0, "v": 0.0},
+    "robust": {"R": 0.05, "p": 0.02, "s": 0.02, "omega": 0.01, "v": 0.01},
+    "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.0, "v": 0.0},
+    "ekf": {"R": 1.0, "p": 1.0, "s": 1.0, "omega": 1.0, "v": 1.0},
+}
+
+
+def comparison_config(faces: int, motion: str, variant: str) -> config_lib.SimulationConfig:
+    """Issue 9's comparison case: noise, from 20 deg, 2 cm, +30 %, the observer not told the
+    motion; moving cases use windows of 128 rays (robust, Gauss-Newton)."""
+    data = _base(
+        faces=faces,
+        motion=COMPARISON_MOTIONS[motion],
+        rotation_deg=20.0,
+        position=POSITION_2CM,
+        size=0.3,
+    )
+    data["observer"] = {"variant": variant}
+    if variant == "thesis":
+        data["observer"]["bias_compensation"] = False
+    if motion != "stationary" and variant in ("robust", "gauss_newton"):
+        data["observer"]["window_size"] = 128
+    gains = {"alpha": 0.0, "a": 0.0, **COMPARISON_GAINS[variant]}
+    data["gains"] = gains
+    data["run"] = {"duration": COMPARISON_DURATION, "save": "decimated", "save_every": 64}
+    return config_lib.config_from_dict(data)
+
+
+def _timed(function):
+    """Run twice (the first compiles), return the second result and its wall time."""
+    function()
+    started = time.perf_counter()
+    result = function()
+    return result, time.perf_counter() - started
+
+
+def run_comparison(quick: bool = False) -> list[dict[str, Any]]:
+    """Every observer and ICP on 1-3 faces x stationary/rotating/translating, with noise."""
+    import jax
+
+    records = []
+    faces_list = (3,) if quick else (1, 2, 3)
+    for faces in faces_list:
+        for motion in COMPARISON_MOTIONS:
+            for variant in _available_variants():
+                config = comparison_config(faces, motion, variant)
+                scenario, gains = config_lib.build(config)
+
+                def go(scenario=scenario, gains=gains):
+                    result = sim.simulate(scenario, gains, save="summary")
+                    return jax.block_until_ready(result)
+
+                result, wall = _timed(go)
+                summary = sim.summary_to_dict(result.summary)
+                records.append(
+                    {
+                        "faces": faces,
+                        "motion": motion,
+                        "method": variant,
+                        "final_orientation_deg": summary["final_orientation_error_deg"],
+                        "final_position_mm": 1e3 * summary["final_position_error_m"],
+                        "final_size_pct": 100 * summary["final_size_error_rel"],
+                        "settling_s": summary["settling_time_s"],
+                        "runtime_per_simulated_s": wall / COMPARISON_DURATION,
+                    }
+                )
+                print(f"  comparison {records[-1]}", file=sys.stderr, flush=True)
+            icp = _icp(faces, motion)
+            if icp is not None:
+                records.append(icp)
+                print(f"  comparison {records[-1]}", file=sys.stderr, flush=True)
+    return records
+
+
+def _icp(faces: int, motion: str) -> dict[str, Any] | None:
+    """Sweep-wise point-to-plane ICP (Open3D, bias compensated, true size), if installed."""
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        return None
+    from experiments import icp_baseline
+
+    scenario, _ = config_lib.build(comparison_config(faces, motion, "robust"))
+    result = icp_baseline.run_icp(scenario, bias_compensation=True)
+    return {
+        "faces": faces,
+        "motion": motion,
+        "method": "icp (true size)",
+        "final_orientation_deg": result["final_orientation_error_deg"],
+        "final_position_mm": 1e3 * result["final_position_error_m"],
+        "final_size_pct": 0.0,
+        "settling_s": {**result["settling_time_s"], "size": None},
+        "runtime_per_simulated_s": result["runtime_per_simulated_second_s"],
+    }
+
+
+def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "## Issue 9: thesis / robust / Gauss-Newton / EKF / ICP",
+        "",
+        f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
+        "corrected, the motion unknown to the observers (robust and the EKF also correct the "
+        "twist); rotating 10 deg/s about the body z axis, translating 5 mm/s along body y. "
+        "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
+        "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "
+        "compiled.",
+        "",
+        "| faces | motion | method | orientation (deg) | position (mm) | size (%) "
+        "| settling o/p/s (s) | runtime (s/s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        settle = "/".join(
+            "never" if r["settling_s"].get(q) is None else f"{r['settling_s'][q]:.2f}"
+            for q in ("orientation", "position", "size")
+        )
+        lines.append(
+            f"| {r['faces']} | {r['motion']} | {r['method']} | {_fmt(r['final_orientation_deg'])} "
+            f"| {_fmt(r['final_position_mm'])} | {_fmt(r['final_size_pct'])} | {settle} "
+            f"| {r['runtime_per_simulated_s']:.3g} |"
+        )
+    return lines + [""]
+
+
 def _gains(row: Row, variant: str) -> dict[str, float]:
     base = VARIANT_GAINS[variant]
     gains = {name: (base[name] if name in row.paths else 0.0) for name in base}
@@ -377,13 +511,17 @@ def markdown(results: dict[str, Any]) -> str:
                 f"| {verdict['variant']} | {_fmt(verdict['value'])} "
                 f"| {'yes' if verdict['met'] else '**no**'} |"
             )
+    if results.get("comparison"):
+        lines += ["", *comparison_markdown(results["comparison"])]
     lines += ["", "## Figures", ""]
     for row in results["rows"]:
         lines.append(f"![{row['id']}](figures/{row['id']}.png)")
     return "\n".join(lines) + "\n"
 
 
-def run(out: Path, *, quick: bool = False, only: list[str] | None = None) -> dict[str, Any]:
+def run(
+    out: Path, *, quick: bool = False, only: list[str] | None = None, comparison: bool = True
+) -> dict[str, Any]:
     """Run every row (or those in `only`), write the outputs, return the results."""
     rows = [row for row in ROWS if not only or row.id in only]
     unknown = set(only or ()) - {row.id for row in ROWS}
@@ -410,6 +548,8 @@ def run(out: Path, *, quick: bool = False, only: list[str] | None = None) -> dic
                 "verdicts": _verdicts(row, measured["metrics"]),
             }
         )
+    if comparison:
+        results["comparison"] = run_comparison(quick)
     results["duration_s"] = "2 (quick)" if quick else "5 (3 for strong gains)"
     results["wall_time_s"] = time.perf_counter() - started
     _files.write_text(out / "goals.json", json.dumps(results, indent=2, default=float))
@@ -422,11 +562,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="experiments/results/goals", help="output folder")
     parser.add_argument("--quick", action="store_true", help="2 s runs (a smoke test)")
     parser.add_argument("--only", nargs="*", metavar="ID", help="run only these rows")
+    parser.add_argument(
+        "--no-comparison", action="store_true", help="skip issue 9's method comparison"
+    )
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    results = run(Path(args.out), quick=args.quick, only=args.only)
+    results = run(
+        Path(args.out), quick=args.quick, only=args.only, comparison=not args.no_comparison
+    )
     met = sum(v["met"] for r in results["rows"] for v in r["verdicts"])
     total = sum(len(r["verdicts"]) for r in results["rows"])
     print(f"{met} of {total} goals met -> {args.out}/GOALS.md")
