@@ -1,0 +1,47 @@
+import json
+
+import jax
+import pytest
+
+from experiments import goals
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", previous)
+
+
+def test_rows_are_well_formed():
+    ids = [row.id for row in goals.ROWS]
+    assert len(ids) == len(set(ids))
+    for row in goals.ROWS:
+        for variant in ("thesis", "robust", "gauss_newton"):
+            config = goals._config(row, variant, 1.0)
+            assert config.observer.variant == variant
+            # Only the row's paths (and its overrides) are corrected.
+            gains = goals._gains(row, variant)
+            overridden = set(row.gain_overrides.get(variant, {}))
+            assert {k for k, v in gains.items() if v} <= set(row.paths) | overridden
+        assert config_has_bias_off_for_thesis(row)
+
+
+def config_has_bias_off_for_thesis(row):
+    return goals._config(row, "thesis", 1.0).observer.bias_compensation is False
+
+
+def test_one_row_runs_and_writes_the_table(tmp_path):
+    results = goals.run(tmp_path, quick=True, only=["size_3faces_noise"], comparison=False)
+    (row,) = results["rows"]
+    assert set(row["metrics"]) >= {"thesis", "robust", "gauss_newton"}
+    (verdict,) = row["verdicts"]
+    assert verdict["variant"] == "robust" and isinstance(verdict["met"], bool)
+    saved = json.loads((tmp_path / "goals.json").read_text())
+    assert saved["rows"][0]["id"] == "size_3faces_noise"
+    text = (tmp_path / "GOALS.md").read_text()
+    assert "size, 3 faces" in text and "## Verdicts" in text
+    assert (tmp_path / "figures" / "size_3faces_noise.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="unknown rows"):
+        goals.run(tmp_path, only=["nope"], comparison=False)
