@@ -33,7 +33,14 @@ def _scenario(duration: float, dtype: str):
 
     from jaxscan import config as config_lib
 
-    config = config_lib.config_from_dict({"run": {"duration": duration, "dtype": dtype}})
+    # The thesis observer, which the NumPy per-step loop reproduces (the default config's
+    # variant is now "robust").
+    config = config_lib.config_from_dict(
+        {
+            "observer": {"variant": "thesis", "bias_compensation": False},
+            "run": {"duration": duration, "dtype": dtype},
+        }
+    )
     scenario, gains = config_lib.build(config)
     assert scenario.motion.S.dtype == jnp.dtype(dtype)
     return scenario, gains
