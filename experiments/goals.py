@@ -213,7 +213,7 @@ COMPARISON_DURATION = 3.0
 COMPARISON_GAINS = {
     "thesis": {"R": 0.005, "p": 0.0005, "s": 0.003, "omega": 0.0, "v": 0.0},
     "robust": {"R": 0.05, "p": 0.02, "s": 0.02, "omega": 0.01, "v": 0.01},
-    "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.0, "v": 0.0},
+    "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.1, "v": 0.1},
     "ekf": {"R": 1.0, "p": 1.0, "s": 1.0, "omega": 1.0, "v": 1.0},
 }
 
@@ -312,8 +312,8 @@ def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
         "## Issue 9: thesis / robust / Gauss-Newton / EKF / ICP",
         "",
         f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
-        "corrected, the motion unknown to the observers (robust and the EKF also correct the "
-        "twist); rotating 10 deg/s about the body z axis, translating 5 mm/s along body y. "
+        "corrected, the motion unknown to the observers (robust, Gauss-Newton and the EKF also "
+        "correct the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s along body y. "
         "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
         "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "
         "compiled.",

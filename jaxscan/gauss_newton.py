@@ -33,7 +33,10 @@ R <- R exp(R_gain theta), p += p_gain R delta, s += s_gain ds, omega += omega_ga
 v += v_gain dv (body frame), and the wrench, which the window does not fit, takes the
 thesis's form alpha += alpha_gain theta, a += a_gain delta; a gain of 1 applies the whole
 Gauss-Newton step. The size is floored at `ObserverConfig.min_size`, else
-`GaussNewtonOptions.min_size`.
+`GaussNewtonOptions.min_size`. The twist correction has a prior of sigma
+`twist_prior_sigma` (0.01 rad/s and m/s) per update: rays at most a window apart observe the
+twist weakly and in strong correlation with the pose, and without the prior the twist fit of a
+cube rotating 10 deg/s ran away (36 deg mean error; 1.1 deg with it).
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ class GaussNewtonOptions(eqx.Module):
         damping: Levenberg-Marquardt lambda, relative to the diagonal of J^T J.
         edges: use the silhouette residuals.
         min_size: m; the size floor when `ObserverConfig.min_size` is None.
+        twist_prior_sigma: rad/s and m/s, the prior sigma of one update's twist correction.
     """
 
     range_sigma: float = eqx.field(default=0.002, static=True)
@@ -76,9 +80,11 @@ class GaussNewtonOptions(eqx.Module):
     damping: float = eqx.field(default=1e-3, static=True)
     edges: bool = eqx.field(default=True, static=True)
     min_size: float = eqx.field(default=0.005, static=True)
+    twist_prior_sigma: float = eqx.field(default=0.01, static=True)
 
     def __check_init__(self):
-        for name in ("range_sigma", "range_sigma_floor", "edge_sigma", "damping", "min_size"):
+        names = ("range_sigma", "range_sigma_floor", "edge_sigma", "damping", "min_size")
+        for name in names + ("twist_prior_sigma",):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"GaussNewtonOptions.{name} = {value!r}: must be > 0")
@@ -97,6 +103,7 @@ def options_from_dict(values: dict) -> GaussNewtonOptions:
     """GaussNewtonOptions from an `[observer_options]` table (unknown keys are errors)."""
     allowed = {name: float for name in ("range_sigma", "range_sigma_floor", "edge_sigma")}
     allowed |= {"outlier_scale": float, "damping": float, "edges": bool, "min_size": float}
+    allowed |= {"twist_prior_sigma": float}
     parsed = {}
     for key, value in values.items():
         if key not in allowed:
@@ -253,7 +260,10 @@ def gauss_newton_step(
     jacobian = jacobian * active[None, :]
     normal = jnp.einsum("m,mi,mj->ij", weight, jacobian, jacobian)
     diagonal = jnp.diagonal(normal)
-    normal = normal + jnp.diag(options.damping * diagonal + 1e-9 + (1.0 - active))
+    # A prior on the twist correction (sigma `twist_prior_sigma`): within one window the twist
+    # is weakly observed (rays at most a window apart) and strongly correlated with the pose.
+    prior = jnp.zeros(N_PARAMETERS, dtype).at[7:].set(1.0 / options.twist_prior_sigma**2)
+    normal = normal + jnp.diag(options.damping * diagonal + 1e-9 + (1.0 - active) + prior)
     gradient = jnp.einsum("m,mi,m->i", weight, jacobian, values)
     return -jnp.linalg.solve(normal, gradient) * active
 
