@@ -313,7 +313,8 @@ def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
         "",
         f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
         "corrected, the motion unknown to the observers (robust, Gauss-Newton and the EKF also "
-        "correct the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s along body y. "
+        "correct the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
+        "along body y. "
         "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
         "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "
         "compiled.",
