@@ -1,5 +1,6 @@
 """Tests of the range-noise model (thesis 5.1, eq. 5.1-5.4, tables 5.1/5.2)."""
 
+import dataclasses
 import json
 import math
 
@@ -443,3 +444,34 @@ def test_from_dict_missing_table():
     del d["b"]
     with pytest.raises(ValueError, match="missing key 'b'"):
         noise.from_dict(d)
+
+
+def test_surface_walk_restarts_where_asked():
+    key = jax.random.key(3)
+    step = 0.001
+    plain = noise.surface_walk(key, (2, 50), step, dtype=jnp.float64)
+    restart = jnp.zeros((2, 50), bool).at[0, 20].set(True).at[1, 35].set(True)
+    walk = noise.surface_walk(key, (2, 50), step, dtype=jnp.float64, restart=restart)
+    # Before a restart: the plain walk; from it on: the plain walk less its value just before.
+    np.testing.assert_array_equal(walk[0, :20], plain[0, :20])
+    np.testing.assert_allclose(walk[0, 20:], plain[0, 20:] - plain[0, 19], atol=1e-15)
+    np.testing.assert_allclose(walk[1, 35:], plain[1, 35:] - plain[1, 34], atol=1e-15)
+    # Each restarted segment starts with one step of +-step.
+    np.testing.assert_allclose(jnp.abs(walk[:, 0]), step)
+    np.testing.assert_allclose(jnp.abs(walk[0, 20]), step)
+
+
+def test_simulated_walk_restarts_on_the_target():
+    """On the default scene the walk starts afresh where the scan line reaches the cube, so
+    the cube's ranges carry a few millimetres of walk, not the ~17 mm it would accumulate
+    over the ~340 steps from the start of the field of view."""
+    from jaxscan import simulate as sim
+
+    scenario = sim.default_scenario(noise=True, duration=0.3, variant="thesis")
+    model = dataclasses.replace(scenario.noise, a=jnp.zeros((5, 5)), b=jnp.zeros((5, 5)))
+    scenario = dataclasses.replace(scenario, noise=model)
+    truth, measured, _ = sim.prepare(scenario)
+    on_cube = np.asarray(truth.mesh == 0)
+    walk = np.asarray(measured - truth.ranges)[on_cube]
+    assert on_cube.sum() > 50
+    assert np.sqrt(np.mean(walk**2)) < 0.008
