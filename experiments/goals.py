@@ -209,11 +209,14 @@ COMPARISON_MOTIONS = {
     "translating": {"kind": "twist", "twist": TRANSLATION_5MM_S},
 }
 COMPARISON_DURATION = 3.0
-# Pose, size and (where it moves) the twist: the paths each observer corrects.
+# Pose and size through the screw for every observer; the EKF also estimates the twist (its
+# constant-velocity model). Twist paths for robust and Gauss-Newton were measured unstable
+# with pose and size corrected together (first run of this table: robust 30-40 deg, Gauss-
+# Newton diverged, also on the stationary cube), so they are off here.
 COMPARISON_GAINS = {
     "thesis": {"R": 0.005, "p": 0.0005, "s": 0.003, "omega": 0.0, "v": 0.0},
-    "robust": {"R": 0.05, "p": 0.02, "s": 0.02, "omega": 0.01, "v": 0.01},
-    "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.1, "v": 0.1},
+    "robust": {"R": 0.02, "p": 0.02, "s": 0.02, "omega": 0.0, "v": 0.0},
+    "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.0, "v": 0.0},
     "ekf": {"R": 1.0, "p": 1.0, "s": 1.0, "omega": 1.0, "v": 1.0},
 }
 
@@ -312,8 +315,8 @@ def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
         "## Issue 9: thesis / robust / Gauss-Newton / EKF / ICP",
         "",
         f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
-        "corrected, the motion unknown to the observers (robust, Gauss-Newton and the EKF also "
-        "correct the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
+        "corrected through the screw, the motion unknown to the observers (only the EKF also "
+        "estimates the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
         "along body y. "
         "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
         "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "
@@ -566,10 +569,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-comparison", action="store_true", help="skip issue 9's method comparison"
     )
+    parser.add_argument(
+        "--comparison-only",
+        action="store_true",
+        help="rerun only the comparison, keeping the rows of an existing DIR/goals.json",
+    )
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if args.comparison_only:
+        out = Path(args.out)
+        results = json.loads((out / "goals.json").read_text())
+        results["comparison"] = run_comparison(args.quick)
+        _files.write_text(out / "goals.json", json.dumps(results, indent=2, default=float))
+        _files.write_text(out / "GOALS.md", markdown(results))
+        print(f"comparison rewritten -> {out}/GOALS.md")
+        return 0
     results = run(
         Path(args.out), quick=args.quick, only=args.only, comparison=not args.no_comparison
     )

@@ -362,7 +362,10 @@ def update(
         correction = jnp.where((planes.tilt_angle <= jnp.pi / 4)[:, None], correction, -correction)
     projector = eye3 - faces.normal[:, :, None] * faces.normal[:, None, :]
     normal_matrix = jnp.einsum("t,tij->ij", weight, projector)
-    normal_matrix = normal_matrix + (options.damping * total + 1e-12) * eye3
+    # Damping with a floor of `min_face_points` points, so an update without (enough) points
+    # is a small step, not a division by a vanishing matrix.
+    floor_weight = total + options.min_face_points
+    normal_matrix = normal_matrix + options.damping * floor_weight * eye3
     theta = jnp.linalg.solve(normal_matrix, jnp.einsum("t,tk->k", weight, correction))
 
     # Position and size: e_f = n_f . dp + h_f ds, and the silhouette chords.
@@ -382,9 +385,13 @@ def update(
     active = jnp.stack([moves, moves, moves, grows]).astype(dtype)
     jacobian = jacobian * active[None, :]
     system = jnp.einsum("t,ti,tj->ij", row_weight, jacobian, jacobian)
-    scale = options.damping * total / options.range_sigma**2
+    scale = options.damping * floor_weight / options.range_sigma**2
     system = system + jnp.diag(scale * active + (1.0 - active) + 1e-12)
     solution = jnp.linalg.solve(system, jnp.einsum("t,ti,t->i", row_weight, jacobian, offset_error))
+    # A non-finite correction (degenerate geometry) leaves the estimate to its prediction.
+    finite = jnp.all(jnp.isfinite(solution)) & jnp.all(jnp.isfinite(theta))
+    solution = jnp.where(finite, solution, 0.0)
+    theta = jnp.where(finite, theta, 0.0)
     position_body = solution[:3]
     size_step = solution[3]
 

@@ -150,3 +150,12 @@ def test_options_and_config_are_validated():
         dataclasses.replace(scenario.observer, window_size=0)
     with pytest.raises(ValueError, match="predictions = 'stored'"):
         dataclasses.replace(scenario.observer, predictions="stored")
+
+
+def test_an_estimate_that_sees_nothing_stays_finite():
+    # 0.3 m off: every window ray misses the estimate (no plane, only silhouette rows).
+    scenario = _scenario(duration=0.4, position=jnp.array([0.0, 0.3, 0.0]), size=0.2)
+    gains = obs.Gains(R=0.5, omega=0.1, alpha=0.0, p=0.5, v=0.1, a=0.0, s=0.5)
+    result = sim.simulate(scenario, gains, save="full")
+    assert bool(jnp.all(jnp.isfinite(result.history.pose)))
+    assert bool(jnp.all(jnp.isfinite(result.history.size)))
