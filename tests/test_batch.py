@@ -17,9 +17,13 @@ from jaxscan import simulate as sim
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# The thesis observer: sharded runs are compared bit for bit with single-device ones, which
+# the robust observer's window reductions were not measured to be (they may reassociate with
+# the batch shape).
 TINY = {
     "scanner": {"sweep_time": 0.25},
     "noise": {"model": "none"},
+    "observer": {"variant": "thesis", "bias_compensation": False},
     "run": {"duration": 0.3},
 }
 
