@@ -233,8 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     fit_noise.set_defaults(func=_fit_noise)
 
     from experiments.sweep import add_sweep_parser
+    from tuning.cli import add_tune_parser
 
     add_sweep_parser(commands)
+    add_tune_parser(commands)
     return parser
 
 

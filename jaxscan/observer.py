@@ -61,7 +61,7 @@ from jaxscan.kinematics import RigidState
 from jaxscan.lie import se3_exp, so3_exp
 from jaxscan.mesh import Mesh
 from jaxscan.noise import NoiseModel
-from jaxscan.raycast import raycast
+from jaxscan.raycast import is_convex, raycast, soft_hits
 
 _EPS = 1e-12
 
@@ -128,6 +128,10 @@ class ObserverConfig(eqx.Module):
             predicted incidence before the update (`compensate_bias`); None: the thesis.
         min_size: a floor on the estimated size (m); None: none (the thesis, whose size can
             be driven negative by strong gains).
+        relaxation_temperature: None (default): the exact update. A number T > 0: the smooth
+            relaxation of the thesis update for gradient-based tuning (`update`; T rad for
+            the angle switches, T * size metres for the soft silhouette); variant "thesis",
+            predictions "current" and a convex target only.
     """
 
     target: Mesh
@@ -148,6 +152,7 @@ class ObserverConfig(eqx.Module):
     min_size: float | None = eqx.field(default=None, static=True)
     window_size: int = eqx.field(default=0, static=True)
     options: Any = None
+    relaxation_temperature: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if not self.dt > 0:
@@ -188,6 +193,27 @@ class ObserverConfig(eqx.Module):
             )
         if self.variant != "thesis":
             _variant_module(self.variant).check_config(self)
+        if self.relaxation_temperature is not None:
+            temperature = self.relaxation_temperature
+            if not (isinstance(temperature, int | float) and 0 < temperature < float("inf")):
+                raise ValueError(
+                    f"ObserverConfig.relaxation_temperature = {temperature!r}: must be None or "
+                    "a finite number > 0"
+                )
+            if self.variant != "thesis" or self.predictions != "current":
+                raise ValueError(
+                    f"ObserverConfig.relaxation_temperature = {temperature!r}: needs variant "
+                    f"'thesis' and predictions 'current' (got {self.variant!r}, "
+                    f"{self.predictions!r})"
+                )
+            vertices = self.target.vertices
+            if not isinstance(vertices, jax.core.Tracer) and not is_convex(
+                vertices, self.target.triangles
+            ):
+                raise ValueError(
+                    f"ObserverConfig.relaxation_temperature = {temperature!r}: needs a convex "
+                    f"target mesh ({self.target.name!r} is not)"
+                )
 
 
 VARIANTS = ("thesis", "robust", "gauss_newton", "ekf")
@@ -568,6 +594,31 @@ def predict_hits(
     return ranges.reshape(shape), incidence.reshape(shape)
 
 
+def predict_soft_hits(
+    pose: Float[Array, "4 4"],
+    size: Float[Array, ""],
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    target: Mesh,
+    temperature: float,
+):
+    """`raycast.SoftHits` (presence in [0, 1], signed distance to the silhouette and smooth
+    near range, each (*rays)) of rays against the convex target mesh scaled by `size` at
+    `pose` (one estimate for all rays): the soft band reaches temperature * |size| metres
+    either side of the silhouette. Used by the relaxed `update`."""
+    rotation = pose[:3, :3]
+    position = pose[:3, 3]
+    origins_body = (origins - position) @ rotation
+    directions_body = directions @ rotation
+    return soft_hits(
+        origins_body,
+        directions_body,
+        size * target.vertices,
+        target.triangles,
+        temperature * jnp.abs(size),
+    )
+
+
 def update(
     propagated: RigidState,
     size: Float[Array, ""],
@@ -585,7 +636,12 @@ def update(
         predicted: (4,) predicted ranges for the four rays, NaN where the estimate is missed.
     Returns:
         The corrected (RigidState, size).
+
+    With `config.relaxation_temperature` set, the smooth relaxation `_update_relaxed` runs
+    instead (for gradient-based tuning); None (the default) is the exact rule below.
     """
+    if config.relaxation_temperature is not None:
+        return _update_relaxed(propagated, size, inputs, predicted, config, gains)
     # Gains follow the estimate's precision (a float64 gain must not promote a float32 carry).
     gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
     measured_present = jnp.isfinite(inputs.measured)
@@ -647,7 +703,11 @@ def update(
     )
     size_ok = (n_measured >= 1) & (n_predicted >= 1)
     size_update = jnp.where(size_ok, size_update, 0.0)
+    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
 
+
+def _correct(propagated, size, r_update, p_update, size_update, config, gains):
+    """Apply the update vectors of `update` with the gains (eq. 4.29-4.31, 4.34-4.36, 4.39)."""
     rotation = propagated.S[:3, :3]
     position = propagated.S[:3, 3]
     new_rotation = so3_exp(gains.R * r_update) @ rotation
@@ -661,6 +721,138 @@ def update(
     if config.min_size is not None:
         new_size = jnp.maximum(new_size, config.min_size)
     return RigidState(S=pose, T=twist, W=wrench), new_size
+
+
+# The 16 presence patterns of the four predicted rays of u(ii) (row b: ray i present where
+# bit 3 - i of b is set), and which of the four triples (0,1,2), (0,1,3), (0,2,3), (1,2,3)
+# gives each pattern's plane (the first three present), -1 for fewer than three.
+_PATTERNS = tuple(tuple(bool((b >> (3 - i)) & 1) for i in range(4)) for b in range(16))
+_TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+_PATTERN_TRIPLE = tuple(
+    _TRIPLES.index(tuple(i for i in range(4) if pattern[i])[:3]) if sum(pattern) >= 3 else -1
+    for pattern in _PATTERNS
+)
+
+
+def _update_relaxed(
+    propagated: RigidState,
+    size: Float[Array, ""],
+    inputs: UpdateInputs,
+    predicted: Float[Array, "4"],
+    config: ObserverConfig,
+    gains: Gains,
+) -> tuple[RigidState, Float[Array, ""]]:
+    """The smooth relaxation of `update` at temperature T = `config.relaxation_temperature`.
+
+    The exact rule has zero or undefined gradients wherever a discrete choice depends on the
+    estimate (hence on the gains). The relaxation replaces each by a smooth stand-in that
+    tends to it as T -> 0:
+
+    - Hit/miss of the four predicted rays: each ray's soft presence w_i in [0, 1]
+      (`predict_soft_hits`: a smooth step of the ray's signed distance to the estimate's
+      silhouette, from the triangles' barycentric margins, over a band of T * size metres
+      on either side; exactly 0 or 1 outside the band). A missed ray's predicted range is
+      the smooth `near_range` past the silhouette; a hit keeps its exact range `predicted`.
+    - Everything that depends on which predicted rays are present (the first three giving
+      the plane, the counts gating each rule, the means, the size rule's same-pattern
+      switch between eq. 4.38 and 4.37) is averaged over the 16 presence patterns, each
+      ray present independently with probability w_i: r_update, p_update and s_update are
+      the expectations of the exact rule's under that distribution. Measured presence is
+      data and stays exact.
+    - The fold of the unsigned normals, sign(cos psi), becomes tanh(cos psi / T), and the
+      pi/4 switch of eq. 4.27, sign(pi/4 - psi), becomes tanh((pi/4 - psi) / T) (T rad).
+
+    Left exact: the nearest-triangle choice of a hit (the range is continuous across it),
+    and object separation (Algorithm 3 reads measured ranges only, which the gains do not
+    change). With T = None (the default) `update` runs the exact rule, bit for bit.
+
+    `step_with_estimate` predicts against X[ii] and passes X[ii+1] = X[ii] propagated one
+    step; the soft presence is computed against X[ii], recovered (to rounding) by undoing
+    that step, S_ii = S exp(-dt (T - dt W)). The body is wrapped in `jax.checkpoint`: its
+    (16-pattern) intermediates are recomputed in the backward pass instead of being stored
+    for every update of the scan.
+    """
+    gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
+    temperature = config.relaxation_temperature
+
+    @jax.checkpoint
+    def vectors(propagated, size, inputs, predicted):
+        dtype = propagated.S.dtype
+        dt = config.dt
+        pose = propagated.S @ se3_exp(-dt * (propagated.T - dt * propagated.W))
+        soft = predict_soft_hits(
+            pose, size, inputs.origins, inputs.directions, config.target, temperature
+        )
+        hit = jnp.isfinite(predicted)
+        ranges = jnp.where(hit, jnp.where(hit, predicted, 0.0), soft.near_range)
+        presence = soft.presence
+        patterns = jnp.asarray(_PATTERNS)
+        pattern_float = patterns.astype(dtype)
+        probability = jnp.prod(jnp.where(patterns, presence, 1 - presence), axis=1)
+        count = jnp.sum(pattern_float, axis=1)
+        safe_count = jnp.maximum(count, 1.0)
+
+        measured_present = jnp.isfinite(inputs.measured)
+        measured = jnp.where(measured_present, inputs.measured, 0.0)
+        measured_points = inputs.origins + inputs.directions * measured[:, None]
+        predicted_points = inputs.origins + inputs.directions * ranges[:, None]
+        n_measured = jnp.sum(measured_present)
+
+        # Orientation: the predicted plane of each triple against the measured plane.
+        corners = predicted_points[jnp.asarray(_TRIPLES)]
+        normals = _safe_normalize(
+            jnp.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        )
+        normal_measured = _plane_normal(measured_points, measured_present)
+        cosine = normals @ normal_measured
+        cross = jnp.cross(normals, normal_measured)
+        sine = _safe_norm(cross)
+        # Double where: a missing plane (zero normal) gives atan2(0, 0), whose gradient is NaN.
+        degenerate = (sine == 0) & (cosine == 0)
+        psi = jnp.arctan2(sine, jnp.where(degenerate, 1.0, jnp.abs(cosine)))
+        axis = jnp.tanh(cosine / temperature)[:, None] * cross
+        if config.quarter_pi_rule:
+            axis = jnp.tanh((jnp.pi / 4 - psi) / temperature)[:, None] * axis
+        triple = jnp.asarray(_PATTERN_TRIPLE)
+        triple_probability = jnp.stack(
+            [jnp.sum(jnp.where(triple == t, probability, 0.0)) for t in range(len(_TRIPLES))]
+        )
+        r_update = jnp.where(n_measured >= 3, triple_probability @ axis, 0.0)
+
+        # Position, per pattern b.
+        mean_measured_point = _safe_mean(measured_points, measured_present)
+        mean_predicted_point = (pattern_float @ predicted_points) / safe_count[:, None]
+        mean_range = (jnp.sum(measured) + pattern_float @ ranges) / jnp.maximum(
+            n_measured + count, 1.0
+        )
+        sensor = inputs.origins[0]
+        p1 = sensor + mean_range[:, None] * inputs.directions[0]
+        p2 = sensor + mean_range[:, None] * inputs.directions[1]
+        p3 = sensor + mean_range[:, None] * inputs.directions[3]
+        spacing = jnp.stack([_safe_norm(p1 - sensor), _safe_norm(p2 - p1), _safe_norm(p3 - p2)], 1)
+        nonzero = spacing > 1e-9
+        scale = jnp.where(nonzero, 1.0 / jnp.where(nonzero, spacing, 1.0), 0.0)
+        view = inputs.in_view[0] & inputs.in_view[1] & inputs.in_view[3]
+        position_ok = (n_measured >= 1) & (count >= 1) & view
+        p_updates = jnp.where(
+            position_ok[:, None], scale * (mean_measured_point - mean_predicted_point), 0.0
+        )
+
+        # Size, per pattern b.
+        same_pattern = jnp.all(patterns == measured_present[None, :], axis=1)
+        mean_measured_range = _safe_mean(measured, measured_present)
+        mean_predicted_range = (pattern_float @ ranges) / safe_count
+        sign_37, sign_38 = config.size_signs
+        size_updates = jnp.where(
+            same_pattern,
+            sign_38 * (mean_measured_range - mean_predicted_range),
+            sign_37 * (p_updates @ inputs.directions[0]),
+        )
+        size_updates = jnp.where((n_measured >= 1) & (count >= 1), size_updates, 0.0)
+        return r_update, probability @ p_updates, probability @ size_updates
+
+    r_update, p_update, size_update = vectors(propagated, size, inputs, predicted)
+    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
 
 
 def compensate_bias(

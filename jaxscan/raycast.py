@@ -60,7 +60,16 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxscan.mesh import Mesh, Scene, concatenate
 
-__all__ = ["Hits", "SceneHits", "cast_scene", "default_tolerances", "raycast"]
+__all__ = [
+    "Hits",
+    "SceneHits",
+    "SoftHits",
+    "cast_scene",
+    "default_tolerances",
+    "raycast",
+    "smooth_step",
+    "soft_hits",
+]
 
 # Triangle count up to which the kernel is fully unrolled; larger meshes are scanned over in
 # chunks of _CHUNK. Compile time grows by about 35 ms a triangle unrolled (1 s at 24).
@@ -678,3 +687,188 @@ def cast_scene(
     local = index - jnp.asarray(firsts, jnp.int32)[jnp.maximum(mesh_id, 0)]
     fields = _finish(o, d_unit, s, index, n_sel)
     return SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)
+
+
+class SoftHits(eqx.Module):
+    """A smooth stand-in for the hit/miss of rays against a convex triangle mesh.
+
+    Attributes (``*batch`` is the broadcast batch shape of the rays):
+        presence: (*batch) soft hit weight in [0, 1]: `smooth_step(D / length_scale)`, D
+            the signed distance from the ray to the silhouette (positive inside): 1 from
+            length_scale inside, 0 from length_scale outside, 1/2 on it.
+        distance: (*batch) that signed distance D, metres, in the plane normal to the ray.
+        near_range: (*batch) metres along the ray to the planes of the front-facing
+            triangles nearest to being hit (a softmax over their in-plane margins): a
+            smooth extension of the range past the silhouette, equal to the range at the
+            silhouette; 0 where the ray crosses no front-facing triangle's plane.
+    """
+
+    presence: Float[Array, "*batch"]
+    distance: Float[Array, "*batch"]
+    near_range: Float[Array, "*batch"]
+
+
+def soft_hits(
+    origins: Float[ArrayLike, "*batch 3"],
+    directions: Float[ArrayLike, "*batch 3"],
+    vertices: Float[ArrayLike, "V 3"],
+    triangles: Int[ArrayLike, "T 3"],
+    length_scale: Float[ArrayLike, ""],
+    *,
+    eps: float | None = None,
+    min_range: float | None = None,
+) -> SoftHits:
+    """Soft presence of rays against a convex mesh: a smooth step of the signed distance
+    from the ray to the mesh's silhouette, from the barycentric margins of the triangles.
+
+    Seen along a ray of direction d, a triangle is front-facing when its outward normal
+    (taken away from the vertex mean, which is outward for a convex mesh) is against d. The
+    silhouette edges are the edges between a front- and a back-facing triangle (or on the
+    boundary of an open mesh); projected along d they bound the silhouette, a convex polygon.
+    For a front-facing triangle, the signed distance, in the plane normal to d, from the ray
+    to the line of its edge k is b_k h_k: b_k the barycentric coordinate of the vertex
+    opposite the edge (Algorithm 2's alpha, beta, 1 - alpha - beta) and h_k the triangle's
+    projected height onto it; it is computed as sign(delta) (b_k delta) / |d x edge_k|
+    (Möller–Trumbore numerators, no division by delta), positive on the triangle's side.
+    Then
+
+        D = min over silhouette edges of b_k h_k,    presence = smooth_step(D / length_scale).
+
+    D > 0 exactly where the ray's line meets the mesh (the polygon is the intersection of its
+    edges' half-planes), so presence is the hit indicator except within length_scale of the
+    silhouette, and tends to it as length_scale -> 0.
+    Interior edges (a cube face's diagonal, an edge between two visible faces) never count,
+    so presence is 1 across them. D is continuous when a face turns away (edge-on, the old
+    and new silhouette edges project onto one line). Outside the silhouette near one of its
+    corners |D| is the larger violation of the two edge lines, not the distance to the
+    corner. The target must be in front of the origins (the ray's line is tested).
+
+    `near_range` averages the crossing distances s_t of the front-facing triangles (s_t >
+    min_range) with softmax(m_t / length_scale) weights, m_t the signed distance *in the
+    triangle's plane* from the crossing point to its nearest edge line: a face seen edge-on
+    crosses at infinity with weight 0, so near_range is continuous too, and equals the range
+    at the silhouette.
+
+    Arguments:
+        origins, directions: (*batch, 3) rays (directions normalised inside), metres.
+        vertices: (V, 3), triangles: (T, 3) as in `raycast`.
+        length_scale: > 0, metres: the width of the soft silhouette.
+        eps, min_range: as in `raycast`.
+
+    Returns:
+        `SoftHits` of shape `*batch`; differentiable in rays, vertices and length_scale with
+        finite gradients (double `where` on every masked division).
+    """
+    dtype, (o, d, v, scale) = _float_inputs(
+        "soft_hits", origins, directions, vertices, length_scale
+    )
+    if not isinstance(triangles, jax.Array):
+        triangles = np.asarray(triangles)
+    batch_shape = _check_rays(o, d, "soft_hits")
+    _check_mesh_arrays(v, triangles, "soft_hits")
+    eps, min_range = _resolve_tolerances(dtype, eps, min_range)
+    triangles = jnp.asarray(triangles).astype(jnp.int32)
+    neighbour, shared = _edge_neighbours(triangles)
+    ray, _ = _unit_rays(o, d, batch_shape)
+    # (*batch, 1) ray components against (T,) triangle components: (*batch, T) arrays.
+    ox, oy, oz, dx, dy, dz = (c[..., None] for c in ray)
+    v0, e1, e2, n_hat, n_len = _triangle_frames(v, triangles)
+    # +1 where e1 x e2 points away from the vertex mean (outwards for a convex mesh).
+    centre = jnp.mean(v, axis=0)
+    outward = jnp.where(jnp.sum(n_hat * (v0 - centre), axis=-1) >= 0, 1.0, -1.0).astype(dtype)
+    v0x, v0y, v0z = (v0[:, k] for k in range(3))
+    e1x, e1y, e1z = (e1[:, k] for k in range(3))
+    e2x, e2y, e2z = (e2[:, k] for k in range(3))
+    ax, ay, az = ox - v0x, oy - v0y, oz - v0z
+    px = dy * e2z - dz * e2y
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    # delta = -d . (e1 x e2): the triangle faces the ray where delta * outward > 0.
+    det = e1x * px + e1y * py + e1z * pz
+    qx = ay * e1z - az * e1y
+    qy = az * e1x - ax * e1z
+    qz = ax * e1y - ay * e1x
+    u_num = ax * px + ay * py + az * pz  # alpha delta (barycentric of V2)
+    w_num = dx * qx + dy * qy + dz * qz  # beta delta (barycentric of V3)
+    s_num = e2x * qx + e2y * qy + e2z * qz  # s delta
+    # Barycentric numerators of V1, V2, V3 and the edges opposite them (V3-V2, V3-V1, V2-V1).
+    numerators = (det - u_num - w_num, u_num, w_num)
+    edges = ((e2x - e1x, e2y - e1y, e2z - e1z), (e2x, e2y, e2z), (e1x, e1y, e1z))
+    front = det * outward > 0
+    sign = jnp.where(det < 0, -1.0, 1.0).astype(dtype)
+
+    def safe_length(x, y, z):
+        squared = x * x + y * y + z * z
+        positive = squared > 0
+        return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1)), 0)
+
+    # Signed distances to the edge lines in the plane normal to the ray: (*batch, T, 3).
+    projected = []
+    for numerator, (x, y, z) in zip(numerators, edges, strict=True):
+        across = safe_length(dy * z - dz * y, dz * x - dx * z, dx * y - dy * x)
+        ok = across > 0
+        projected.append(jnp.where(ok, sign * numerator / jnp.where(ok, across, 1), 0))
+    projected = jnp.stack(projected, axis=-1)
+    front_neighbour = jnp.take(front, neighbour.reshape(-1), axis=-1).reshape(front.shape + (3,))
+    silhouette = front[..., None] & (~shared | ~front_neighbour)
+    any_edge = jnp.any(silhouette, axis=(-2, -1))
+    nearest = jnp.min(jnp.where(silhouette, projected, jnp.inf), axis=(-2, -1))
+    # No silhouette edge (a degenerate mesh): a miss.
+    distance = jnp.where(any_edge, jnp.where(any_edge, nearest, 0), -jnp.inf)
+    safe_scale = jnp.where(scale > 0, scale, 1)
+    presence = jnp.where(any_edge, smooth_step(jnp.where(any_edge, nearest, 0) / safe_scale), 0)
+
+    # near_range: in-plane margins of the front triangles crossed in front of the origins.
+    valid = front & (jnp.abs(det) > eps * n_len)
+    inverse = jnp.where(valid, 1 / jnp.where(valid, det, 1), 0)
+    s = s_num * inverse
+    valid = valid & (s > min_range)
+    in_plane = []
+    for numerator, edge in zip(numerators, edges, strict=True):
+        length = safe_length(*edge)
+        height = jnp.where(length > 0, n_len / jnp.where(length > 0, length, 1), 0)
+        in_plane.append(numerator * inverse * height)
+    margin = jnp.minimum(jnp.minimum(in_plane[0], in_plane[1]), in_plane[2])
+    z = jnp.where(valid, margin, 0) / safe_scale
+    top = jnp.max(jnp.where(valid, z, -jnp.inf), axis=-1, keepdims=True)
+    top = jnp.where(jnp.isfinite(top), top, 0)
+    weights = jnp.where(valid, jnp.exp(jnp.where(valid, z - top, 0)), 0)
+    total = jnp.sum(weights, axis=-1)
+    near = jnp.sum(weights * jnp.where(valid, s, 0), axis=-1)
+    near_range = jnp.where(total > 0, near / jnp.where(total > 0, total, 1), 0)
+    return SoftHits(presence=presence, distance=distance, near_range=near_range)
+
+
+def smooth_step(x: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+    """0 for x <= -1, 1 for x >= 1 and the C2 polynomial 6t^5 - 15t^4 + 10t^3 of
+    t = (x + 1) / 2 between (1/2 at 0): a smooth, compactly supported step."""
+    t = jnp.clip((jnp.asarray(x) + 1) / 2, 0, 1)
+    return t * t * t * (t * (6 * t - 15) + 10)
+
+
+def _edge_neighbours(triangles: Int[Array, "T 3"]) -> tuple[Int[Array, "T 3"], Bool[Array, "T 3"]]:
+    """For edge k of each triangle (the edge opposite its vertex k), the other triangle that
+    shares it (any index where none does) and whether one does."""
+    first = triangles[:, jnp.array([1, 0, 0])]
+    second = triangles[:, jnp.array([2, 2, 1])]
+    low, high = jnp.minimum(first, second), jnp.maximum(first, second)
+    n = triangles.shape[0]
+    same = (low[:, :, None, None] == low[None, None]) & (high[:, :, None, None] == high[None, None])
+    other = jnp.arange(n)[:, None, None, None] != jnp.arange(n)[None, None, :, None]
+    match = (same & other).reshape(n, 3, n * 3)
+    return jnp.argmax(match, axis=-1) // 3, jnp.any(match, axis=-1)
+
+
+def is_convex(vertices: Float[ArrayLike, "V 3"], triangles: Int[ArrayLike, "T 3"]) -> bool:
+    """Whether every triangle's plane has all vertices on one side (a convex mesh), to a
+    tolerance of 1e-9 of the mesh's extent. Host-side (concrete arrays)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    extent = float(np.max(np.ptp(v, axis=0))) if v.size else 0.0
+    normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    lengths = np.linalg.norm(normals, axis=1)
+    keep = lengths > 0
+    normals = normals[keep] / lengths[keep, None]
+    side = np.einsum("tk,vk->tv", normals, v) - np.sum(normals * v[t[keep, 0]], axis=1)[:, None]
+    tol = 1e-9 * max(extent, 1e-300)
+    return bool(np.all((side <= tol).all(axis=1) | (side >= -tol).all(axis=1)))

@@ -1,0 +1,349 @@
+"""Tuning of the observer gains (tuning/, `jaxscan tune`) and the relaxation it relies on
+(`ObserverConfig.relaxation_temperature`, `raycast.soft_hits`).
+
+The scenarios are tiny (0.2 s, noise-free, a 3-degree pan so the cube is in every scan
+line) and every test uses the same static structure, so the compiled simulations are shared.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import tomli_w
+
+from jaxscan import config as config_lib
+from jaxscan import observer as obs
+from jaxscan import simulate as sim
+from jaxscan.lie import make_pose, so3_exp
+from jaxscan.mesh import Mesh, cube
+from jaxscan.raycast import raycast, smooth_step, soft_hits
+from tuning import search
+from tuning.cli import REPORT_KEYS
+from tuning.config import load_tuning_config, tuning_config_from_dict
+from tuning.problem import build_problem, loss
+
+TINY = {
+    "simulation": {
+        "scanner": {"pan_half_angle_deg": 3.0},
+        "noise": {"model": "none"},
+        "observer": {"variant": "thesis", "bias_compensation": False},
+        "gains": {"R": 0.005, "omega": 0.0, "alpha": 0.0, "p": 0.0, "v": 0.0, "a": 0.0, "s": 0.003},
+        "run": {"duration": 0.2, "dtype": "float64"},
+    },
+    "scenarios": {
+        "motions": [{"kind": "stationary"}],
+        "per_motion": 2,
+        "rotation_deg": [5.0, 10.0],
+        "size": [0.2, 0.3],
+        "seed": 0,
+    },
+    "heldout": {"per_motion": 2, "seed": 1},
+    # Size only (R frozen at its default): a one-dimensional problem with a clear optimum.
+    "gains": {"tune": ["s"], "bounds": {"s": [1e-4, 0.05]}},
+    "loss": {"orientation": 0.0, "position": 0.0, "size": 1.0},
+    "method": {"temperatures": [0.01], "budget": 24, "population": 8},
+}
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return build_problem(tuning_config_from_dict(copy.deepcopy(TINY)))
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    """One `jaxscan tune` run on the tiny configuration (shared by the tests below)."""
+    from jaxscan.cli import main
+
+    folder = tmp_path_factory.mktemp("tune")
+    path = folder / "tiny.toml"
+    path.write_text(tomli_w.dumps(TINY))
+    out = folder / "out"
+    assert main(["tune", "--config", str(path), "--out", str(out)]) == 0
+    return out, json.loads((out / "tuning_report.json").read_text())
+
+
+def _all_gains_loss(problem, batch):
+    """The loss as a function of the log of all seven gains (every path, not only s)."""
+
+    def value(log_gains):
+        gains = obs.Gains(**{n: jnp.exp(log_gains[i]) for i, n in enumerate(obs.Gains.names())})
+        return loss(gains, batch, jnp.asarray([1.0, 0.5, 1.0]) / 2.5)
+
+    return value
+
+
+def test_relaxed_loss_gradient_matches_central_differences(problem):
+    batch = problem.training.with_temperature(0.03)
+    value_and_grad = eqx.filter_jit(jax.value_and_grad(_all_gains_loss(problem, batch)))
+    rng = np.random.default_rng(3)
+    centre = np.log([0.005, 0.01, 0.01, 1e-4, 1e-4, 1e-4, 0.01])
+    log_gains = jnp.asarray(centre + rng.normal(0.0, 0.5, 7))
+    _, gradient = value_and_grad(log_gains)
+    h = 1e-4
+    central = []
+    for i in range(7):
+        step = jnp.zeros(7).at[i].set(h)
+        plus, _ = value_and_grad(log_gains + step)
+        minus, _ = value_and_grad(log_gains - step)
+        central.append((plus - minus) / (2 * h))
+    central = np.asarray(central)
+    gradient = np.asarray(gradient)
+    assert np.all(np.isfinite(gradient))
+    assert np.abs(gradient).max() > 1e-3
+    np.testing.assert_allclose(gradient, central, rtol=1e-4, atol=1e-6 * np.abs(gradient).max())
+
+
+def test_relaxed_loss_tends_to_exact_loss(problem):
+    exact = search.exact_losses(problem, [[0.6]])[0]
+    # A relaxed evaluation of the same point, through the same parametrisation.
+    gains = problem.parametrisation.gains_from_unit(jnp.asarray([0.6]))
+    relaxed = eqx.filter_jit(lambda g, b: loss(g, b, problem.weights))
+    near = float(relaxed(gains, problem.training.with_temperature(1e-6)))
+    assert abs(near - exact) < 1e-8 * abs(exact)
+
+
+def _update_cases(n: int, seed: int = 0):
+    """n random single updates: four rays from near the origin towards a 0.1 m cube at
+    0.5 m, measured against the true cube and predicted against a perturbed estimate."""
+    rng = np.random.default_rng(seed)
+    target = cube(1.0)
+    true_pose = make_pose(so3_exp(jnp.asarray([0.3, -0.5, 0.7])), jnp.asarray([0.5, 0.0, 0.0]))
+    cases = []
+    for _ in range(n):
+        estimate = make_pose(
+            so3_exp(jnp.asarray(rng.normal(0, 0.1, 3))) @ true_pose[:3, :3],
+            true_pose[:3, 3] + jnp.asarray(rng.normal(0, 0.005, 3)),
+        )
+        centre = rng.normal(0, 0.06, 2)
+        angles = centre + rng.normal(0, 0.01, (4, 2))
+        directions = np.stack([np.ones(4), angles[:, 0], angles[:, 1]], axis=1)
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        cases.append((estimate, directions))
+    poses = jnp.stack([c[0] for c in cases])
+    directions = jnp.asarray(np.stack([c[1] for c in cases]))
+    origins = jnp.zeros_like(directions)
+    # Measured: the true cube, s = 0.1.
+    body = jnp.einsum("ji,nrj->nri", true_pose[:3, :3], origins - true_pose[:3, 3])
+    body_d = jnp.einsum("ji,nrj->nri", true_pose[:3, :3], directions)
+    measured = raycast(body, body_d, 0.1 * target.vertices, target.triangles).range
+    return poses, origins, directions, measured
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_relaxed_update_tends_to_exact_update(seed):
+    poses, origins, directions, measured = _update_cases(256, seed)
+    target = cube(1.0)
+    size = jnp.asarray(0.12)
+    dt = 1e-4
+    gains = obs.Gains(R=0.05, omega=0.1, alpha=0.1, p=0.01, v=0.01, a=0.01, s=0.05)
+
+    def run(temperature):
+        config = obs.ObserverConfig(
+            target=target, dt=dt, n_scans=16, relaxation_temperature=temperature
+        )
+
+        def one(pose, origin, direction, measured_ranges):
+            state = obs.RigidState(S=pose, T=jnp.zeros(6), W=jnp.zeros(6))
+            predicted = obs.predict_ranges(pose, size, origin, direction, target)
+            inputs = obs.UpdateInputs(
+                step=jnp.asarray(5, jnp.int32),
+                active=jnp.asarray(True),
+                origins=origin,
+                directions=direction,
+                measured=measured_ranges,
+                in_view=jnp.ones(4, bool),
+            )
+            new, new_size = obs.update(
+                obs.propagate(state, 1, dt), size, inputs, predicted, config, gains
+            )
+            return jnp.concatenate([new.S.reshape(-1), new.T, new.W, new_size[None]])
+
+        return np.asarray(jax.jit(jax.vmap(one))(poses, origins, directions, measured))
+
+    exact = run(None)
+    errors = []
+    for temperature in (1e-2, 1e-6):
+        errors.append(np.abs(run(temperature) - exact).max(axis=1))
+    means = [e.mean() for e in errors]
+    assert all(a > b for a, b in zip(means, means[1:], strict=False)), means
+    # At T = 1e-6 only cases within ~1e-6 of a switch may still differ.
+    assert np.mean(errors[-1] > 1e-9) < 0.02
+
+
+def test_soft_hits_presence_and_range():
+    target = cube(1.0)
+    cast = jax.jit(lambda o, d: raycast(o, d, target.vertices, target.triangles))
+    soft = jax.jit(lambda o, d, scale: soft_hits(o, d, target.vertices, target.triangles, scale))
+    # Head-on (one face): presence 1 from a length scale inside the silhouette, 0 from one
+    # outside, 1/2 on it; near_range is the range where the ray hits.
+    y = np.linspace(-0.8, 0.8, 33)
+    origins = jnp.asarray(np.stack([np.full_like(y, -2.0), y, np.full_like(y, 0.1)], 1))
+    direction = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0]), origins.shape)
+    hits = cast(origins, direction)
+    result = soft(origins, direction, 0.05)
+    presence = np.asarray(result.presence)
+    inside = np.abs(y) < 0.45
+    np.testing.assert_array_equal(presence[inside], 1.0)
+    np.testing.assert_array_equal(presence[np.abs(y) > 0.55], 0.0)
+    np.testing.assert_allclose(presence[np.isclose(np.abs(y), 0.5)], 0.5)
+    np.testing.assert_allclose(
+        np.asarray(result.near_range)[inside], np.asarray(hits.range)[inside]
+    )
+    # An oblique view (three faces, so edges between visible faces cross the silhouette):
+    # the hit indicator as the scale goes to 0, and a finite gradient.
+    rng = np.random.default_rng(0)
+    o = jnp.asarray(np.column_stack([np.full(400, -2.0), rng.uniform(-1, 1, (400, 2))]))
+    d = jnp.broadcast_to(jnp.asarray([1.0, 0.35, 0.25]), o.shape)
+    hit = np.asarray(cast(o, d).hit)
+    np.testing.assert_array_equal(np.asarray(soft(o, d, 1e-9).presence), hit.astype(float))
+    grad = jax.jit(jax.grad(lambda x: soft(o + x, d, 0.05).presence.sum()))
+    assert np.all(np.isfinite(np.asarray(grad(jnp.zeros(3)))))
+    np.testing.assert_allclose(
+        np.asarray(smooth_step(jnp.asarray([-2.0, -1, 0, 1, 2]))), [0, 0, 0.5, 1, 1]
+    )
+
+
+def test_relaxation_temperature_validation():
+    target = cube(1.0)
+    with pytest.raises(ValueError, match="relaxation_temperature"):
+        obs.ObserverConfig(target=target, dt=1e-3, n_scans=16, relaxation_temperature=0.0)
+    with pytest.raises(ValueError, match="relaxation_temperature.*predictions"):
+        obs.ObserverConfig(
+            target=target, dt=1e-3, n_scans=16, relaxation_temperature=0.1, predictions="stored"
+        )
+    dent = Mesh(
+        vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.2, 0.2, -1.0]],
+        triangles=[[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3], [0, 1, 4]],
+        name="dent",
+    )
+    with pytest.raises(ValueError, match="convex"):
+        obs.ObserverConfig(target=dent, dt=1e-3, n_scans=16, relaxation_temperature=0.1)
+
+
+def test_tuning_finds_the_best_size_gain(problem, tuned):
+    _, report = tuned
+    # The exact loss on a log grid of s over the bounds (batches of `population`, the shape
+    # the tuners' own evaluations use).
+    grid = np.linspace(0.0, 1.0, 24)
+    values = np.concatenate(
+        [search.exact_losses(problem, grid[i : i + 8, None]) for i in range(0, 24, 8)]
+    )
+    best = int(np.argmin(values))
+    assert 0 < best < len(grid) - 1, "the optimum must be inside the bounds"
+    s_best = float(np.exp(np.log(1e-4) + grid[best] * np.log(0.05 / 1e-4)))
+    s_tuned = report["gains"]["tuned"]["s"]
+    spacing = np.log(0.05 / 1e-4) / (len(grid) - 1)
+    assert abs(np.log(s_tuned / s_best)) < 1.5 * spacing
+    assert report["training_loss"]["tuned"] <= 1.02 * values[best]
+    assert report["training_loss"]["tuned"] < 0.5 * report["training_loss"]["default"]
+
+
+def test_tune_cli_writes_outputs_and_report(tuned):
+    out, report = tuned
+    for name in ("tuned_gains.toml", "tuning_report.json", "loss.png"):
+        assert (out / name).stat().st_size > 0
+    for key in REPORT_KEYS:
+        assert key in report
+    assert set(report["settling_time_s"]) == {"default", "tuned", "random_search", "cmaes"}
+    assert report["best_method"] in report["settling_time_s"]
+    assert report["conclusion"]
+    budget = report["budget_training_batch_simulations"]
+    for used in report["training_batch_simulations_used"].values():
+        assert used <= budget
+    # A gradient counts as three simulations.
+    steps = [h for h in report["history"]["gradient"] if h["kind"] == "relaxed"]
+    exact = [h for h in report["history"]["gradient"] if h["kind"] == "exact"]
+    assert report["training_batch_simulations_used"]["tuned"] == 3 * len(steps) + len(exact)
+
+
+def test_frozen_gains_stay_unchanged(tuned):
+    _, report = tuned
+    default, result = report["gains"]["default"], report["gains"]["tuned"]
+    for name in ("R", "omega", "alpha", "p", "v", "a"):
+        assert result[name] == default[name]
+        assert report["gains"]["cmaes"][name] == default[name]
+        assert report["gains"]["random_search"][name] == default[name]
+    assert result["s"] != default["s"]
+
+
+def test_tuned_gains_toml_round_trips_into_simulate(tuned, problem):
+    out, report = tuned
+    section = config_lib.gains_from_toml(out / "tuned_gains.toml")
+    config = tuning_config_from_dict(copy.deepcopy(TINY))
+    scenario, gains = config_lib.build(dataclasses.replace(config.simulation, gains=section))
+    assert gains.to_dict() == report["gains"]["tuned"]
+    # The loaded gains reproduce the tuned training loss through `simulate`.
+    group = problem.training.groups[0]
+    errors = []
+    for i in range(int(group.measured.shape[0])):
+        member = eqx.tree_at(
+            lambda s: (s.key, s.initial_error),
+            scenario,
+            (group.keys[i], jax.tree.map(lambda x, i=i: x[i], group.initial_errors)),
+        )
+        summary = sim.simulate(member, gains, save="summary").summary
+        errors.append(float(summary.mean_size_error) / float(group.normaliser[i, 2]))
+    np.testing.assert_allclose(np.mean(errors), report["training_loss"]["tuned"], rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d["gains"].update(bounds={}), r"\[gains\] bounds\.s"),
+        (lambda d: d["gains"].update(bounds={"s": [0.1, 0.01]}), r"\[gains\] bounds\.s"),
+        (lambda d: d["gains"].update(tune=["s", "x"]), r"\[gains\] tune"),
+        (lambda d: d["gains"].update(frozen=["s"]), r"\[gains\] tune"),
+        (lambda d: d["method"].update(budgett=3), r"unknown key \[method\] budgett"),
+        (lambda d: d["method"].update(budget=4), r"\[method\] budget"),
+        (lambda d: d["method"].update(temperatures=[0.01, 0.1]), r"\[method\] temperatures"),
+        (lambda d: d["method"].update(name="simplex"), r"\[method\] name"),
+        (lambda d: d["heldout"].update(seed=0), r"\[heldout\] seed"),
+        (lambda d: d["scenarios"].update(size=[0.3, 0.1]), r"\[scenarios\] size"),
+        (
+            lambda d: d["scenarios"].update(motions=[{"kind": "spin"}]),
+            r"motions\[0\].*\[motion\] kind",
+        ),
+        (
+            lambda d: d["simulation"]["run"].update(duration=-1.0),
+            r"\[simulation\] \[run\] duration",
+        ),
+        (
+            lambda d: d["simulation"]["observer"].update(variant="robust"),
+            r"\[simulation.observer\] variant",
+        ),
+        (lambda d: d.update(extra={}), r"unknown section \[extra\]"),
+    ],
+)
+def test_bad_tuning_config_names_the_key(change, message):
+    data = copy.deepcopy(TINY)
+    change(data)
+    with pytest.raises(ValueError, match=message):
+        tuning_config_from_dict(data)
+
+
+def test_tune_cli_rejects_bad_config(tmp_path, capsys):
+    from jaxscan.cli import main
+
+    data = copy.deepcopy(TINY)
+    data["loss"]["size"] = -1.0
+    path = tmp_path / "bad.toml"
+    path.write_text(tomli_w.dumps(data))
+    assert main(["tune", "--config", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "[loss] size" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_default_tuning_config_is_valid():
+    config = load_tuning_config()
+    assert config.tuned == obs.Gains.names()
+    assert config.training.per_motion * len(config.motions) == 64
+    assert config.heldout.seed != config.training.seed
+    assert config.simulation.observer.variant == "thesis"

@@ -1,0 +1,255 @@
+"""The tuners, each with a budget counted in simulations of the training batch.
+
+One *simulation* is one evaluation of the loss over the whole training batch (each of its
+scenarios simulated once); a gradient evaluation counts as 3 (the convention of issue 6; in
+wall time a relaxed gradient costs more, see `wall_time_by_method_s` in the report). All
+three tuners spend at most `[method] budget`:
+
+- `tune_gradient`: the relaxed loss (`ObserverConfig.relaxation_temperature`) minimised by
+  an optimistix minimiser (`optimistix.BFGS`, or `optimistix.OptaxMinimiser(optax.adam)`
+  for noisy losses) on theta = logit(u) (`tuning.problem`), one stage per temperature of
+  the schedule, each warm-started from the previous one's best point. Every solver step
+  evaluates the loss and its gradient once (3). A stage ends when the solver converges, when
+  8 steps in a row fail to improve its best loss (the budget left goes to the later
+  stages), or when its share of the budget is spent. The exact (unrelaxed) loss of the
+  start and of each stage's best point is evaluated (1 each) and the best of them under
+  the *exact* loss is the result, so it is never worse on the training batch than the
+  start.
+- `tune_random`: u uniform in the box, evaluated in batches of `[method] population`.
+- `tune_cmaes`: CMA-ES (evosax) on u, mean starting at the initial gains, one batched
+  simulation of the population a generation; candidates are clipped into the box.
+
+Each returns a `TuneResult` with the best u, its exact training loss, the simulations used
+and a history for the loss plot.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+from tuning.config import TuningConfig
+from tuning.problem import Problem, loss, losses_from_summaries, population_summaries
+
+
+@dataclass
+class TuneResult:
+    """The outcome of one tuner.
+
+    Arguments:
+        method: "gradient", "random" or "cmaes".
+        unit: (k,) the best point u of the box.
+        training_loss: its exact loss on the training batch.
+        simulations: training-batch simulations used (a gradient counts 3).
+        wall_time_s: seconds spent, compilation included.
+        history: dicts with `simulations` (used so far), `loss`, `kind` ("relaxed",
+            "exact", "candidate", "best") and, for the gradient tuner, `temperature`.
+    """
+
+    method: str
+    unit: np.ndarray
+    training_loss: float
+    simulations: int
+    wall_time_s: float
+    history: list[dict] = field(default_factory=list)
+
+
+def _finite_or_inf(values) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    return np.where(np.isfinite(values), values, np.inf)
+
+
+def exact_losses(problem: Problem, units, batch=None) -> np.ndarray:
+    """Exact losses at the points u (P, k) on `batch` (default the training batch), as one
+    batched simulation of P x N scenarios; NaN and inf read as inf."""
+    batch = (problem.training if batch is None else batch).with_temperature(None)
+    units = jnp.asarray(np.atleast_2d(units), problem.dtype)
+    gains = jax.vmap(problem.parametrisation.gains_from_unit)(units)
+    summary = population_summaries(gains, batch)
+    return _finite_or_inf(losses_from_summaries(summary, batch, problem.weights))
+
+
+# Solver steps without a 1e-4 relative improvement of the stage's best loss that end it.
+_PATIENCE = 8
+
+
+def _solver(config: TuningConfig):
+    method = config.method
+    if method.optimiser == "bfgs":
+        return optx.BFGS(rtol=1e-5, atol=1e-7)
+    return optx.OptaxMinimiser(optax.adam(method.learning_rate), rtol=1e-7, atol=1e-9)
+
+
+def tune_gradient(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+    """The gradient tuner (module doc)."""
+    start = time.perf_counter()
+    method = config.method
+    parametrisation = problem.parametrisation
+    budget = method.budget
+    theta = jnp.asarray(parametrisation.theta_of(config.initial), problem.dtype)
+    history: list[dict] = []
+    used = 1
+    start_loss = float(exact_losses(problem, jax.nn.sigmoid(theta))[0])
+    history.append({"simulations": used, "loss": start_loss, "kind": "exact"})
+    candidates = [(start_loss, np.asarray(jax.nn.sigmoid(theta)))]
+    log(f"gradient: start, exact training loss {start_loss:.4f}")
+    stages = method.temperatures or (None,)
+    solver = _solver(config)
+    for index, temperature in enumerate(stages):
+        steps = ((budget - used) // (len(stages) - index) - 1) // 3
+        if steps < 1:
+            break
+        batch = problem.training.with_temperature(temperature)
+        evaluations: list[tuple[float, np.ndarray]] = []
+
+        def record(theta_value, value, evaluations=evaluations):
+            evaluations.append((float(value), np.asarray(theta_value)))
+
+        def fn(theta, batch):
+            value = loss(parametrisation.gains(theta), batch, problem.weights)
+            jax.debug.callback(record, theta, value)
+            return value, None
+
+        f_struct = jax.ShapeDtypeStruct((), problem.dtype)
+        state = solver.init(fn, theta, batch, {}, f_struct, None, frozenset())
+        step = eqx.filter_jit(
+            lambda theta, state, batch, fn=fn: solver.step(fn, theta, batch, {}, state, frozenset())
+        )
+        terminate = eqx.filter_jit(
+            lambda theta, state, batch, fn=fn: solver.terminate(
+                fn, theta, batch, {}, state, frozenset()
+            )[0]
+        )
+        stage_start = time.perf_counter()
+        stage_best, stale = np.inf, 0
+        for _ in range(steps):
+            theta, state, _ = step(theta, state, batch)
+            jax.block_until_ready(theta)
+            used += 3
+            value = evaluations[-1][0] if evaluations else float("nan")
+            if value < stage_best * (1 - 1e-4):
+                stage_best, stale = value, 0
+            else:
+                stale += 1
+            history.append(
+                {
+                    "simulations": used,
+                    "loss": value,
+                    "kind": "relaxed" if temperature is not None else "gradient",
+                    "temperature": temperature,
+                }
+            )
+            # Converged, or stuck (the line search finds no descent: on these losses the
+            # local gradient can be dominated by fine-scale structure): the rest of the
+            # budget goes to the next stages.
+            if bool(terminate(theta, state, batch)) or stale >= _PATIENCE:
+                break
+        finite = [(v, t) for v, t in evaluations if np.isfinite(v)]
+        best_theta = min(finite, key=lambda e: e[0])[1] if finite else np.asarray(theta)
+        unit = np.asarray(jax.nn.sigmoid(jnp.asarray(best_theta)))
+        exact = float(exact_losses(problem, unit)[0])
+        used += 1
+        history.append(
+            {"simulations": used, "loss": exact, "kind": "exact", "temperature": temperature}
+        )
+        candidates.append((exact, unit))
+        log(
+            f"gradient: temperature {temperature}, {len(evaluations)} gradients in "
+            f"{time.perf_counter() - stage_start:.1f} s, best relaxed loss "
+            f"{min((v for v, _ in finite), default=float('nan')):.4f}, exact {exact:.4f}"
+        )
+        # The next stage starts from this stage's best point.
+        theta = jnp.asarray(best_theta, problem.dtype)
+    best_loss, best_unit = min(candidates, key=lambda c: c[0])
+    return TuneResult(
+        method="gradient",
+        unit=best_unit,
+        training_loss=best_loss,
+        simulations=used,
+        wall_time_s=time.perf_counter() - start,
+        history=history,
+    )
+
+
+def tune_random(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+    """Random search: `budget` points uniform in the log-space box (module doc)."""
+    start = time.perf_counter()
+    method = config.method
+    k = len(config.tuned)
+    rng = np.random.default_rng(method.seed)
+    units = rng.uniform(size=(method.budget, k))
+    losses, history = [], []
+    best = np.inf
+    for first in range(0, method.budget, method.population):
+        chunk = units[first : first + method.population]
+        values = exact_losses(problem, chunk)
+        for offset, value in enumerate(values):
+            best = min(best, float(value))
+            history.append(
+                {"simulations": first + offset + 1, "loss": float(value), "kind": "candidate"}
+            )
+            history.append({"simulations": first + offset + 1, "loss": best, "kind": "best"})
+        losses.extend(values.tolist())
+    index = int(np.argmin(losses))
+    log(f"random search: {method.budget} points, best training loss {losses[index]:.4f}")
+    return TuneResult(
+        method="random",
+        unit=units[index],
+        training_loss=float(losses[index]),
+        simulations=method.budget,
+        wall_time_s=time.perf_counter() - start,
+        history=history,
+    )
+
+
+def tune_cmaes(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+    """CMA-ES (evosax) on the log-space box (module doc)."""
+    from evosax.algorithms import CMA_ES
+
+    start = time.perf_counter()
+    method = config.method
+    k = len(config.tuned)
+    population = method.population
+    mean = jnp.asarray(problem.parametrisation.unit_of(config.initial), jnp.float32)
+    strategy = CMA_ES(population_size=population, solution=jnp.zeros(k, jnp.float32))
+    params = strategy.default_params.replace(std_init=jnp.asarray(method.cmaes_sigma))
+    key = jax.random.key(method.seed)
+    key, init_key = jax.random.split(key)
+    state = strategy.init(init_key, mean, params)
+    best_loss, best_unit, used, history = np.inf, np.asarray(mean), 0, []
+    for _ in range(method.budget // population):
+        key, ask_key, tell_key = jax.random.split(key, 3)
+        candidates, state = strategy.ask(ask_key, state, params)
+        clipped = np.clip(np.asarray(candidates, dtype=np.float64), 0.0, 1.0)
+        values = exact_losses(problem, clipped)
+        for offset, value in enumerate(values):
+            history.append(
+                {"simulations": used + offset + 1, "loss": float(value), "kind": "candidate"}
+            )
+        used += population
+        index = int(np.argmin(values))
+        if values[index] < best_loss:
+            best_loss, best_unit = float(values[index]), clipped[index]
+        history.append({"simulations": used, "loss": best_loss, "kind": "best"})
+        # evosax minimises; a diverged candidate (inf) is ranked last.
+        fitness = jnp.asarray(np.minimum(values, 1e30), jnp.float32)
+        state, _ = strategy.tell(tell_key, candidates, fitness, state, params)
+    log(f"CMA-ES: {used // population} generations of {population}, best {best_loss:.4f}")
+    return TuneResult(
+        method="cmaes",
+        unit=best_unit,
+        training_loss=best_loss,
+        simulations=used,
+        wall_time_s=time.perf_counter() - start,
+        history=history,
+    )
+
+
+TUNERS = {"gradient": tune_gradient, "random": tune_random, "cmaes": tune_cmaes}
