@@ -130,11 +130,12 @@ ROWS = (
         "sawtooth 1.8-7.9 deg, mean 4.9 deg",
         gain_overrides={
             "thesis": {"omega": 0.0},
-            "robust": {"R": 0.05, "omega": 0.01},
+            "robust": {"omega": 0.01},
             "gauss_newton": {"omega": 0.1},
         },
-        # A moving target: a short window (about 4 revolutions) keeps the lag small.
-        observer_overrides={"robust": {"window_size": 128}, "gauss_newton": {"window_size": 128}},
+        # A moving target: for Gauss-Newton a short window (about 4 revolutions) keeps the
+        # lag small; robust measures the twist from its window's plane rates (full window).
+        observer_overrides={"gauss_newton": {"window_size": 128}},
     ),
     Row(
         "orientation_size_strong_gains",
@@ -209,13 +210,13 @@ COMPARISON_MOTIONS = {
     "translating": {"kind": "twist", "twist": TRANSLATION_5MM_S},
 }
 COMPARISON_DURATION = 3.0
-# Pose and size through the screw for every observer; the EKF also estimates the twist (its
-# constant-velocity model). Twist paths for robust and Gauss-Newton were measured unstable
-# with pose and size corrected together (first run of this table: robust 30-40 deg, Gauss-
-# Newton diverged, also on the stationary cube), so they are off here.
+# Pose and size through the screw for every observer; the EKF (its constant-velocity model)
+# and robust (its plane rates, `robust.fit_rates`) also estimate the twist. Gauss-Newton's
+# twist parameters were measured unstable with pose and size corrected together (diverged,
+# also on the stationary cube), so its twist path is off here, like the thesis's.
 COMPARISON_GAINS = {
     "thesis": {"R": 0.005, "p": 0.0005, "s": 0.003, "omega": 0.0, "v": 0.0},
-    "robust": {"R": 0.02, "p": 0.02, "s": 0.02, "omega": 0.0, "v": 0.0},
+    "robust": {"R": 0.02, "p": 0.02, "s": 0.02, "omega": 0.01, "v": 0.01},
     "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.0, "v": 0.0},
     "ekf": {"R": 1.0, "p": 1.0, "s": 1.0, "omega": 1.0, "v": 1.0},
 }
@@ -223,7 +224,7 @@ COMPARISON_GAINS = {
 
 def comparison_config(faces: int, motion: str, variant: str) -> config_lib.SimulationConfig:
     """Issue 9's comparison case: noise, from 20 deg, 2 cm, +30 %, the observer not told the
-    motion; moving cases use windows of 128 rays (robust, Gauss-Newton)."""
+    motion; Gauss-Newton uses a window of 128 rays on moving cases."""
     data = _base(
         faces=faces,
         motion=COMPARISON_MOTIONS[motion],
@@ -234,7 +235,7 @@ def comparison_config(faces: int, motion: str, variant: str) -> config_lib.Simul
     data["observer"] = {"variant": variant}
     if variant == "thesis":
         data["observer"]["bias_compensation"] = False
-    if motion != "stationary" and variant in ("robust", "gauss_newton"):
+    if motion != "stationary" and variant == "gauss_newton":
         data["observer"]["window_size"] = 128
     gains = {"alpha": 0.0, "a": 0.0, **COMPARISON_GAINS[variant]}
     data["gains"] = gains
@@ -315,8 +316,8 @@ def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
         "## Issue 9: thesis / robust / Gauss-Newton / EKF / ICP",
         "",
         f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
-        "corrected through the screw, the motion unknown to the observers (only the EKF also "
-        "estimates the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
+        "corrected through the screw, the motion unknown to the observers (the EKF and robust "
+        "also estimate the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
         "along body y. "
         "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
         "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "

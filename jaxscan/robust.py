@@ -29,8 +29,8 @@ changes what the corrections are computed from:
   predicted normal into its fitted one, in least squares, solves
   sum_f w_f (I - n_f n_f^T) theta = sum_f w_f n_f x m_f (w_f: the face's point count; one
   face leaves the rotation about its normal unobserved, and the damping keeps it at 0).
-  R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), omega += omega_gain theta,
-  alpha += alpha_gain theta. The pi/4 rule of eq. 4.27 (`ObserverConfig.quarter_pi_rule`)
+  R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), alpha += alpha_gain theta.
+  The pi/4 rule of eq. 4.27 (`ObserverConfig.quarter_pi_rule`)
   applies per face: a fitted normal more than 45 deg from its predicted one flips that
   face's correction. With least-squares normals this only fires for large errors, where it
   turns the estimate towards the nearest symmetric equivalent, as the thesis intends; with
@@ -41,8 +41,8 @@ changes what the corrections are computed from:
   measured plane offset by e_f = n_f . dp + h_f ds (h_f = d offset / d s, the derivative of
   the range model with respect to size per unit of n_f . d; replaces the case-dependent signs
   of eq. 4.37/4.38). (dp, ds) solve the weighted least squares over faces, with the frozen
-  ones (zero gains) left out. p += p_gain R dp, v += v_gain dp, a += a_gain dp,
-  s += s_gain ds. With three faces seen from one side, position along their common diagonal
+  ones (zero gains) left out. p += p_gain R dp, a += a_gain dp, s += s_gain ds.
+  With three faces seen from one side, position along their common diagonal
   and size are not separable from planes alone (a larger cube moved away fits the same
   planes), and with one face its lateral position is not observed at all; the **silhouette
   rows** separate them: where the scan line leaves the target between two mirror steps
@@ -51,6 +51,20 @@ changes what the corrections are computed from:
   respect to (dp, ds) is exact (`jax.jacfwd` of the chord, 12 planes, no ray cast). Plane
   rows are weighted by point count / `range_sigma`^2, silhouette rows by 1 / `edge_sigma`^2
   with Cauchy weights of 3 `edge_sigma`.
+- **Twist from plane rates.** The window's rays were put into {B} with the estimated twist,
+  so if that twist is off by (omega_e, v_e) (body frame), each face's fitted plane still moves
+  across the window: its normal turns at omega_e x n and its offset from the {B} origin
+  changes at n . v_e (first order). `fit_rates` fits every face's plane as a linear function
+  of time (tilt, tilt rate, offset, offset rate; the rates damped below `rate_time` of time
+  spread), and (omega_e, v_e) solve the same kind of least squares as the orientation and
+  position (`_twist_error`): omega += omega_gain omega_e, v += v_gain v_e. The thesis's
+  twist paths integrate the pose correction instead (omega += gain theta), which with a
+  window that lags its target was measured fragile (issue 8: 1.07-1.7 deg on a cube rotating
+  at 10 deg/s, some runs diverging); measuring the rate makes the twist path a plain
+  first-order loop. While the estimate does not yet fit its window (faces sliding into place
+  after a large initial error) plane rates measure that, not the target's motion, so the
+  twist correction is gated by the update's own misfit (`twist_gate_angle`,
+  `twist_gate_length`).
 - **A size floor**: s >= `ObserverConfig.min_size` if set, else `RobustOptions.min_size`.
 
 Gains are fractions of the least-squares correction applied per update: 1 applies all of it;
@@ -83,6 +97,13 @@ class RobustOptions(eqx.Module):
         edges: add the silhouette rows to the position/size least squares.
         range_sigma: m, the sigma of one measured point along its face's normal.
         edge_sigma: m, the sigma of a silhouette chord (see `faces.chord`).
+        rate_time: s; the window's time spread below which a face's tilt and offset rates
+            (the twist paths' measurement) are damped towards 0.
+        twist_gate_angle, twist_gate_length: rad, m; the twist paths act only once the
+            estimate fits its window: their correction is scaled by
+            exp(-(|theta| / angle)^2 - (|dp|^2 + ds^2) / length^2), theta, dp, ds the
+            update's full orientation, position and size corrections. Before that, plane
+            rates measure faces still sliding into place, not the target's motion.
     """
 
     min_face_points: int = eqx.field(default=6, static=True)
@@ -93,13 +114,25 @@ class RobustOptions(eqx.Module):
     edges: bool = eqx.field(default=True, static=True)
     range_sigma: float = eqx.field(default=0.002, static=True)
     edge_sigma: float = eqx.field(default=0.004, static=True)
+    rate_time: float = eqx.field(default=0.1, static=True)
+    twist_gate_angle: float = eqx.field(default=0.02, static=True)
+    twist_gate_length: float = eqx.field(default=0.002, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
             raise ValueError(
                 f"RobustOptions.min_face_points = {self.min_face_points!r}: must be an int >= 3"
             )
-        for name in ("flat_length", "damping", "min_size", "range_sigma", "edge_sigma"):
+        for name in (
+            "flat_length",
+            "damping",
+            "min_size",
+            "range_sigma",
+            "edge_sigma",
+            "rate_time",
+            "twist_gate_angle",
+            "twist_gate_length",
+        ):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"RobustOptions.{name} = {value!r}: must be > 0")
@@ -123,7 +156,8 @@ def options_from_dict(values: dict) -> RobustOptions:
     """RobustOptions from an `[observer_options]` table (unknown keys are errors)."""
     allowed = {"min_face_points": int, "flat_length": float, "outlier_scale": float}
     allowed |= {"damping": float, "min_size": float, "edges": bool}
-    allowed |= {"range_sigma": float, "edge_sigma": float}
+    allowed |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
+    allowed |= {"twist_gate_angle": float, "twist_gate_length": float}
     parsed = {}
     for key, value in values.items():
         if key not in allowed:
@@ -237,12 +271,15 @@ class FacePlanes(eqx.Module):
         centroid: (T,3) weighted centroid of the face's points in {B}, m.
         normal: (T,3) fitted unit normal, the predicted face normal tilted.
         tilt_angle: (T,) angle between fitted and predicted normal, rad.
+        point_weight: (W,T) the weight of each point in each face's final pass (membership
+            times the Cauchy weights).
     """
 
     weight: Float[Array, " T"]
     centroid: Float[Array, "T 3"]
     normal: Float[Array, "T 3"]
     tilt_angle: Float[Array, " T"]
+    point_weight: Float[Array, "W T"]
 
 
 def fit_planes(
@@ -281,13 +318,87 @@ def fit_planes(
         normal = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
         tilt = jnp.arctan(jnp.sqrt(jnp.sum(delta * delta, axis=-1)))
         residual = jnp.einsum("wtk,tk->wt", deviation, normal)
-        return FacePlanes(weight=total, centroid=centroid, normal=normal, tilt_angle=tilt), residual
+        planes = FacePlanes(
+            weight=total, centroid=centroid, normal=normal, tilt_angle=tilt, point_weight=weights
+        )
+        return planes, residual
 
     planes, residual = solve(membership)
     if outlier_scale > 0:
         cauchy = 1.0 / (1.0 + (residual / outlier_scale) ** 2)
         planes, _ = solve(membership * jax.lax.stop_gradient(cauchy))
     return planes
+
+
+class FaceRates(eqx.Module):
+    """How each face's fitted plane moves across the window (the twist paths' measurement).
+
+    Attributes:
+        normal_rate: (T,3) d(normal)/dt in {B}, 1/s, perpendicular to the predicted normal.
+        offset_rate: (T,) d(offset from the {B} origin)/dt, m/s.
+    """
+
+    normal_rate: Float[Array, "T 3"]
+    offset_rate: Float[Array, " T"]
+
+
+def fit_rates(
+    points: Float[Array, "W 3"],
+    times: Float[Array, " W"],
+    planes: FacePlanes,
+    face_normals: Float[Array, "T 3"],
+    flat_length: float,
+    rate_time: float,
+) -> FaceRates:
+    """Fit each face's plane as a linear function of time over the window.
+
+    Per face, with q' = q - c (the plane fit's centroid) and tau = t - (the points' mean
+    time), the plane (n + delta + tau rho) . q' = d0 + tau d1 (delta, rho in the tangent
+    plane of the predicted normal n) is fitted in least squares with the plane fit's point
+    weights: six unknowns, the tilts damped by `flat_length`^2 (as in `fit_planes`), the
+    tilt rates by `flat_length`^2 `rate_time`^2 and the offset rate by `rate_time`^2, so a
+    window with less time spread than `rate_time` measures no rate.
+    The rates come back about the {B} origin: the offset n . x of the moving plane
+    changes at d1 + rho . c.
+
+    Arguments:
+        points: (W,3) points in {B} at their own steps, m.
+        times: (W,) each point's time relative to the update, s (<= 0).
+        planes: `fit_planes`'s result (centroids and point weights).
+        face_normals: (T,3) predicted unit normals.
+        flat_length: m; rate_time: s (see above).
+    """
+    basis = tangent_basis(face_normals)  # (T, 2, 3)
+    dtype = points.dtype
+    weights = planes.point_weight
+    total = jnp.maximum(jnp.sum(weights, axis=0), 1e-12)
+    mean_time = jnp.einsum("wt,w->t", weights, times) / total
+    tau = times[:, None] - mean_time[None, :]  # (W, T)
+    deviation = points[:, None, :] - planes.centroid[None, :, :]  # (W, T, 3)
+    tangent = jnp.einsum("wtk,tjk->wtj", deviation, basis)  # (W, T, 2)
+    ones = jnp.ones_like(tau)
+    features = jnp.concatenate(
+        [tangent, tau[..., None] * tangent, -ones[..., None], -tau[..., None]], axis=-1
+    )  # (W, T, 6)
+    target = -jnp.einsum("wtk,tk->wt", deviation, face_normals)
+    system = jnp.einsum("wt,wti,wtj->tij", weights, features, features) / total[:, None, None]
+    rhs = jnp.einsum("wt,wti,wt->ti", weights, features, target) / total[:, None]
+    tilt_damping = flat_length**2
+    damping = jnp.asarray(
+        [
+            tilt_damping,
+            tilt_damping,
+            tilt_damping * rate_time**2,
+            tilt_damping * rate_time**2,
+            1e-9,
+            rate_time**2,
+        ],
+        dtype,
+    )
+    solution = jnp.linalg.solve(system + jnp.diag(damping), rhs[..., None])[..., 0]
+    normal_rate = jnp.einsum("ti,tik->tk", solution[:, 2:4], basis)
+    offset_rate = solution[:, 5] + jnp.einsum("tk,tk->t", normal_rate, planes.centroid)
+    return FaceRates(normal_rate=normal_rate, offset_rate=offset_rate)
 
 
 def _silhouette_rows(
@@ -321,6 +432,40 @@ def _silhouette_rows(
     cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
     weight = jnp.where(present, jax.lax.stop_gradient(cauchy), 0.0) / options.edge_sigma**2
     return jnp.where(present[:, None], jacobian, 0.0), error, weight
+
+
+def _twist_error(
+    at_step: obs.ObserverState,
+    window: obs.Window,
+    seen: WindowPoints,
+    planes: FacePlanes,
+    faces: Faces,
+    weight: Float[Array, " T"],
+    config: obs.ObserverConfig,
+    options: RobustOptions,
+) -> Float[Array, "6"]:
+    """The body-frame twist error (omega, v) from the faces' plane rates, in least squares.
+
+    A face's normal turns at omega x n and its offset from the {B} origin changes at n . v
+    when the estimated twist is off by (omega, v) (first order). Solved like the orientation
+    and position: sum_f w_f (I - n n^T) omega = sum_f w_f n x n_dot and
+    sum_f w_f n n^T v = sum_f w_f n offset_dot, damped with a floor of `min_face_points`.
+    """
+    dtype = seen.points.dtype
+    times = (window.steps - at_step.step).astype(dtype) * config.dt
+    rates = fit_rates(
+        seen.points, times, planes, faces.normal, options.flat_length, options.rate_time
+    )
+    eye3 = jnp.eye(3, dtype=dtype)
+    outer = faces.normal[:, :, None] * faces.normal[:, None, :]
+    damping = options.damping * (jnp.sum(weight) + options.min_face_points) * eye3
+    turn_matrix = jnp.einsum("t,tij->ij", weight, eye3 - outer) + damping
+    turn = jnp.einsum("t,tk->k", weight, jnp.cross(faces.normal, rates.normal_rate))
+    shift_matrix = jnp.einsum("t,tij->ij", weight, outer) + damping
+    shift = jnp.einsum("t,tk,t->k", weight, faces.normal, rates.offset_rate)
+    return jnp.concatenate(
+        [jnp.linalg.solve(turn_matrix, turn), jnp.linalg.solve(shift_matrix, shift)]
+    )
 
 
 def _gains_like(gains: obs.Gains, dtype) -> obs.Gains:
@@ -395,13 +540,23 @@ def update(
     position_body = solution[:3]
     size_step = solution[3]
 
+    # Twist: the rate at which the fitted planes still move across the window, whose rays
+    # were put into {B} with the estimated motion, is the twist's error (module docstring).
+    twist_error = _twist_error(at_step, inputs.window, seen, planes, faces, weight, config, options)
+    twist_error = jnp.where(jnp.all(jnp.isfinite(twist_error)), twist_error, 0.0)
+    misfit = jnp.sum(theta * theta) / options.twist_gate_angle**2
+    misfit = misfit + jnp.sum(solution * solution) / options.twist_gate_length**2
+    twist_error = jnp.exp(-misfit) * twist_error
+
     propagated = obs.propagate(at_step.estimate, 1, config.dt)
     rotation = propagated.S[:3, :3]
     position = propagated.S[:3, 3]
     new_rotation = rotation @ so3_exp(gains.R * theta)
     new_position = position + gains.p * (rotation @ position_body)
     pose = propagated.S.at[:3, :3].set(new_rotation).at[:3, 3].set(new_position)
-    twist = propagated.T + jnp.concatenate([gains.omega * theta, gains.v * position_body])
+    twist = propagated.T + jnp.concatenate(
+        [gains.omega * twist_error[:3], gains.v * twist_error[3:]]
+    )
     wrench = propagated.W + jnp.concatenate([gains.alpha * theta, gains.a * position_body])
     floor = config.min_size if config.min_size is not None else options.min_size
     new_size = jnp.maximum(at_step.size + gains.s * size_step, floor)

@@ -159,3 +159,55 @@ def test_an_estimate_that_sees_nothing_stays_finite():
     result = sim.simulate(scenario, gains, save="full")
     assert bool(jnp.all(jnp.isfinite(result.history.pose)))
     assert bool(jnp.all(jnp.isfinite(result.history.size)))
+
+
+def test_plane_rates_are_exact_for_a_plane_moving_linearly():
+    # Points of the plane n(t) . q = d(t) with n(t) = n + t n_dot (n_dot perpendicular to n)
+    # and d(t) = d + t d_dot, sampled over a 1 s window: fit_rates recovers n_dot and d_dot.
+    key1, key2 = jax.random.split(jax.random.key(3))
+    count = 400
+    times = -jax.random.uniform(key1, (count,), maxval=1.0)
+    xy = jax.random.uniform(key2, (count, 2), minval=-0.03, maxval=0.03)
+    normal = jnp.array([0.0, 0.0, 1.0])
+    normal_rate = jnp.array([0.002, -0.001, 0.0])
+    offset, offset_rate = 0.05, 0.0004
+    # z from (n + t n_dot) . (x, y, z) = d + t d_dot; first order in t n_dot.
+    z = offset + times * offset_rate - times * (xy @ normal_rate[:2])
+    points = jnp.concatenate([xy, z[:, None]], axis=1)
+    membership = jnp.ones((count, 1))
+    planes = robust.fit_planes(points, membership, normal[None], flat_length=1e-9)
+    rates = robust.fit_rates(points, times, planes, normal[None], 1e-9, rate_time=1e-6)
+    # z is first order in the rate: the fitted plane's normal rate matches to its square.
+    np.testing.assert_allclose(rates.normal_rate[0], normal_rate, atol=1e-8)
+    np.testing.assert_allclose(rates.offset_rate[0], offset_rate, atol=1e-8)
+    # The same points stamped within 0.1 ms (a rate 1e4 times larger), with rate_time = 1 s:
+    # damped to a tiny fraction of what the data say.
+    rates = robust.fit_rates(points, 1e-4 * times, planes, normal[None], 1e-3, rate_time=1.0)
+    assert float(jnp.max(jnp.abs(rates.normal_rate))) < 1e-3 * 1e4 * 0.002
+
+
+@pytest.mark.parametrize(
+    "twist, gains",
+    [
+        # 10 deg/s about body z: the omega path; 5 mm/s along body y: the v path.
+        ([0.0, 0.0, np.deg2rad(10.0), 0.0, 0.0, 0.0], dict(R=0.02, omega=0.02, p=0.0, v=0.0)),
+        ([0.0, 0.0, 0.0, 0.0, 0.005, 0.0], dict(R=0.0, omega=0.0, p=0.02, v=0.02)),
+    ],
+)
+def test_twist_paths_track_a_moving_cube_without_noise(twist, gains):
+    twist = jnp.asarray(twist)
+    scenario = _scenario(duration=2.0, window=1024)
+    # The observer starts at rest (InitialError's twist is absolute, zero): it is not told
+    # the motion.
+    scenario = eqx.tree_at(lambda s: s.motion.T, scenario, twist.astype(scenario.motion.T.dtype))
+    full = obs.Gains(**gains, alpha=0.0, a=0.0, s=0.0)
+    result = sim.simulate(scenario, full, save="summary")
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.05
+    assert float(result.summary.final_position_error) < 2e-4
+    tolerance = 0.02 * float(jnp.max(jnp.abs(twist)))
+    np.testing.assert_allclose(result.final.estimate.T, twist, atol=tolerance)
+    # Without the twist path, the window's lag stays.
+    lagging = dataclasses.replace(full, omega=0.0, v=0.0)
+    result = sim.simulate(scenario, lagging, save="summary")
+    moved = float(jnp.rad2deg(result.summary.final_orientation_error)) > 0.2
+    assert moved or float(result.summary.final_position_error) > 1e-3
