@@ -83,6 +83,14 @@ def _base(faces=3, noise=True, walk=False, motion=None, **error) -> dict[str, An
     }
 
 
+# Pose and size together: a longer window (2048 rays, about 2.2 s). With 2 faces, size rests
+# on the silhouettes, and the cube's left and right edges fall at the same place between two
+# beams every revolution (the beam grid repeats), which biases their mid-rays (measured
+# without noise: +0.57 % size at 1024 rays); the top and bottom edges are crossed at changing
+# heights and unbiased but rare, and 2048 rays hold enough of them (0.16-0.23 % late size on 3
+# noise keys, both observers). The 3-face row uses the same window.
+POSE_SIZE_WINDOW = {"robust": {"window_size": 2048}, "gauss_newton": {"window_size": 2048}}
+
 ROWS = (
     Row(
         "orientation_3faces_noise",
@@ -164,6 +172,7 @@ ROWS = (
             Check("gauss_newton", "late_size_pct", 0.5, text="<= 0.5 %"),
         ),
         "position diverges (110-140 mm)",
+        observer_overrides=POSE_SIZE_WINDOW,
     ),
     Row(
         "pose_size_2faces_noise",
@@ -177,6 +186,7 @@ ROWS = (
             Check("gauss_newton", "late_size_pct", 0.5, text="<= 0.5 %"),
         ),
         "position diverges (110-140 mm)",
+        observer_overrides=POSE_SIZE_WINDOW,
     ),
     Row(
         "orientation_size_3faces_noise",

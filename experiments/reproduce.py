@@ -38,6 +38,7 @@ import numpy as np
 
 from experiments import cases as cases_lib
 from experiments import claims as claims_lib
+from experiments import goals as goals_lib
 from experiments import sweep as sweep_lib
 from jaxscan import config as config_lib
 
@@ -67,21 +68,20 @@ def effective_config(config: config_lib.SimulationConfig, quick: bool):
 
 
 # The robust observer's gains on the paths a thesis case uses (`jaxscan.robust`: fractions of
-# the least-squares correction per update), and its window for a moving target.
+# the least-squares correction per update; its twist paths measure the twist from plane rates).
 ROBUST_GAINS = {"R": 0.02, "omega": 0.01, "alpha": 0.0, "p": 0.02, "v": 0.01, "a": 0.0, "s": 0.02}
-ROBUST_MOVING_WINDOW = 128
 
 
 def robust_counterpart(config: config_lib.SimulationConfig) -> config_lib.SimulationConfig:
     """The same case with the robust observer: variant "robust", bias compensation, its
-    default gains on the paths the thesis case uses (a zero thesis gain stays zero), its
-    default window for a stationary target and `ROBUST_MOVING_WINDOW` for a moving one."""
+    default gains on the paths the thesis case uses (a zero thesis gain stays zero) and its
+    default window (which a moving target needs too: the twist is measured across it)."""
     thesis_gains = config_lib.resolved_gains(config)
     gains = {
         name: ROBUST_GAINS[name] if value != 0 else 0.0 for name, value in thesis_gains.items()
     }
     gains = config_lib.GainsSection(**gains)
-    window = 0 if config.motion.kind == "stationary" else ROBUST_MOVING_WINDOW
+    window = 0
     observer = replace(
         config.observer,
         variant="robust",
@@ -426,6 +426,7 @@ def report_markdown(
     environment: dict[str, Any],
     robust_runs: dict[str, CaseRun] | None = None,
     robust_sweeps: dict[str, Any] | None = None,
+    comparison: list[dict[str, Any]] | None = None,
 ) -> str:
     """REPORT.md: claims, cases, thesis vs robust, figures, sweeps (both observers)."""
     mode = (
@@ -489,6 +490,17 @@ def report_markdown(
         )
     if robust_runs:
         lines += _robust_table(cases, runs, robust_runs)
+    if comparison:
+        scope = "3 faces only (--quick)" if quick else "1, 2 and 3 faces"
+        icp = any(r["method"].startswith("icp") for r in comparison)
+        lines += ["", *goals_lib.comparison_markdown(comparison)]
+        lines += [
+            "",
+            f"Run here: {scope}"
+            + ("" if icp else "; ICP left out (Open3D, the `bench` extra, is not installed)")
+            + ". `python -m experiments.goals` measures the same table with the issue-8/9 "
+            "goal rows.",
+        ]
     lines += ["", "## Figures of the thesis", ""]
     for case in sorted((c for c in cases if c.figure), key=lambda c: _figure_order(c.figure)):
         lines += [f"### Fig. {case.figure}: {case.description} (`{case.name}`)", ""]
@@ -600,6 +612,7 @@ def reproduce(
     config_paths: list[Path] | None = None,
     sweep_config_paths: list[Path] | None = None,
     mesh=None,
+    comparison: bool = True,
 ) -> dict[str, Any]:
     """Run the cases and sweeps, decide the claims, write everything under `out`.
 
@@ -609,6 +622,8 @@ def reproduce(
         config_paths: case files (default: every case file of experiments/configs).
         sweep_config_paths: sweep files (default: the sweep files of experiments/configs).
         mesh: device mesh (default: all devices).
+        comparison: also run issue 9's comparison of every observer (`experiments.goals`;
+            3 faces with `quick`) and add it to REPORT.md.
     Returns:
         dict with "claims" (the claims.json list), "runs" ({name: CaseRun}), "sweeps".
     """
@@ -631,6 +646,10 @@ def reproduce(
     robust_sweeps = run_sweeps(
         out, sweep_paths, quick=quick, mesh=mesh, transform=robust_counterpart, folder="robust"
     )
+    records = None
+    if comparison:
+        _log("issue 9's comparison: every observer (and ICP where Open3D is installed)")
+        records = goals_lib.run_comparison(quick=quick)
     sweeps_and_checks = {**sweeps, "symmetry": check_symmetry()}
     case_records = {name: {"summary": r.summary, "stats": r.stats} for name, r in runs.items()}
     claims = claims_lib.evaluate(case_records, sweeps_and_checks)
@@ -666,6 +685,7 @@ def reproduce(
             environment=environment,
             robust_runs=robust_runs,
             robust_sweeps=robust_sweeps,
+            comparison=records,
         ),
     )
     held = sum(c["holds"] is True for c in claims)
@@ -676,6 +696,7 @@ def reproduce(
         "sweeps": sweeps,
         "robust_runs": robust_runs,
         "robust_sweeps": robust_sweeps,
+        "comparison": records,
     }
 
 

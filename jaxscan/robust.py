@@ -25,39 +25,45 @@ changes what the corrections are computed from:
   does not tilt the normal. A second, reweighted pass (Cauchy weights of scale
   `outlier_scale`) discounts points that belong to a neighbouring face (near edges, with the
   estimate off). The fitted normal's error shrinks like 1/sqrt(points).
-- **Orientation** from all faces at once: the body-frame rotation theta that turns each
-  predicted normal into its fitted one, in least squares, solves
-  sum_f w_f (I - n_f n_f^T) theta = sum_f w_f n_f x m_f (w_f: the face's point count; one
-  face leaves the rotation about its normal unobserved, and the damping keeps it at 0).
-  R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), alpha += alpha_gain theta.
-  The pi/4 rule of eq. 4.27 (`ObserverConfig.quarter_pi_rule`)
-  applies per face: a fitted normal more than 45 deg from its predicted one flips that
-  face's correction. With least-squares normals this only fires for large errors, where it
-  turns the estimate towards the nearest symmetric equivalent, as the thesis intends; with
-  noise it no longer fires at the true pose (the thesis's 3-point normals did, 18% of
-  updates), so it is kept on.
-- **Position and size from the measurement model.** A face's plane at size s is
-  n_f . x = s h_f in {B}; moving the target by dp (in {B}) and growing it by ds moves the
-  measured plane offset by e_f = n_f . dp + h_f ds (h_f = d offset / d s, the derivative of
-  the range model with respect to size per unit of n_f . d; replaces the case-dependent signs
-  of eq. 4.37/4.38). (dp, ds) solve the weighted least squares over faces, with the frozen
-  ones (zero gains) left out. p += p_gain R dp, a += a_gain dp, s += s_gain ds.
-  With three faces seen from one side, position along their common diagonal
-  and size are not separable from planes alone (a larger cube moved away fits the same
-  planes), and with one face its lateral position is not observed at all; the **silhouette
-  rows** separate them: where the scan line leaves the target between two mirror steps
-  (`Window.edge_*`), the estimate's silhouette should pass through the mid-ray, i.e. that
-  ray's chord through the estimated target (`faces.chord`) should be 0. Its Jacobian with
-  respect to (dp, ds) is exact (`jax.jacfwd` of the chord, 12 planes, no ray cast). Plane
-  rows are weighted by point count / `range_sigma`^2, silhouette rows by 1 / `edge_sigma`^2
-  with Cauchy weights of 3 `edge_sigma`.
+- **One least squares for the pose and size.** The correction (theta, dp, ds) (a body-frame
+  rotation, a body-frame translation, a size step; 7 unknowns, frozen ones (zero gains)
+  left out) minimises three kinds of rows, each weighted by its information:
+  - *normals*: the rotation theta should turn each predicted normal n_f into its fitted one
+    m_f, (I - n_f n_f^T) theta = n_f x m_f, weighted by the face's point count x tangent
+    spread / `range_sigma`^2. The pi/4 rule of eq. 4.27 (`ObserverConfig.quarter_pi_rule`)
+    applies per face: a fitted normal more than 45 deg from its predicted one flips that
+    face's row. With least-squares normals this only fires for large errors, where it turns
+    the estimate towards the nearest symmetric equivalent, as the thesis intends; with noise
+    it no longer fires at the true pose (the thesis's 3-point normals did, 18% of updates),
+    so it is kept on.
+  - *plane offsets* (the measurement model): a face's plane at size s is n_f . x = s h_f in
+    {B}; moving the target by dp and growing it by ds moves the measured plane offset by
+    e_f = n_f . dp + h_f ds (h_f = d offset / d s, the derivative of the range model with
+    respect to size per unit of n_f . d; replaces the case-dependent signs of eq.
+    4.37/4.38), weighted by point count / `range_sigma`^2.
+  - *silhouettes*: where the scan line leaves the target between two mirror steps
+    (`Window.edge_*`), the estimate's silhouette should pass through the mid-ray, i.e. that
+    ray's chord through the estimated target (`faces.chord`) should be 0; Jacobian with
+    respect to (theta, dp, ds) exact (`jax.jacfwd` of the chord, 12 planes, no ray cast),
+    weighted by 1 / `edge_sigma`^2 with Cauchy weights of 3 `edge_sigma`. With three faces
+    seen from one side, position along their common diagonal and size are not separable
+    from planes alone (a larger cube moved away fits the same planes); with one face its
+    lateral position and the rotation about its normal are not observed by planes at all:
+    the silhouettes separate and observe them (`silhouette_orientation`; measured on one
+    face with noise from 20 deg, 2 cm: 2.4 deg, 5.9 mm without them in the rotation, 0.2
+    deg, 2.9 mm with).
+  R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), alpha += alpha_gain theta,
+  p += p_gain R dp, a += a_gain dp, s += s_gain ds. The damping (`damping`, relative, with
+  a floor of `min_face_points` points) keeps unobserved directions at 0 and makes an update
+  without points a small step.
 - **Twist from plane rates.** The window's rays were put into {B} with the estimated twist,
   so if that twist is off by (omega_e, v_e) (body frame), each face's fitted plane still moves
   across the window: its normal turns at omega_e x n and its offset from the {B} origin
   changes at n . v_e (first order). `fit_rates` fits every face's plane as a linear function
   of time (tilt, tilt rate, offset, offset rate; the rates damped below `rate_time` of time
-  spread), and (omega_e, v_e) solve the same kind of least squares as the orientation and
-  position (`_twist_error`): omega += omega_gain omega_e, v += v_gain v_e. The thesis's
+  spread), and (omega_e, v_e) solve the same kind of least squares as the pose
+  (`_twist_error`; silhouettes add their rows to v_e): omega += omega_gain omega_e,
+  v += v_gain v_e. The thesis's
   twist paths integrate the pose correction instead (omega += gain theta), which with a
   window that lags its target was measured fragile (issue 8: 1.07-1.7 deg on a cube rotating
   at 10 deg/s, some runs diverging); measuring the rate makes the twist path a plain
@@ -104,6 +110,8 @@ class RobustOptions(eqx.Module):
             exp(-(|theta| / angle)^2 - (|dp|^2 + ds^2) / length^2), theta, dp, ds the
             update's full orientation, position and size corrections. Before that, plane
             rates measure faces still sliding into place, not the target's motion.
+        silhouette_orientation: let the silhouette rows correct the orientation too (they
+            see the rotation about a lone face's normal, which planes cannot).
     """
 
     min_face_points: int = eqx.field(default=6, static=True)
@@ -117,6 +125,7 @@ class RobustOptions(eqx.Module):
     rate_time: float = eqx.field(default=0.1, static=True)
     twist_gate_angle: float = eqx.field(default=0.02, static=True)
     twist_gate_length: float = eqx.field(default=0.002, static=True)
+    silhouette_orientation: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
@@ -158,6 +167,7 @@ def options_from_dict(values: dict) -> RobustOptions:
     allowed |= {"damping": float, "min_size": float, "edges": bool}
     allowed |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
     allowed |= {"twist_gate_angle": float, "twist_gate_length": float}
+    allowed |= {"silhouette_orientation": bool}
     parsed = {}
     for key, value in values.items():
         if key not in allowed:
@@ -273,6 +283,8 @@ class FacePlanes(eqx.Module):
         tilt_angle: (T,) angle between fitted and predicted normal, rad.
         point_weight: (W,T) the weight of each point in each face's final pass (membership
             times the Cauchy weights).
+        spread: (T,) the points' mean squared distance from the centroid per tangent
+            direction, m^2 (what a normal's information grows with).
     """
 
     weight: Float[Array, " T"]
@@ -280,6 +292,7 @@ class FacePlanes(eqx.Module):
     normal: Float[Array, "T 3"]
     tilt_angle: Float[Array, " T"]
     point_weight: Float[Array, "W T"]
+    spread: Float[Array, " T"]
 
 
 def fit_planes(
@@ -311,7 +324,9 @@ def fit_planes(
         along_tangent = jnp.einsum("wtk,tjk->wtj", deviation, basis)
         spread = jnp.einsum("wt,wti,wtj->tij", weights, along_tangent, along_tangent)
         coupling = jnp.einsum("wt,wti,wt->ti", weights, along_tangent, along_normal)
-        spread = spread / safe_total[:, None, None] + flat_length**2 * eye2
+        spread = spread / safe_total[:, None, None]
+        tangent_variance = 0.5 * (spread[:, 0, 0] + spread[:, 1, 1])
+        spread = spread + flat_length**2 * eye2
         coupling = coupling / safe_total[:, None]
         delta = -jnp.linalg.solve(spread, coupling[..., None])[..., 0]  # (T, 2)
         tilted = face_normals + jnp.einsum("ti,tik->tk", delta, basis)
@@ -319,7 +334,12 @@ def fit_planes(
         tilt = jnp.arctan(jnp.sqrt(jnp.sum(delta * delta, axis=-1)))
         residual = jnp.einsum("wtk,tk->wt", deviation, normal)
         planes = FacePlanes(
-            weight=total, centroid=centroid, normal=normal, tilt_angle=tilt, point_weight=weights
+            weight=total,
+            centroid=centroid,
+            normal=normal,
+            tilt_angle=tilt,
+            point_weight=weights,
+            spread=tangent_variance,
         )
         return planes, residual
 
@@ -336,10 +356,12 @@ class FaceRates(eqx.Module):
     Attributes:
         normal_rate: (T,3) d(normal)/dt in {B}, 1/s, perpendicular to the predicted normal.
         offset_rate: (T,) d(offset from the {B} origin)/dt, m/s.
+        time_variance: (T,) the weighted variance of the points' times, s^2.
     """
 
     normal_rate: Float[Array, "T 3"]
     offset_rate: Float[Array, " T"]
+    time_variance: Float[Array, " T"]
 
 
 def fit_rates(
@@ -398,7 +420,8 @@ def fit_rates(
     solution = jnp.linalg.solve(system + jnp.diag(damping), rhs[..., None])[..., 0]
     normal_rate = jnp.einsum("ti,tik->tk", solution[:, 2:4], basis)
     offset_rate = solution[:, 5] + jnp.einsum("tk,tk->t", normal_rate, planes.centroid)
-    return FaceRates(normal_rate=normal_rate, offset_rate=offset_rate)
+    time_variance = jnp.einsum("wt,wt->t", weights, tau * tau) / total
+    return FaceRates(normal_rate=normal_rate, offset_rate=offset_rate, time_variance=time_variance)
 
 
 def _silhouette_rows(
@@ -407,10 +430,12 @@ def _silhouette_rows(
     seen: WindowPoints,
     faces: Faces,
     options: RobustOptions,
+    dt: float,
 ):
-    """Rows of the position/size least squares from the window's silhouette mid-rays: the
-    chord of each through the estimate should be 0 (`faces.chord`); Jacobian with respect to
-    (dp in {B}, ds), residual -chord, Cauchy weights of scale 3 edge sigmas."""
+    """Rows of the pose/size least squares from the window's silhouette mid-rays: the chord
+    of each through the estimate should be 0 (`faces.chord`). Jacobian (E,7) with respect to
+    (theta, dp in {B}, ds) (theta: a body-frame rotation, to first order), residual -chord,
+    Cauchy weights of scale 3 edge sigmas; and each row's time relative to the update, s."""
     origins = jnp.einsum(
         "wji,wej->wei", seen.rotation, window.edge_origins - seen.position[:, None]
     )
@@ -420,18 +445,23 @@ def _silhouette_rows(
     ).reshape(-1)
     origins = origins.reshape(-1, 3)
     directions = directions.reshape(-1, 3)
+    times = jnp.repeat(window.steps - at_step.step, 2).astype(origins.dtype) * dt
 
     def chords(x):
-        # Moving the target by dp is moving the rays by -dp in its frame.
-        return chord(origins - x[:3], directions, faces, at_step.size + x[3])
+        # Rotating the target by theta and moving it by dp is turning and moving the rays the
+        # other way in its frame: exp(-theta^) (o - dp), to first order.
+        moved = origins - x[3:6]
+        turned = moved - jnp.cross(x[:3], moved)
+        turned_directions = directions - jnp.cross(x[:3], directions)
+        return chord(turned, turned_directions, faces, at_step.size + x[6])
 
-    zero = jnp.zeros(4, origins.dtype)
+    zero = jnp.zeros(7, origins.dtype)
     values = chords(zero)
-    jacobian = jax.jacfwd(chords)(zero)  # (E, 4)
+    jacobian = jax.jacfwd(chords)(zero)  # (E, 7)
     error = jnp.where(present, -values, 0.0)
     cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
     weight = jnp.where(present, jax.lax.stop_gradient(cauchy), 0.0) / options.edge_sigma**2
-    return jnp.where(present[:, None], jacobian, 0.0), error, weight
+    return jnp.where(present[:, None], jacobian, 0.0), error, weight, times
 
 
 def _twist_error(
@@ -443,29 +473,54 @@ def _twist_error(
     weight: Float[Array, " T"],
     config: obs.ObserverConfig,
     options: RobustOptions,
+    edges,
+    solution: Float[Array, "7"],
 ) -> Float[Array, "6"]:
     """The body-frame twist error (omega, v) from the faces' plane rates, in least squares.
 
     A face's normal turns at omega x n and its offset from the {B} origin changes at n . v
-    when the estimated twist is off by (omega, v) (first order). Solved like the orientation
-    and position: sum_f w_f (I - n n^T) omega = sum_f w_f n x n_dot and
-    sum_f w_f n n^T v = sum_f w_f n offset_dot, damped with a floor of `min_face_points`.
+    when the estimated twist is off by (omega, v) (first order): rows (I - n n^T) omega =
+    n x n_dot and n . v = offset_dot, weighted by their information (points x time variance
+    (x tangent spread for the normal) / sigma^2). A silhouette row's residual after the
+    update's correction `solution` grows like tau J_p v with its time tau from the rows'
+    mean time (J_p: its position columns). Damped with a floor of `min_face_points` points.
     """
     dtype = seen.points.dtype
     times = (window.steps - at_step.step).astype(dtype) * config.dt
     rates = fit_rates(
         seen.points, times, planes, faces.normal, options.flat_length, options.rate_time
     )
+    sigma2 = options.range_sigma**2
     eye3 = jnp.eye(3, dtype=dtype)
     outer = faces.normal[:, :, None] * faces.normal[:, None, :]
-    damping = options.damping * (jnp.sum(weight) + options.min_face_points) * eye3
-    turn_matrix = jnp.einsum("t,tij->ij", weight, eye3 - outer) + damping
-    turn = jnp.einsum("t,tk->k", weight, jnp.cross(faces.normal, rates.normal_rate))
-    shift_matrix = jnp.einsum("t,tij->ij", weight, outer) + damping
-    shift = jnp.einsum("t,tk,t->k", weight, faces.normal, rates.offset_rate)
-    return jnp.concatenate(
-        [jnp.linalg.solve(turn_matrix, turn), jnp.linalg.solve(shift_matrix, shift)]
+    normal_weight = weight * rates.time_variance * planes.spread / sigma2
+    offset_weight = weight * rates.time_variance / sigma2
+    system = jnp.zeros((6, 6), dtype)
+    system = system.at[:3, :3].set(jnp.einsum("t,tij->ij", normal_weight, eye3 - outer))
+    system = system.at[3:, 3:].set(jnp.einsum("t,tij->ij", offset_weight, outer))
+    rhs = jnp.concatenate(
+        [
+            jnp.einsum("t,tk->k", normal_weight, jnp.cross(faces.normal, rates.normal_rate)),
+            jnp.einsum("t,tk,t->k", offset_weight, faces.normal, rates.offset_rate),
+        ]
     )
+    if edges is not None:
+        jacobian, error, edge_weight, edge_times = edges
+        residual = error - jacobian @ solution
+        mean_time = jnp.sum(edge_weight * edge_times) / jnp.maximum(jnp.sum(edge_weight), 1e-12)
+        tau = edge_times - mean_time
+        # Silhouettes inform v only: their rotation rates were measured to make the
+        # orientation noisier (1 face translating at 5 mm/s: 1.9 deg against 1.2 deg).
+        rate_jacobian = tau[:, None] * jacobian[:, :6]
+        rate_jacobian = rate_jacobian.at[:, :3].set(0.0)
+        system = system + jnp.einsum("e,ei,ej->ij", edge_weight, rate_jacobian, rate_jacobian)
+        rhs = rhs + jnp.einsum("e,ei,e->i", edge_weight, rate_jacobian, residual)
+    total = jnp.sum(weight)
+    mean_spread = jnp.sum(weight * planes.spread) / jnp.maximum(total, 1e-12)
+    mean_spread = jnp.maximum(mean_spread, options.flat_length**2)
+    damping = options.damping * (total + options.min_face_points) * options.rate_time**2 / sigma2
+    scales = jnp.concatenate([jnp.full(3, mean_spread, dtype), jnp.ones(3, dtype)])
+    return jnp.linalg.solve(system + jnp.diag(damping * scales), rhs)
 
 
 def _gains_like(gains: obs.Gains, dtype) -> obs.Gains:
@@ -501,51 +556,76 @@ def update(
     total = jnp.sum(weight)
     eye3 = jnp.eye(3, dtype=dtype)
 
-    # Orientation: sum_f w_f (I - n n^T) theta = sum_f w_f n x m.
+    # Orientation rows: sum_f a_f (I - n n^T) theta = sum_f a_f n x m, a_f the information of
+    # face f's normal (points x tangent spread / sigma^2).
     correction = jnp.cross(faces.normal, planes.normal)
     if config.quarter_pi_rule:
         correction = jnp.where((planes.tilt_angle <= jnp.pi / 4)[:, None], correction, -correction)
     projector = eye3 - faces.normal[:, :, None] * faces.normal[:, None, :]
-    normal_matrix = jnp.einsum("t,tij->ij", weight, projector)
+    sigma2 = options.range_sigma**2
+    normal_weight = weight * planes.spread / sigma2
     # Damping with a floor of `min_face_points` points, so an update without (enough) points
-    # is a small step, not a division by a vanishing matrix.
+    # is a small step, not a division by a vanishing matrix; for the rotation in units of
+    # the faces' mean spread (at least `flat_length`^2).
     floor_weight = total + options.min_face_points
-    normal_matrix = normal_matrix + options.damping * floor_weight * eye3
-    theta = jnp.linalg.solve(normal_matrix, jnp.einsum("t,tk->k", weight, correction))
+    mean_spread = jnp.sum(weight * planes.spread) / jnp.maximum(total, 1e-12)
+    mean_spread = jnp.maximum(mean_spread, options.flat_length**2)
 
-    # Position and size: e_f = n_f . dp + h_f ds, and the silhouette chords.
+    # Position and size rows: e_f = n_f . dp + h_f ds.
     offset_error = jnp.einsum("tk,tk->t", faces.normal, planes.centroid)
     offset_error = offset_error - at_step.size * faces.offset
-    jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
-    row_weight = weight / options.range_sigma**2
-    if options.edges:
-        edge_jacobian, edge_error, edge_weight = _silhouette_rows(
-            at_step, inputs.window, seen, faces, options
-        )
-        jacobian = jnp.concatenate([jacobian, edge_jacobian], axis=0)
-        offset_error = jnp.concatenate([offset_error, edge_error])
-        row_weight = jnp.concatenate([row_weight, edge_weight])
+    offset_jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
+    offset_weight = weight / sigma2
+
+    # One least squares in (theta, dp, ds) (7 unknowns), with the silhouette rows, which
+    # also see the rotation about a lone face's normal.
+    turns = (gains.R != 0) | (gains.alpha != 0) | (gains.omega != 0)
     moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
     grows = gains.s != 0
-    active = jnp.stack([moves, moves, moves, grows]).astype(dtype)
-    jacobian = jacobian * active[None, :]
-    system = jnp.einsum("t,ti,tj->ij", row_weight, jacobian, jacobian)
-    scale = options.damping * floor_weight / options.range_sigma**2
-    system = system + jnp.diag(scale * active + (1.0 - active) + 1e-12)
-    solution = jnp.linalg.solve(system, jnp.einsum("t,ti,t->i", row_weight, jacobian, offset_error))
+    active = jnp.stack([turns] * 3 + [moves] * 3 + [grows]).astype(dtype)
+    system = jnp.zeros((7, 7), dtype)
+    system = system.at[:3, :3].set(jnp.einsum("t,tij->ij", normal_weight, projector))
+    system = system.at[3:, 3:].set(
+        jnp.einsum("t,ti,tj->ij", offset_weight, offset_jacobian, offset_jacobian)
+    )
+    rhs = jnp.concatenate(
+        [
+            jnp.einsum("t,tk->k", normal_weight, correction),
+            jnp.einsum("t,ti,t->i", offset_weight, offset_jacobian, offset_error),
+        ]
+    )
+    edges = None
+    if options.edges:
+        edge_jacobian, edge_error, edge_weight, edge_times = _silhouette_rows(
+            at_step, inputs.window, seen, faces, options, config.dt
+        )
+        if not options.silhouette_orientation:
+            edge_jacobian = edge_jacobian.at[:, :3].set(0.0)
+        edge_jacobian = edge_jacobian * active[None, :]
+        system = system + jnp.einsum("e,ei,ej->ij", edge_weight, edge_jacobian, edge_jacobian)
+        rhs = rhs + jnp.einsum("e,ei,e->i", edge_weight, edge_jacobian, edge_error)
+        edges = (edge_jacobian, edge_error, edge_weight, edge_times)
+    system = system * active[:, None] * active[None, :]
+    rhs = rhs * active
+    damping = options.damping * floor_weight / sigma2
+    scales = jnp.concatenate([jnp.full(3, mean_spread, dtype), jnp.ones(4, dtype)])
+    system = system + jnp.diag(damping * scales * active + (1.0 - active) + 1e-12)
+    solution = jnp.linalg.solve(system, rhs)
     # A non-finite correction (degenerate geometry) leaves the estimate to its prediction.
-    finite = jnp.all(jnp.isfinite(solution)) & jnp.all(jnp.isfinite(theta))
+    finite = jnp.all(jnp.isfinite(solution))
     solution = jnp.where(finite, solution, 0.0)
-    theta = jnp.where(finite, theta, 0.0)
-    position_body = solution[:3]
-    size_step = solution[3]
+    theta = solution[:3]
+    position_body = solution[3:6]
+    size_step = solution[6]
 
-    # Twist: the rate at which the fitted planes still move across the window, whose rays
-    # were put into {B} with the estimated motion, is the twist's error (module docstring).
-    twist_error = _twist_error(at_step, inputs.window, seen, planes, faces, weight, config, options)
+    # Twist: the rate at which the fitted planes (and silhouettes) still move across the
+    # window, whose rays were put into {B} with the estimated motion, is the twist's error.
+    twist_error = _twist_error(
+        at_step, inputs.window, seen, planes, faces, weight, config, options, edges, solution
+    )
     twist_error = jnp.where(jnp.all(jnp.isfinite(twist_error)), twist_error, 0.0)
     misfit = jnp.sum(theta * theta) / options.twist_gate_angle**2
-    misfit = misfit + jnp.sum(solution * solution) / options.twist_gate_length**2
+    misfit = misfit + jnp.sum(solution[3:] ** 2) / options.twist_gate_length**2
     twist_error = jnp.exp(-misfit) * twist_error
 
     propagated = obs.propagate(at_step.estimate, 1, config.dt)

@@ -165,7 +165,11 @@ def test_reproduce_end_to_end_on_small_cases(tmp_path):
     )
     out = tmp_path / "out"
     result = reproduce.reproduce(
-        out, quick=True, config_paths=sorted(config.glob("*.toml")), sweep_config_paths=[]
+        out,
+        quick=True,
+        config_paths=sorted(config.glob("*.toml")),
+        sweep_config_paths=[],
+        comparison=False,
     )
     report = (out / "REPORT.md").read_text()
     assert "| claim | holds |" in report and "orientation_stationary_current" in report

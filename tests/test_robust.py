@@ -65,9 +65,10 @@ def test_exact_initial_estimate_stays_exact_without_noise():
     scenario = _scenario(duration=0.5)
     result = sim.simulate(scenario, save="summary")
     assert result.summary.n_updates > 50
-    assert float(result.summary.final_orientation_error) < 1e-6
     # The silhouette rows place each edge at the mid-ray between two mirror steps, which is
-    # up to half a step (1.5 mm) off the true silhouette: their mean is nearly, not exactly, 0.
+    # up to half a step (1.5 mm) off the true silhouette: their mean is nearly, not exactly, 0
+    # (for the size and, through the rotation columns, the orientation).
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.1
     assert abs(float(result.summary.final_size_error)) < 1e-3
     # Without them (planes only), the exact estimate is a fixed point to rounding.
     planes_only = dataclasses.replace(scenario.observer, options=robust.RobustOptions(edges=False))
@@ -202,8 +203,9 @@ def test_twist_paths_track_a_moving_cube_without_noise(twist, gains):
     scenario = eqx.tree_at(lambda s: s.motion.T, scenario, twist.astype(scenario.motion.T.dtype))
     full = obs.Gains(**gains, alpha=0.0, a=0.0, s=0.0)
     result = sim.simulate(scenario, full, save="summary")
-    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.05
-    assert float(result.summary.final_position_error) < 2e-4
+    # Silhouette mid-rays are up to half a mirror step off the edge (see above).
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.15
+    assert float(result.summary.final_position_error) < 5e-4
     tolerance = 0.02 * float(jnp.max(jnp.abs(twist)))
     np.testing.assert_allclose(result.final.estimate.T, twist, atol=tolerance)
     # Without the twist path, the window's lag stays.
@@ -211,3 +213,18 @@ def test_twist_paths_track_a_moving_cube_without_noise(twist, gains):
     result = sim.simulate(scenario, lagging, save="summary")
     moved = float(jnp.rad2deg(result.summary.final_orientation_error)) > 0.2
     assert moved or float(result.summary.final_position_error) > 1e-3
+
+
+def test_silhouettes_observe_the_rotation_about_a_lone_faces_normal():
+    # One face head-on (normal along -x in {F}), the estimate turned 8 deg about x: planes
+    # cannot see that rotation; the silhouette rows can.
+    scenario = _scenario(duration=1.5, window=512, rotation=jnp.deg2rad(8.0) * jnp.eye(3)[0])
+    one_face = scenario.motion.S.at[:3, :3].set(jnp.eye(3))
+    scenario = eqx.tree_at(lambda s: s.motion.S, scenario, one_face)
+    gains = obs.Gains(R=0.02, omega=0.0, alpha=0.0, p=0.0, v=0.0, a=0.0, s=0.0)
+    result = sim.simulate(scenario, gains, save="summary")
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.5
+    planes_only = robust.RobustOptions(silhouette_orientation=False)
+    blind = dataclasses.replace(scenario.observer, options=planes_only)
+    result = sim.simulate(dataclasses.replace(scenario, observer=blind), gains, save="summary")
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) > 7.0
