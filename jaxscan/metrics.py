@@ -140,8 +140,33 @@ def orientation_error(
         raise ValueError(
             f"orientation_error: symmetry must have shape (G, 3, 3), got {group.shape}"
         )
-    # (..., 1, 3, 3) @ (G, 3, 3) -> (..., G, 3, 3): 24 tiny products, cheaper than branching.
-    return jnp.min(rotation_angle(rel[..., None, :, :] @ group), axis=-1)
+    # For each g, trace(rel g) and vee(rel g - (rel g)^T) are linear in rel's 9 entries: one
+    # (..., 9) @ (9, 4G) product gives all of them. The angle decreases with the trace
+    # (cos = (tr - 1) / 2, sin >= 0), so the nearest element is the one of largest trace
+    # (among exact ties the smallest sine), and a single atan2 gives its angle: XLA's atan2
+    # is a scalar library call, 24 of them cost more than the rest of the metric.
+    coefficients = _symmetry_coefficients(group)
+    terms = rel.reshape(*rel.shape[:-2], 9) @ coefficients.reshape(9, -1)
+    terms = terms.reshape(*rel.shape[:-2], 4, group.shape[0])
+    trace, vx, vy, vz = (terms[..., k, :] for k in range(4))
+    sin = 0.5 * _safe_norm(jnp.stack([vx, vy, vz], axis=-1))
+    cos = 0.5 * (trace - 1.0)
+    best_cos = jnp.max(cos, axis=-1)
+    best_sin = jnp.min(jnp.where(cos == best_cos[..., None], sin, jnp.inf), axis=-1)
+    return jnp.arctan2(best_sin, best_cos)
+
+
+def _symmetry_coefficients(group: Float[Array, "G 3 3"]) -> Float[Array, "3 3 4 G"]:
+    """C with sum_ij rel_ij C[i, j, :, g] = (trace, vee_x, vee_y, vee_z) of (rel g - (rel g)^T)
+    (the vee without the factor 1/2): (rel g)_ab = sum_k rel_ak g_kb."""
+    eye = jnp.eye(3, dtype=group.dtype)
+    # d(rel g)_ab / d rel_ij = delta_ai g_jb: (i, j, a, b, G).
+    d = eye[:, None, :, None, None] * jnp.moveaxis(group, 0, -1)[None, :, None, :, :]
+    trace = d[:, :, 0, 0] + d[:, :, 1, 1] + d[:, :, 2, 2]
+    vee_x = d[:, :, 2, 1] - d[:, :, 1, 2]
+    vee_y = d[:, :, 0, 2] - d[:, :, 2, 0]
+    vee_z = d[:, :, 1, 0] - d[:, :, 0, 1]
+    return jnp.stack([trace, vee_x, vee_y, vee_z], axis=2)
 
 
 def position_error(

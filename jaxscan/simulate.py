@@ -17,10 +17,14 @@ it (X[ii+1] against the truth at ii+1), and at the end of the run: in between th
 follows its own motion. The summary (final errors, time averages, settling times) is
 accumulated in the scan's carry from these samples, so with `save="summary"` the observer's
 memory does not grow with the number of steps.
+
+The rays of a scenario depend only on its scanner, number of steps and dtype, and are
+computed once (`_cached_rays`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal
 
@@ -618,10 +622,23 @@ def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[A
 
 
 def _eager_rays(scenario: Scenario):
-    """The rays computed outside any jit (None while tracing: computed inside then)."""
+    """The rays computed outside any jit (None while tracing: computed inside then).
+
+    They depend only on the (static, hashable) scanner, the number of steps and the dtype, so
+    they are computed once and cached (`_cached_rays`): op by op they cost about as much as
+    the whole observer of a 1 s run at batch 1. The cached arrays are immutable and the same
+    bits `scenario_rays` gives.
+    """
     if _is_traced(scenario):
         return None
-    return scenario_rays(scenario)
+    return _cached_rays(scenario.scanner, scenario.n_steps, jnp.dtype(scenario.motion.S.dtype))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_rays(scanner: scanner_lib.ScannerConfig, n_steps: int, dtype):
+    """`scenario_rays` of any scenario with this scanner, n_steps and dtype (memoised)."""
+    steps = jnp.arange(n_steps, dtype=jnp.int32)
+    return scanner_lib.rays(scanner, steps, dtype=dtype)
 
 
 def _static_length(max_updates, is_target, name: str, *trees) -> int:

@@ -279,10 +279,14 @@ def _settling_reference(errors, times, fraction):
     return times[k] if k < len(errors) else math.inf
 
 
+# No subnormals: XLA on CPU flushes them to zero, so 2e-309 after an initial error of 0 is
+# "inside a zero band" there and outside it in Python (a hypothesis find, not a decision).
 @settings(deadline=None, max_examples=60)
 @given(
     st.lists(
-        st.one_of(st.floats(-2.0, 2.0, allow_nan=False), st.just(math.nan)), min_size=8, max_size=8
+        st.one_of(st.floats(-2.0, 2.0, allow_nan=False, allow_subnormal=False), st.just(math.nan)),
+        min_size=8,
+        max_size=8,
     ),
     st.sampled_from([0.05, 0.3, 1.0]),
 )
