@@ -253,6 +253,14 @@ def comparison_config(faces: int, motion: str, variant: str) -> config_lib.Simul
     return config_lib.config_from_dict(data)
 
 
+def _release_compiled() -> None:
+    """Drop JAX's compiled programs: every run here compiles its own, and a long run of them
+    once failed with "LLVM compilation error: Cannot allocate memory" (memory maps)."""
+    import jax
+
+    jax.clear_caches()
+
+
 def _timed(function):
     """Run twice (the first compiles), return the second result and its wall time."""
     function()
@@ -278,6 +286,7 @@ def run_comparison(quick: bool = False) -> list[dict[str, Any]]:
                     return jax.block_until_ready(result)
 
                 result, wall = _timed(go)
+                _release_compiled()
                 summary = sim.summary_to_dict(result.summary)
                 records.append(
                     {
@@ -416,6 +425,7 @@ def run_row(row: Row, variants: list[str], duration: float) -> dict[str, Any]:
         result = sim.simulate(scenario, gains, save="decimated", save_every=64)
         result.summary.final_size_error.block_until_ready()
         wall = time.perf_counter() - started
+        _release_compiled()
         out["metrics"][variant] = _metrics(result, float(scenario.true_size))
         out["wall_time_s"][variant] = wall
         out["gains"][variant] = _gains(row, variant)
