@@ -49,9 +49,9 @@ changes what the corrections are computed from:
     seen from one side, position along their common diagonal and size are not separable
     from planes alone (a larger cube moved away fits the same planes); with one face its
     lateral position and the rotation about its normal are not observed by planes at all:
-    the silhouettes separate and observe them (`silhouette_orientation`; measured on one
-    face with noise from 20 deg, 2 cm: 2.4 deg, 5.9 mm without them in the rotation, 0.2
-    deg, 2.9 mm with).
+    the silhouettes separate and observe them (`silhouette_orientation`; issue 9's
+    comparison, one face, noise, from 20 deg, 2 cm, +30 %: final orientation 2.41 deg
+    before they entered the rotation, 0.21 deg with them).
   R <- R exp(R_gain theta^) (the body-frame form of eq. 4.29), alpha += alpha_gain theta,
   p += p_gain R dp, a += a_gain dp, s += s_gain ds. The damping (`damping`, relative, with
   a floor of `min_face_points` points) keeps unobserved directions at 0 and makes an update
