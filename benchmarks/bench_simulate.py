@@ -69,17 +69,24 @@ def _batch_inputs(scenario, batch: int):
     return keys, errors
 
 
-def measure_jax(batch: int, dtype: str, duration: float, repeats: int) -> dict:
+def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str = "auto") -> dict:
+    """One row: `simulate_batch` as a user calls it (path "auto": the batch-last path for
+    this configuration), or the `vmap` path it replaced (path "vmap"), as the baseline."""
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
-    from jaxscan.simulate import simulate_batch
+    from jaxscan import simulate as sim
 
     scenario, gains = _scenario(duration, dtype)
     keys, errors = _batch_inputs(scenario, batch)
 
     def run():
-        result = simulate_batch(scenario, gains, keys=keys, initial_errors=errors)
+        if path == "vmap":
+            result = sim._simulate_batch_vmap(
+                scenario, gains, keys, errors, False, "summary", 64, None
+            )
+        else:
+            result = sim.simulate_batch(scenario, gains, keys=keys, initial_errors=errors)
         return jax.block_until_ready(result)
 
     start = time.perf_counter()
@@ -93,6 +100,7 @@ def measure_jax(batch: int, dtype: str, duration: float, repeats: int) -> dict:
     best = min(times)
     steps = scenario.n_steps * batch
     return {
+        "path": path,
         "batch": batch,
         "dtype": dtype,
         "steps": scenario.n_steps,
@@ -176,6 +184,12 @@ def main() -> None:
             row = _in_subprocess("measure_jax", batch, dtype, duration, repeats)
             rows.append(row)
             print(json.dumps(row), flush=True)
+    # The vmap path (batch axis first, noise and separation at every step), same run.
+    baseline = {}
+    for batch in batches:
+        row = _in_subprocess("measure_jax", batch, "float32", duration, repeats, "vmap")
+        baseline[batch] = row
+        print(json.dumps(row), flush=True)
     numpy_row = _in_subprocess("measure_numpy", duration, 2000 if args.quick else 8000)
     print(json.dumps(numpy_row), flush=True)
     memory = {
@@ -192,6 +206,7 @@ def main() -> None:
         "jax": jax.__version__,
         "quick": args.quick,
         "jax_rows": rows,
+        "vmap_path_rows": list(baseline.values()),
         "numpy_loop": numpy_row,
         "peak_memory_mb_batch64_summary": memory,
     }
@@ -205,20 +220,29 @@ def main() -> None:
         + (" (--quick)" if args.quick else "")
         + ". `simulate_batch`, summary only, Hokuyo noise, default scene; best of "
         f"{repeats} after the first call. NumPy: the thesis-style per-step loop "
-        f"({numpy_row['steps']} steps).",
+        f"({numpy_row['steps']} steps). vmap path: `simulate_batch`'s batch-first `vmap` "
+        "of the one-scenario functions (noise and separation at every step), the path it "
+        "takes for configurations the batch-last path does not implement.",
         "",
-        "| dtype | batch | steps | scenario-steps/s | x NumPy loop | compile (s) |",
-        "|---|---|---|---|---|---|",
+        "| path | dtype | batch | steps | scenario-steps/s | x NumPy loop | x vmap path "
+        "| compile (s) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows:
+    for row in rows + list(baseline.values()):
         ratio = row["scenario_steps_per_s"] / numpy_row["scenario_steps_per_s"]
+        versus = "-"
+        if row["path"] != "vmap" and row["dtype"] == "float32" and row["batch"] in baseline:
+            speedup = row["scenario_steps_per_s"] / baseline[row["batch"]]["scenario_steps_per_s"]
+            versus = f"{speedup:.1f}"
+        path = "vmap" if row["path"] == "vmap" else "simulate_batch"
         lines.append(
-            f"| {row['dtype']} | {row['batch']} | {row['steps']} | "
-            f"{row['scenario_steps_per_s']:.3g} | {ratio:.0f} | {row['compile_s']:.1f} |"
+            f"| {path} | {row['dtype']} | {row['batch']} | {row['steps']} | "
+            f"{row['scenario_steps_per_s']:.3g} | {ratio:.0f} | {versus} | "
+            f"{row['compile_s']:.1f} |"
         )
     lines += [
-        f"| numpy float64 loop | 1 | {numpy_row['steps']} | "
-        f"{numpy_row['scenario_steps_per_s']:.3g} | 1 | - |",
+        f"| numpy loop | float64 | 1 | {numpy_row['steps']} | "
+        f"{numpy_row['scenario_steps_per_s']:.3g} | 1 | - | - |",
         "",
         "Peak resident memory, summary only, batch 64, float32: "
         + ", ".join(f"{k} steps: {v:.0f} MB" for k, v in memory.items()),

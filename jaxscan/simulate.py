@@ -774,6 +774,19 @@ def simulate_batch(
         initial_errors = jax.tree.map(
             lambda x: jnp.broadcast_to(x, (batch,) + x.shape), scenario.initial_error
         )
+    if _lanes_apply(scenario, save, gains, keys, initial_errors):
+        return _simulate_batch_lanes(
+            scenario, gains, keys, initial_errors, batched_gains, max_updates
+        )
+    return _simulate_batch_vmap(
+        scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
+    )
+
+
+def _simulate_batch_vmap(
+    scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
+) -> SimResult:
+    """`simulate_batch` as `vmap` of the one-scenario functions (every case)."""
     truth, measured, is_target = _prepare_batch(scenario, keys, _eager_rays(scenario))
     max_updates = _static_length(
         max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
@@ -790,6 +803,100 @@ def simulate_batch(
         max_updates,
         save,
         save_every,
+    )
+
+
+def _lanes_apply(scenario: Scenario, save: str, *trees) -> bool:
+    """Whether `simulate_batch` takes the batch-last path (`jaxscan.lanes`, `jaxscan.gated`):
+    summaries of an observer configuration `lanes` implements, outside any trace (the gated
+    steps are chosen on the host from the concrete ground truth)."""
+    from jaxscan import lanes
+
+    return (
+        save == "summary" and lanes.supports(scenario.observer) and not _is_traced(scenario, *trees)
+    )
+
+
+def _simulate_batch_lanes(
+    scenario, gains, keys, initial_errors, batched_gains, max_updates
+) -> SimResult:
+    """`simulate_batch` with summaries only, batch-last: the ground truth once; noise and
+    separation only at the steps that can reach the observer (`gated`), bit-identical there
+    to `measure` and `identify`; the observer with the batch axis last (`lanes`). The same
+    observer as `_simulate_batch_vmap` (tests/test_simulate.py compares them)."""
+    from jaxscan import gated as gated_lib
+
+    truth = _ground_truth_jit(scenario, _eager_rays(scenario))
+    gated = gated_lib.gate_steps(scenario, truth)
+    measured, is_target = _measure_gated_batch(scenario, truth, gated, keys)
+    max_updates = _static_length(
+        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
+    )
+    summary = _observe_lanes(
+        scenario,
+        gains,
+        truth,
+        gated,
+        measured,
+        is_target,
+        initial_errors,
+        batched_gains,
+        max_updates,
+    )
+    return SimResult(summary, None, None, None, None, None)
+
+
+_ground_truth_jit = eqx.filter_jit(ground_truth)
+
+
+@eqx.filter_jit
+def _measure_gated_batch(scenario, truth, gated, keys):
+    from jaxscan import gated as gated_lib
+
+    def one(key):
+        measured = gated_lib.measure_gated(scenario, truth, gated, key)
+        return measured, gated_lib.identify_gated(scenario, gated, measured)
+
+    return jax.vmap(one)(keys)
+
+
+def _gated_inputs(scenario, truth, gated, measured, is_target, max_updates: int):
+    """`observer.gather_inputs` of one member from its gated measured ranges and flags (K,)
+    (`gated.measure_gated`, `identify_gated`), without the (n,) arrays: a step off the gated
+    set is never the target. Returns (UpdateInputs with leading axis max_updates, count)."""
+    count = jnp.sum(is_target)
+    (positions,) = jnp.nonzero(is_target, size=max_updates, fill_value=0)
+    active = jnp.arange(max_updates) < count
+    update_steps = jnp.where(active, gated.steps[positions], 0).astype(jnp.int32)
+    n_scans = scenario.observer.n_scans
+    index = update_steps[:, None] - jnp.array([0, 1, n_scans, n_scans + 1], jnp.int32)
+    safe_index = jnp.maximum(index, 0)
+    view = (index >= 0) & truth.in_view[safe_index]
+    position = gated.position[safe_index]
+    safe_position = jnp.maximum(position, 0)
+    target = view & (position >= 0) & is_target[safe_position]
+    inputs = obs.UpdateInputs(
+        step=update_steps,
+        active=active,
+        origins=truth.origins[safe_index],
+        directions=truth.directions[safe_index],
+        measured=jnp.where(target, measured[safe_position], jnp.nan),
+        in_view=view,
+    )
+    return inputs, count
+
+
+@eqx.filter_jit
+def _observe_lanes(
+    scenario, gains, truth, gated, measured, is_target, initial_errors, batched_gains, max_updates
+):
+    from jaxscan import lanes
+
+    inputs, count = jax.vmap(lambda m, t: _gated_inputs(scenario, truth, gated, m, t, max_updates))(
+        measured, is_target
+    )
+    return lanes.observe_summary(
+        scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
     )
 
 

@@ -175,3 +175,94 @@ def test_bias_compensation_removes_the_one_face_size_bias():
     # Table 5.1's -18 mm head-on bias makes the face look nearer, the cube bigger.
     assert finals[False] > 0.10
     assert abs(finals[True]) < 0.005
+
+
+def test_batch_last_path_equals_vmap_path(monkeypatch):
+    """`simulate_batch` takes the batch-last path (gated noise and separation, `lanes`) for the
+    thesis observer; it is the same observer as the batch-first `vmap` path, with batched
+    gains and noise on (float64)."""
+    scenario = _scenario(0.3, noise=True, rotation=jnp.array([0.2, 0.0, 0.1]), size=0.2)
+    keys = jax.random.split(jax.random.key(5), 4)
+    gains = jax.tree.map(
+        lambda x: jnp.asarray(x) * jnp.array([0.5, 1.0, 2.0, 4.0]), obs.Gains(R=0.005, s=0.003)
+    )
+    assert sim._lanes_apply(scenario, "summary", gains, keys)
+    assert not sim._lanes_apply(scenario, "decimated", gains, keys)
+    fast = sim.simulate_batch(scenario, gains, keys=keys, batched_gains=True)
+    errors = jax.tree.map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), scenario.initial_error)
+    reference = sim._simulate_batch_vmap(scenario, gains, keys, errors, True, "summary", 64, None)
+    assert int(np.min(fast.summary.n_updates)) > 50
+    for name in reference.summary.__dataclass_fields__:
+        a = np.asarray(getattr(fast.summary, name))
+        b = np.asarray(getattr(reference.summary, name))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=name)
+    # Inside a user's jit the gated steps cannot be chosen on the host: the vmap path runs.
+    calls = []
+    monkeypatch.setattr(sim, "_simulate_batch_lanes", lambda *a: calls.append(a))
+
+    def size_error(g):
+        result = sim.simulate_batch(scenario, g, keys=keys, batched_gains=True, max_updates=512)
+        return result.summary.final_size_error
+
+    traced = jax.jit(size_error)(gains)
+    assert not calls
+    np.testing.assert_allclose(traced, fast.summary.final_size_error, rtol=1e-9, atol=1e-12)
+
+
+def test_batch_last_path_float32_and_gradient():
+    """float32: the batch-last path and the vmap path agree to float32 rounding on converging
+    runs; `lanes.supports` only claims the thesis observer with current predictions; the
+    batch-last summary has finite gradients with respect to the gains."""
+    from jaxscan import config as config_lib
+    from jaxscan import lanes
+
+    config = config_lib.config_from_dict(
+        {
+            "observer": {"variant": "thesis", "bias_compensation": False},
+            "run": {"duration": 0.5, "dtype": "float32"},
+            "scanner": {"sweep_time": 0.25},
+        }
+    )
+    scenario, gains = config_lib.build(config)
+    keys = jax.random.split(jax.random.key(2), 3)
+    errors = sim.InitialError(
+        rotation=jnp.array([[0.3, 0.0, 0.1], [0.0, -0.2, 0.2], [0.1, 0.1, 0.0]], jnp.float32),
+        position=jnp.zeros((3, 3), jnp.float32),
+        size=jnp.array([0.3, -0.2, 0.1], jnp.float32),
+        twist=jnp.zeros((3, 6), jnp.float32),
+        wrench=jnp.zeros((3, 6), jnp.float32),
+    )
+    fast = sim.simulate_batch(scenario, gains, keys=keys, initial_errors=errors).summary
+    reference = sim._simulate_batch_vmap(
+        scenario, gains, keys, errors, False, "summary", 64, None
+    ).summary
+    assert fast.final_orientation_error.dtype == jnp.float32
+    np.testing.assert_array_equal(fast.n_updates, reference.n_updates)
+    np.testing.assert_allclose(
+        np.rad2deg(fast.final_orientation_error),
+        np.rad2deg(reference.final_orientation_error),
+        atol=0.05,
+    )
+    np.testing.assert_allclose(fast.final_size_error, reference.final_size_error, atol=1e-4)
+    np.testing.assert_allclose(fast.mean_size_error, reference.mean_size_error, atol=1e-4)
+
+    assert lanes.supports(scenario.observer)
+    for change in ({"variant": "robust", "window_size": 64}, {"predictions": "stored"}):
+        assert not lanes.supports(dataclasses.replace(scenario.observer, **change))
+
+    truth = sim._ground_truth_jit(scenario, sim._eager_rays(scenario))
+    from jaxscan import gated as gated_lib
+
+    gated = gated_lib.gate_steps(scenario, truth)
+    measured, flags = sim._measure_gated_batch(scenario, truth, gated, keys)
+    max_updates = sim._count_updates(flags)
+
+    def loss(g):
+        summary = sim._observe_lanes(
+            scenario, g, truth, gated, measured, flags, errors, False, max_updates
+        )
+        return jnp.sum(summary.mean_size_error + summary.mean_orientation_error)
+
+    grads = jax.grad(loss)(obs.Gains(R=0.005, s=0.003))
+    assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(grads))
+    assert float(jnp.abs(grads.s)) > 0

@@ -1,0 +1,947 @@
+"""The thesis observer's batch run with the batch axis last ("lanes").
+
+`simulate.simulate_batch` runs a batch of scenarios (noise keys, initial errors, gains) by
+`jax.vmap` of the observer's scan: every op then works on (B, 4, 12, 3)-like arrays whose
+minor axes are 3 to 12 wide, which XLA:CPU vectorises badly. `observe_summary` runs the same
+observer for the same batch with the batch axis last: every small axis (xyz, matrix
+entries, the 12 triangles of the target) is unrolled in Python into separate (B,) or (4, B)
+arrays (the four rays of u(ii) stay a leading axis during the ray cast), so each op is an
+elementwise op over the B lanes that XLA fuses and vectorises. It returns the
+`simulate.Summary` that `simulate._observe_batch(..., save="summary")` returns for the same
+inputs (the same formulas in the same order; see `observe_summary` for what can differ).
+
+Layout of the scan (over the K update slots):
+
+- carry: the estimate as 9 rotation entries, 3 position, 6 twist and 6 wrench components,
+  size and step, each a (B,) array, and the summary accumulator `simulate._Accumulator`
+  with (B,) leaves;
+- xs: the gathered `UpdateInputs` transposed once to (K, ..., B) (origins and directions
+  (K, 4, 3, B), measured ranges and field-of-view flags (K, 4, B)), and the true pose is
+  read in the body from a (12, n) table at the lanes' steps.
+
+Only `simulate._observe`'s thesis path is implemented (`supports`): variant "thesis",
+predictions "current", no window, the exact update (no relaxation temperature); bias
+compensation, the pi/4 rule on or off, any size signs and a size floor are supported.
+With a concrete target mesh, its vertex coordinates are baked in as constants and the
+terms that are exactly zero (the cube's axis-aligned edges) are dropped at trace time; a
+traced mesh (e.g. a scenario passed through `eqx.filter_jit`) runs the same arithmetic
+with every term kept.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Int
+
+from jaxscan import lie, metrics, simulate
+from jaxscan import observer as obs
+from jaxscan import raycast as raycast_lib
+from jaxscan.kinematics import RigidState
+
+__all__ = ["batch_inputs", "observe_summary", "supports"]
+
+
+def supports(config: obs.ObserverConfig) -> bool:
+    """Whether `observe_summary` implements this observer configuration."""
+    return (
+        config.variant == "thesis"
+        and config.predictions == "current"
+        and config.window_size == 0
+        and config.relaxation_temperature is None
+    )
+
+
+# --------------------------------------------------------------------------- zero-aware terms
+# A term is a JAX array (any shape broadcasting with the lanes), a NumPy scalar constant, or
+# the Python float 0.0, which stands for an exact zero known at trace time. x * 0 and x + 0
+# equal x * 0 = 0 and x for the finite values used here, so dropping such terms changes no
+# result (at most the sign of a zero, which no test below reads).
+_Z = 0.0
+
+
+def _zero(x) -> bool:
+    return type(x) is float and x == 0.0
+
+
+def _add(a, b):
+    if _zero(a):
+        return b
+    if _zero(b):
+        return a
+    return a + b
+
+
+def _sub(a, b):
+    if _zero(b):
+        return a
+    if _zero(a):
+        return -b
+    return a - b
+
+
+def _mul(a, b):
+    if _zero(a) or _zero(b):
+        return _Z
+    return a * b
+
+
+def _neg(a):
+    return _Z if _zero(a) else -a
+
+
+def _dot3(a, b):
+    """a . b in the order (a0 b0 + a1 b1) + a2 b2."""
+    return _add(_add(_mul(a[0], b[0]), _mul(a[1], b[1])), _mul(a[2], b[2]))
+
+
+def _cross(a, b):
+    """jnp.cross's formula: (a1 b2 - a2 b1, a2 b0 - a0 b2, a0 b1 - a1 b0)."""
+    return (
+        _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
+        _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+        _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
+    )
+
+
+def _dense(x, like):
+    """A term as an array of `like`'s shape and dtype."""
+    return jnp.broadcast_to(jnp.asarray(x, like.dtype), like.shape)
+
+
+def _loop_store(arrays):
+    probe = arrays[0].reshape(-1)[0]
+    never = probe > jnp.inf
+
+    def changed(x):
+        return ~x if x.dtype == jnp.bool_ else x + jnp.ones((), x.dtype)
+
+    def body(carry):
+        return (jnp.zeros_like(carry[0]), *(changed(x) for x in carry[1:]))
+
+    out = jax.lax.while_loop(lambda carry: carry[0], body, (never, *arrays))
+    return tuple(out[1:])
+
+
+@jax.custom_vjp
+def _store(*arrays):
+    """`arrays`, each computed by its own fusion and stored (identity, differentiable).
+
+    XLA:CPU has no multi-output fusion: it fuses a cheap producer into every consumer, so a
+    value read by many outputs (the corner selection of the update, the errors read by the
+    accumulator, ...) is computed once per output, and compiled as many times. Passed
+    through a loop that never runs (`raycast._materialised`: the condition x > inf is false
+    for every value but depends on the data), each array is computed once and stored.
+    Arrays are stored side by side rather than stacked: a fusion whose root concatenates
+    rows (or packs a complex number) is not vectorised by XLA:CPU. The cotangents are
+    stored the same way in the backward pass (without, its compilation took minutes).
+    """
+    return _loop_store(arrays)
+
+
+def _store_fwd(*arrays):
+    return _loop_store(arrays), None
+
+
+def _store_bwd(_, cotangents):
+    floats = [i for i, c in enumerate(cotangents) if jnp.issubdtype(c.dtype, jnp.inexact)]
+    if not floats:
+        return tuple(cotangents)
+    stored = _loop_store(tuple(cotangents[i] for i in floats))
+    out = list(cotangents)
+    for i, c in zip(floats, stored, strict=True):
+        out[i] = c
+    return tuple(out)
+
+
+_store.defvjp(_store_fwd, _store_bwd)
+
+
+def _materialise(components):
+    """The (B,) (or (4, B)) float arrays `components`, each computed once (`_store`)."""
+    return _store(*components)
+
+
+def _split(flat, sizes):
+    out, start = [], 0
+    for size in sizes:
+        out.append(tuple(flat[start : start + size]))
+        start += size
+    return tuple(out)
+
+
+def _materialise_state(rotation, position, twist, wrench):
+    flat = _materialise((*rotation, *position, *twist, *wrench))
+    return _split(flat, (9, 3, 6, 6))
+
+
+# --------------------------------------------------------------------------- Lie groups
+
+
+def _so3_exp(w):
+    """`lie.so3_exp` (jaxlie's quaternion exp, normalise, `as_matrix`) for 3 components;
+    the 9 entries of the rotation, row-major."""
+    wx, wy, wz = w
+    dtype = wx.dtype
+    theta_sq = wx * wx + wy * wy + wz * wz
+    theta_pow_4 = theta_sq * theta_sq
+    use_taylor = theta_sq < (1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-5)  # jaxlie
+    safe_theta = jnp.sqrt(jnp.where(use_taylor, jnp.ones_like(theta_sq), theta_sq))
+    safe_half_theta = 0.5 * safe_theta
+    real = jnp.where(
+        use_taylor, 1.0 - theta_sq / 8.0 + theta_pow_4 / 384.0, jnp.cos(safe_half_theta)
+    )
+    imaginary = jnp.where(
+        use_taylor,
+        0.5 - theta_sq / 48.0 + theta_pow_4 / 3840.0,
+        jnp.sin(safe_half_theta) / safe_theta,
+    )
+    q = (real, imaginary * wx, imaginary * wy, imaginary * wz)
+    # lie.quat_normalize: q / |q|.
+    norm = jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    q = tuple(c / norm for c in q)
+    # jaxlie SO3.as_matrix.
+    norm_sq = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    factor = jnp.sqrt(2.0 / norm_sq)
+    q = tuple(c * factor for c in q)
+
+    def o(i, j):
+        return q[i] * q[j]
+
+    return (
+        1.0 - o(2, 2) - o(3, 3),
+        o(1, 2) - o(3, 0),
+        o(1, 3) + o(2, 0),
+        o(1, 2) + o(3, 0),
+        1.0 - o(1, 1) - o(3, 3),
+        o(2, 3) - o(1, 0),
+        o(1, 3) - o(2, 0),
+        o(2, 3) + o(1, 0),
+        1.0 - o(1, 1) - o(2, 2),
+    )
+
+
+def _se3_exp(xi):
+    """`lie.se3_exp` of 6 components: (rotation entries (9), translation (3))."""
+    omega, v = xi[:3], xi[3:]
+    x, y, z = omega
+    hat = ((_Z, -z, y), (z, _Z, -x), (-y, x, _Z))
+    theta_sq = x * x + y * y + z * z
+    b, c, _ = lie._se3_coefficients(theta_sq)
+    wv = tuple(_dot3(row, v) for row in hat)
+    wwv = tuple(_dot3(row, wv) for row in hat)
+    p = tuple(_add(_add(v[i], b * wv[i]), c * wwv[i]) for i in range(3))
+    return _so3_exp(omega), p
+
+
+def _matmul3(a, b):
+    """Row-major 3x3 product a @ b (9 entries each)."""
+    return tuple(
+        _dot3((a[3 * i], a[3 * i + 1], a[3 * i + 2]), (b[j], b[3 + j], b[6 + j]))
+        for i in range(3)
+        for j in range(3)
+    )
+
+
+def _rotate(rotation, vector):
+    return tuple(
+        _dot3((rotation[3 * i], rotation[3 * i + 1], rotation[3 * i + 2]), vector) for i in range(3)
+    )
+
+
+def _rotate_transposed(rotation, vector):
+    return tuple(_dot3((rotation[i], rotation[3 + i], rotation[6 + i]), vector) for i in range(3))
+
+
+def _propagate(rotation, position, twist, wrench, n, dt):
+    """`observer.propagate` by n (float, broadcasting) steps: S exp(n dt (T + (n-1)/2 dt W))."""
+    mean_twist = tuple(t + 0.5 * (n - 1.0) * dt * w for t, w in zip(twist, wrench, strict=True))
+    step_rotation, step_position = _se3_exp(tuple(n * dt * m for m in mean_twist))
+    new_rotation = _matmul3(rotation, step_rotation)
+    new_position = tuple(
+        r + p for r, p in zip(_rotate(rotation, step_position), position, strict=True)
+    )
+    new_twist = tuple(t + n * dt * w for t, w in zip(twist, wrench, strict=True))
+    return new_rotation, new_position, new_twist, wrench
+
+
+# --------------------------------------------------------------------------- ray cast
+
+
+class _Target:
+    """The observer's target mesh, its triangles' corners at unit size as terms."""
+
+    def __init__(self, mesh):
+        vertices, triangles = mesh.vertices, mesh.triangles
+        self.dtype = vertices.dtype
+        self.n_triangles = int(triangles.shape[0])
+        concrete = not isinstance(vertices, jax.core.Tracer) and not isinstance(
+            triangles, jax.core.Tracer
+        )
+        if concrete:
+            v = np.asarray(vertices)
+            t = np.asarray(triangles)
+            corners = v[t]  # (T, 3, 3)
+
+            def term(x):
+                return _Z if x == 0 else np.asarray(x, v.dtype)[()]
+
+            self.corners = [
+                [[term(corners[i, c, k]) for k in range(3)] for c in range(3)]
+                for i in range(self.n_triangles)
+            ]
+            # Equal coordinates give an exactly zero edge component whatever the size.
+            self.same = [
+                [[bool(corners[i, c, k] == corners[i, 0, k]) for k in range(3)] for c in range(3)]
+                for i in range(self.n_triangles)
+            ]
+        else:
+            corners = vertices[triangles.astype(jnp.int32)]
+            self.corners = [
+                [[corners[i, c, k] for k in range(3)] for c in range(3)]
+                for i in range(self.n_triangles)
+            ]
+            self.same = [[[False] * 3 for _ in range(3)] for _ in range(self.n_triangles)]
+
+    def frames(self, size):
+        """Per triangle (v0, e1, e2, n_len, n_hat) of the mesh scaled by `size` (B,), as
+        `raycast._triangle_frames` computes them from `size * vertices`."""
+        out = []
+        for i in range(self.n_triangles):
+            scaled = [[_mul(size, c) for c in corner] for corner in self.corners[i]]
+            v0 = tuple(scaled[0])
+            e1 = tuple(
+                _Z if self.same[i][1][k] else _sub(scaled[1][k], scaled[0][k]) for k in range(3)
+            )
+            e2 = tuple(
+                _Z if self.same[i][2][k] else _sub(scaled[2][k], scaled[0][k]) for k in range(3)
+            )
+            n = _cross(e1, e2)
+            n_sq = _dot3(n, n)
+            if _zero(n_sq):
+                n_len, n_hat = _Z, (_Z, _Z, _Z)
+            else:
+                nonzero = n_sq > 0
+                n_len = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, n_sq, 1)), 0)
+                denominator = jnp.where(nonzero, n_len, 1)
+                n_hat = tuple(_Z if _zero(c) else c / denominator for c in n)
+            out.append((v0, e1, e2, n_len, n_hat))
+        return out
+
+
+def _cast(ray, frames, eps, min_range, with_incidence: bool):
+    """`raycast.raycast` of rays given as unit-direction components (ox, oy, oz, dx, dy, dz),
+    each (4, B), against the triangles `frames`: range (NaN on a miss) and, when asked, the
+    incidence angle (NaN on a miss). Nearest hit, ties to the lowest triangle index, the
+    division-free tests of `raycast._test` in the same order."""
+    ox, oy, oz, dx, dy, dz = ray
+    d = (dx, dy, dz)
+    dtype = ox.dtype
+    shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in ray))
+    best_num = jnp.ones(shape, dtype)
+    best_den = jnp.zeros(shape, dtype)
+    best_idx = jnp.full(shape, -1, jnp.int32)
+    min_range = jnp.asarray(min_range, dtype)
+    for t, (v0, e1, e2, n_len, _) in enumerate(frames):
+        if _zero(n_len):  # a degenerate triangle: |delta| > 0 never holds
+            continue
+        threshold = eps * n_len
+        a = (_sub(ox, v0[0]), _sub(oy, v0[1]), _sub(oz, v0[2]))
+        p = _cross(d, e2)
+        det = _dense(_dot3(e1, p), ox)
+        u_num = _dense(_dot3(a, p), ox)
+        q = _cross(a, e1)
+        v_num = _dense(_dot3(d, q), ox)
+        s_num = _dense(_dot3(e2, q), ox)
+        neg = det < 0
+        ad = jnp.abs(det)
+        u_num = jnp.where(neg, -u_num, u_num)
+        v_num = jnp.where(neg, -v_num, v_num)
+        s_num = jnp.where(neg, -s_num, s_num)
+        ok = (
+            (ad > threshold)
+            & (u_num >= 0)
+            & (v_num >= 0)
+            & (u_num + v_num <= ad)
+            & (s_num > min_range * ad)
+            & (s_num * best_den < best_num * ad)
+        )
+        best_num = jnp.where(ok, s_num, best_num)
+        best_den = jnp.where(ok, ad, best_den)
+        best_idx = jnp.where(ok, jnp.int32(t), best_idx)
+    hit = best_idx >= 0
+    # Double where: a miss divides by 1 (its 1 / 0 would give a NaN cotangent).
+    s = best_num / jnp.where(hit, best_den, 1)
+    nan = jnp.asarray(jnp.nan, dtype)
+    ranges = jnp.where(hit, s, nan)
+    if not with_incidence:
+        # Stored: the kernel runs once, not once per consumer.
+        return _store(ranges)[0], None
+    # `raycast._finish`: the incidence at the selected triangle's normal.
+    normal = []
+    for k in range(3):
+        component = _dense(frames[0][4][k], ox)
+        for t in range(1, len(frames)):
+            component = jnp.where(best_idx == t, frames[t][4][k], component)
+        normal.append(component)
+    nx, ny, nz = normal
+    cos = dx * nx + dy * ny + dz * nz
+    cx, cy, cz = dy * nz - dz * ny, dz * nx - dx * nz, dx * ny - dy * nx
+    sin_sq = cx * cx + cy * cy + cz * cz
+    sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
+    incidence = raycast_lib._angle(sin, jnp.abs(cos))
+    return _store(ranges, jnp.where(hit, incidence, nan))
+
+
+def _predict(rotation, position, size, origins, directions, target, dtype):
+    """`observer.predict_hits` for the 4 rays of every lane: rays into {B}, then the cast
+    against the target scaled by the lane's size. origins, directions: (4, 3, B)."""
+    relative = tuple(origins[:, k] - position[k] for k in range(3))
+    origins_body = _rotate_transposed(rotation, relative)
+    directions_body = _rotate_transposed(rotation, tuple(directions[:, k] for k in range(3)))
+    # raycast._unit_rays.
+    dx, dy, dz = directions_body
+    d_sq = dx * dx + dy * dy + dz * dz
+    d_inv = jnp.where(d_sq > 0, jax.lax.rsqrt(jnp.where(d_sq > 0, d_sq, 1)), 0)
+    ray = (*origins_body, dx * d_inv, dy * d_inv, dz * d_inv)
+    eps, min_range = raycast_lib._resolve_tolerances(dtype, None, None)
+    return ray, eps, min_range
+
+
+# --------------------------------------------------------------------------- update
+
+
+def _safe_norm3(x):
+    """`observer._safe_norm` of a 3-vector of arrays."""
+    squared = _dot3(x, x)
+    positive = squared > obs._EPS**2
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+
+
+def _safe_normalize3(x):
+    norm = _safe_norm3(x)
+    positive = norm > 0
+    factor = jnp.where(positive, 1.0 / jnp.where(positive, norm, 1.0), 0.0)
+    return tuple(c * factor for c in x)
+
+
+def _safe_mean(values, present):
+    """`observer._safe_mean` over a list of (B,) values (or 3-tuples of them)."""
+    weights = [
+        m.astype(values[0][0].dtype if isinstance(values[0], tuple) else values[0].dtype)
+        for m in present
+    ]
+    count = weights[0]
+    for w in weights[1:]:
+        count = count + w
+    count = jnp.maximum(count, 1.0)
+    if isinstance(values[0], tuple):
+        sums = []
+        for k in range(3):
+            total = jnp.where(weights[0] > 0, values[0][k], 0.0)
+            for w, value in zip(weights[1:], values[1:], strict=True):
+                total = total + jnp.where(w > 0, value[k], 0.0)
+            sums.append(total / count)
+        return tuple(sums)
+    total = jnp.where(weights[0] > 0, values[0], 0.0)
+    for w, value in zip(weights[1:], values[1:], strict=True):
+        total = total + jnp.where(w > 0, value, 0.0)
+    return total / count
+
+
+# The first three present rays of u(ii) (order ii, ii-1, ii-n, ii-1-n) are one of four
+# triples; with fewer than three present the normal is not used (r_update is masked).
+_TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+
+
+def _plane_cross(points, present):
+    """The cross product (p2 - p1) x (p3 - p1) of `observer._plane_normal` (before the
+    normalisation), p1, p2, p3 the first three present points: the cross product of each
+    triple, selected by the presence pattern (the selection is exact)."""
+
+    def cross(a, b, c):
+        return _cross(
+            tuple(x - y for x, y in zip(points[b], points[a], strict=True)),
+            tuple(x - y for x, y in zip(points[c], points[a], strict=True)),
+        )
+
+    p0, p1, p2, p3 = present
+    chosen = cross(*_TRIPLES[0])
+    for triple, selected in zip(
+        _TRIPLES[1:],
+        (p0 & p1 & ~p2 & p3, p0 & ~p1 & p2 & p3, ~p0 & p1 & p2 & p3),
+        strict=True,
+    ):
+        candidate = cross(*triple)
+        chosen = tuple(jnp.where(selected, x, y) for x, y in zip(candidate, chosen, strict=True))
+    return chosen
+
+
+def _update_vectors(size, origins, directions, measured_in, in_view, predicted, config):
+    """The update vectors (r_update (3), p_update (3), s_update) of `observer.update`
+    (the exact rule) for the lanes; origins, directions (4, 3, B), measured_in, in_view,
+    predicted (4, B)."""
+    dtype = size.dtype
+    o = [tuple(origins[i, k] for k in range(3)) for i in range(4)]
+    d = [tuple(directions[i, k] for k in range(3)) for i in range(4)]
+    measured_present = [jnp.isfinite(measured_in[i]) for i in range(4)]
+    predicted_present = [jnp.isfinite(predicted[i]) for i in range(4)]
+    measured = [jnp.where(measured_present[i], measured_in[i], 0.0) for i in range(4)]
+    prediction = [jnp.where(predicted_present[i], predicted[i], 0.0) for i in range(4)]
+    measured_points = [tuple(o[i][k] + d[i][k] * measured[i] for k in range(3)) for i in range(4)]
+    predicted_points = [
+        tuple(o[i][k] + d[i][k] * prediction[i] for k in range(3)) for i in range(4)
+    ]
+
+    def count(present):
+        total = present[0].astype(jnp.int32)
+        for p in present[1:]:
+            total = total + p.astype(jnp.int32)
+        return total
+
+    n_measured = count(measured_present)
+    n_predicted = count(predicted_present)
+
+    # Orientation, eq. 4.25-4.28.
+    # The corner selection feeds every output: materialised once (see `_materialise`).
+    crosses = _materialise(
+        (
+            *_plane_cross(predicted_points, predicted_present),
+            *_plane_cross(measured_points, measured_present),
+        )
+    )
+    normal_predicted = _safe_normalize3(crosses[:3])
+    normal_measured = _safe_normalize3(crosses[3:])
+    cosine = _dot3(normal_predicted, normal_measured)
+    normal_measured = tuple(jnp.where(cosine < 0, -c, c) for c in normal_measured)
+    axis = _cross(normal_predicted, normal_measured)
+    psi = jnp.arctan2(_safe_norm3(axis), jnp.abs(cosine))
+    if config.quarter_pi_rule:
+        sign = jnp.where(psi <= jnp.pi / 4, 1.0, -1.0).astype(dtype)
+        axis = tuple(sign * c for c in axis)
+    orientation_ok = (n_measured >= 3) & (n_predicted >= 3)
+    r_update = tuple(jnp.where(orientation_ok, c, 0.0) for c in axis)
+
+    # Position, eq. 4.32-4.33.
+    mean_measured_point = _safe_mean(measured_points, measured_present)
+    mean_predicted_point = _safe_mean(predicted_points, predicted_present)
+    mean_range = _safe_mean(measured + prediction, measured_present + predicted_present)
+    sensor = o[0]
+    p1 = tuple(sensor[k] + mean_range * d[0][k] for k in range(3))
+    p2 = tuple(sensor[k] + mean_range * d[1][k] for k in range(3))
+    p3 = tuple(sensor[k] + mean_range * d[3][k] for k in range(3))
+
+    def difference(a, b):
+        return tuple(x - y for x, y in zip(a, b, strict=True))
+
+    spacing = (
+        _safe_norm3(difference(p1, sensor)),
+        _safe_norm3(difference(p2, p1)),
+        _safe_norm3(difference(p3, p2)),
+    )
+    scale = []
+    for value in spacing:
+        nonzero = value > 1e-9
+        scale.append(jnp.where(nonzero, 1.0 / jnp.where(nonzero, value, 1.0), 0.0))
+    position_ok = (n_measured >= 1) & (n_predicted >= 1) & in_view[0] & in_view[1] & in_view[3]
+    p_update = tuple(
+        jnp.where(position_ok, scale[k] * (mean_measured_point[k] - mean_predicted_point[k]), 0.0)
+        for k in range(3)
+    )
+
+    # Size, eq. 4.37-4.39.
+    same_pattern = measured_present[0] == predicted_present[0]
+    for i in range(1, 4):
+        same_pattern = same_pattern & (measured_present[i] == predicted_present[i])
+    mean_measured_range = _safe_mean(measured, measured_present)
+    mean_predicted_range = _safe_mean(prediction, predicted_present)
+    sign_37, sign_38 = config.size_signs
+    size_update = jnp.where(
+        same_pattern,
+        sign_38 * (mean_measured_range - mean_predicted_range),
+        sign_37 * _dot3(p_update, d[0]),
+    )
+    size_ok = (n_measured >= 1) & (n_predicted >= 1)
+    size_update = jnp.where(size_ok, size_update, 0.0)
+
+    r_update, p_update, size_update = _split(
+        _materialise((*r_update, *p_update, size_update)), (3, 3, 1)
+    )
+    return r_update, p_update, size_update[0]
+
+
+def _correct(
+    rotation, position, twist, wrench, size, r_update, p_update, size_update, config, gains
+):
+    """`observer._correct` for the lanes."""
+    new_rotation = _matmul3(_so3_exp(tuple(gains.R * c for c in r_update)), rotation)
+    new_position = tuple(p + gains.p * u for p, u in zip(position, p_update, strict=True))
+    r_body = _rotate_transposed(rotation, r_update)
+    p_body = _rotate_transposed(rotation, p_update)
+    new_twist = tuple(
+        t + u
+        for t, u in zip(
+            twist,
+            (*(gains.omega * c for c in r_body), *(gains.v * c for c in p_body)),
+            strict=True,
+        )
+    )
+    new_wrench = tuple(
+        w + u
+        for w, u in zip(
+            wrench,
+            (*(gains.alpha * c for c in r_body), *(gains.a * c for c in p_body)),
+            strict=True,
+        )
+    )
+    new_size = size + gains.s * size_update
+    if config.min_size is not None:
+        new_size = jnp.maximum(new_size, config.min_size)
+    return new_rotation, new_position, new_twist, new_wrench, new_size
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def _combine(coefficients, values):
+    """sum_k c_k values_k for concrete c, in order, exact zeros dropped, +-1 as signs."""
+    total = _Z
+    for c, value in zip(coefficients, values, strict=True):
+        if c == 0:
+            continue
+        if c == 1:
+            total = _add(total, value)
+        elif c == -1:
+            total = _sub(total, value)
+        else:
+            total = _add(total, np.asarray(c, coefficients.dtype)[()] * value)
+    return _dense(total, values[0])
+
+
+def _group_best(terms):
+    """cos and squared 2 sin of each group element g (from its trace and vee terms), the
+    largest cos and, among the elements that reach it, the smallest squared sine."""
+    G = len(terms) // 4
+    cos = [0.5 * (terms[g] - 1.0) for g in range(G)]
+    squared = [
+        terms[G + g] * terms[G + g]
+        + terms[2 * G + g] * terms[2 * G + g]
+        + terms[3 * G + g] * terms[3 * G + g]
+        for g in range(G)
+    ]
+    # Unrolled max / min over the group: a reduction whose operand holds another
+    # reduction (the max inside the min's mask) is re-evaluated per element by XLA:CPU.
+    best_cos = cos[0]
+    for value in cos[1:]:
+        best_cos = jnp.maximum(best_cos, value)
+    # min over g of 0.5 sqrt(sq_g) is 0.5 sqrt(min sq_g) (sqrt is monotonic).
+    best_sq = jnp.where(cos[0] == best_cos, squared[0], jnp.inf)
+    for value, sq in zip(cos[1:], squared[1:], strict=True):
+        best_sq = jnp.minimum(best_sq, jnp.where(value == best_cos, sq, jnp.inf))
+    return cos, squared, best_cos, best_sq
+
+
+def _half_sqrt(squared):
+    positive = squared > 0
+    return 0.5 * jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+
+
+@jax.custom_jvp
+def _group_angle(*terms):
+    """`metrics.orientation_error` from the (trace, vee_x, vee_y, vee_z) terms of each group
+    element (4G arrays, in that order by kind): atan2 of the nearest element's sine and
+    cosine."""
+    _, _, best_cos, best_sq = _group_best(terms)
+    return jnp.arctan2(_half_sqrt(best_sq), best_cos)
+
+
+@_group_angle.defjvp
+def _group_angle_jvp(primals, tangents):
+    # The derivative of the nearest element's angle (the min / max chains pass the
+    # gradient to it), written without the chains: differentiating through them
+    # made the backward pass of the observer take minutes to compile.
+    terms, dterms = primals, tangents
+    G = len(terms) // 4
+    cos, squared, best_cos, best_sq = _group_best(terms)
+    best_cos, best_sq = _store(best_cos, best_sq)
+    angle = jnp.arctan2(_half_sqrt(best_sq), best_cos)
+    # The nearest element (the first to reach both) and the derivative of the angle with
+    # respect to its terms, stored: the tangent reads them for every term.
+    index = jnp.full(best_cos.shape, -1.0, best_cos.dtype)
+    for g in reversed(range(G)):
+        reached = (cos[g] == best_cos) & (squared[g] == best_sq)
+        index = jnp.where(reached, jnp.asarray(g, best_cos.dtype), index)
+    chosen = [index == g for g in range(G)]
+
+    def pick(values):
+        # A flat sum (exactly one term is nonzero), not a chain of selects: its transpose
+        # is one select per element.
+        total = jnp.where(chosen[0], values[0], 0.0)
+        for c, v in zip(chosen[1:], values[1:], strict=True):
+            total = total + jnp.where(c, v, 0.0)
+        return total
+
+    v = [pick(terms[k * G : (k + 1) * G]) for k in (1, 2, 3)]
+    # angle = atan2(sin, cos), cos = (trace - 1) / 2, sin = |v| / 2.
+    sin = _half_sqrt(best_sq)
+    radius = best_cos * best_cos + sin * sin
+    nonzero = radius > 0
+    inverse = jnp.where(nonzero, 1 / jnp.where(nonzero, radius, 1), 0)
+    positive = sin > 0
+    along = jnp.where(positive, best_cos * inverse / jnp.where(positive, 4 * sin, 1), 0)
+    index, *coefficients = _store(index, -0.5 * sin * inverse, *(along * c for c in v))
+    chosen = [index == g for g in range(G)]
+    dangle = coefficients[0] * pick(dterms[:G])
+    for k in (1, 2, 3):
+        dangle = dangle + coefficients[k] * pick(dterms[k * G : (k + 1) * G])
+    return angle, dangle
+
+
+class _Metric:
+    """`simulate._errors` for the lanes: orientation modulo the symmetry group (one
+    (4G, 9) @ (9, B) product, `metrics._symmetry_coefficients`), position, relative size."""
+
+    def __init__(self, scenario, dtype):
+        symmetry = scenario.symmetry
+        self.n_group = int(symmetry.shape[0])
+        self.concrete = not isinstance(symmetry, jax.core.Tracer)
+        if self.concrete:
+            with jax.ensure_compile_time_eval():
+                group = jnp.asarray(np.asarray(symmetry), dtype=dtype)
+                coefficients = np.asarray(metrics._symmetry_coefficients(group))
+        else:
+            coefficients = metrics._symmetry_coefficients(jnp.asarray(symmetry, dtype=dtype))
+        self.coefficients = coefficients.reshape(9, -1).T  # (4G, 9)
+        self.true_size = scenario.true_size
+
+    def __call__(self, rotation, position, size, truth):
+        """rotation (9), position (3): terms of (B,) arrays; truth (12, B): the true
+        rotation entries row-major, then the position."""
+        true_rotation = [truth[k] for k in range(9)]
+        rel = _matmul3(
+            tuple(true_rotation[3 * j + i] for i in range(3) for j in range(3)), rotation
+        )
+        # Stored (and so its cotangent in the backward pass, which otherwise is
+        # recomputed into every consumer).
+        rel = _store(*rel)
+        if self.concrete:
+            # Each term is a signed sum of a few entries of rel (a signed permutation
+            # group): unrolled, zero coefficients dropped. (XLA rewrites a product with a
+            # constant matrix into elementwise code that recomputes rel for every term.)
+            terms = [_combine(row, rel) for row in self.coefficients]
+        else:
+            matrix = jnp.matmul(self.coefficients, jnp.stack(rel))  # (4G, B)
+            terms = [matrix[k] for k in range(matrix.shape[0])]
+        orientation = _group_angle(*terms)
+        difference = [position[k] - truth[9 + k] for k in range(3)]
+        squared = difference[0] * difference[0] + difference[1] * difference[1]
+        squared = squared + difference[2] * difference[2]
+        positive = squared > 0
+        distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+        return orientation, distance, metrics.size_error(size, self.true_size)
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def batch_inputs(
+    scenario: simulate.Scenario,
+    truth: simulate.GroundTruth,
+    measured,
+    is_target,
+    max_updates: int,
+) -> tuple[obs.UpdateInputs, Int[Array, " B"]]:
+    """The (B, K) `UpdateInputs` and the (B,) update counts of a batch of measured ranges
+    and target flags (B, n), exactly as `simulate._observe` gathers them per member."""
+
+    def one(member_measured, member_is_target):
+        count = jnp.sum(member_is_target)
+        (update_steps,) = jnp.nonzero(member_is_target, size=max_updates, fill_value=0)
+        active = jnp.arange(max_updates) < count
+        inputs = obs.gather_inputs(
+            update_steps.astype(jnp.int32),
+            active,
+            truth.origins,
+            truth.directions,
+            member_measured,
+            member_is_target,
+            truth.in_view,
+            scenario.observer.n_scans,
+        )
+        return inputs, count
+
+    return jax.vmap(one)(measured, is_target)
+
+
+def observe_summary(
+    scenario: simulate.Scenario,
+    gains: obs.Gains,
+    truth: simulate.GroundTruth,
+    inputs: obs.UpdateInputs,
+    count,
+    initial_errors: simulate.InitialError,
+    *,
+    batched_gains: bool = False,
+) -> simulate.Summary:
+    """The summary of the thesis observer for a batch of B members, batch-last.
+
+    Arguments:
+        scenario: the common Scenario (its observer config must pass `supports`).
+        gains: `observer.Gains` of scalars, or of (B,) leaves with `batched_gains`.
+        truth: the shared `simulate.GroundTruth`.
+        inputs: `observer.UpdateInputs` with leading axes (B, K) (`batch_inputs`, or
+            `jax.vmap` of `observer.gather_inputs`), window None.
+        count: (B,) the number of active updates of each member.
+        initial_errors: `simulate.InitialError` with leading axis B.
+    Returns:
+        `simulate.Summary` with leading axis B, what `simulate._observe_batch(...,
+        save="summary")` returns for the same members. The formulas and their order of
+        evaluation are those of the vmap path; sums XLA evaluates as dots or reductions
+        there (3x3 products, the group terms, the means over rays) may round differently
+        in the last bit, and the observer's discrete choices (hit or miss, the pi/4 rule)
+        can turn such a difference into a different trajectory when a quantity sits on a
+        threshold.
+    """
+    config = scenario.observer
+    if not supports(config):
+        raise ValueError(
+            "lanes.observe_summary supports variant 'thesis', predictions 'current', "
+            "window_size 0 and no relaxation_temperature; got variant "
+            f"{config.variant!r}, predictions {config.predictions!r}, window_size "
+            f"{config.window_size!r}, relaxation_temperature {config.relaxation_temperature!r}"
+        )
+    if inputs.window is not None:
+        raise ValueError("lanes.observe_summary: inputs.window must be None")
+    dt = scenario.scanner.dt
+    n = scenario.n_steps
+    batch, max_updates = inputs.step.shape
+
+    # Initial estimates and errors with the vmap path's own functions.
+    def initial(error):
+        member = _with_initial_error(scenario, error)
+        estimate0, size0 = simulate.initial_estimate(member)
+        size0 = jnp.asarray(size0, dtype=estimate0.S.dtype)
+        errors0 = simulate._errors(scenario, truth, estimate0.S, size0, 0)
+        return estimate0, size0, errors0
+
+    estimate0, size0, errors0 = jax.vmap(initial)(initial_errors)
+    dtype = estimate0.S.dtype
+    gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
+    if batched_gains:
+        gains = jax.tree.map(lambda gain: jnp.reshape(gain, (batch,)), gains)
+
+    # The carry: the estimate as (B,) rows (rotation entries row-major, position, twist,
+    # wrench), size and step, and the accumulator with (B,) leaves.
+    S0 = estimate0.S
+    state0 = (
+        tuple(S0[:, i, j] for i in range(3) for j in range(3)),
+        tuple(S0[:, i, 3] for i in range(3)),
+        tuple(estimate0.T[:, k] for k in range(6)),
+        tuple(estimate0.W[:, k] for k in range(6)),
+        size0,
+        jnp.zeros((batch,), jnp.int32),
+    )
+    zeros = jax.tree.map(jnp.zeros_like, errors0)
+    acc0 = simulate._Accumulator(
+        time=jnp.zeros((batch,), dtype),
+        errors=errors0,
+        band=jax.tree.map(lambda e: 0.05 * jnp.abs(e), errors0),
+        integral=zeros,
+        settled_since=zeros,
+        outside=jax.tree.map(lambda e: jnp.zeros(e.shape, bool), errors0),
+    )
+
+    # Batch-last inputs, transposed once.
+    xs = (
+        inputs.step.T,
+        inputs.active.T,
+        jnp.transpose(inputs.origins, (1, 2, 3, 0)),
+        jnp.transpose(inputs.directions, (1, 2, 3, 0)),
+        jnp.transpose(inputs.measured, (1, 2, 0)),
+        jnp.transpose(inputs.in_view, (1, 2, 0)),
+    )
+    pose = truth.target_pose
+    table = jnp.concatenate([pose[:, :3, :3].reshape(n, 9), pose[:, :3, 3]], axis=1).T  # (12, n)
+    target = _Target(config.target)
+    metric = _Metric(scenario, dtype)
+    bias_model = config.bias_model
+
+    def body(carry, x):
+        state, acc = carry
+        rotation, position, twist, wrench, size, step = state
+        # Stored: a slice of the scan's inputs (a dynamic slice) fused into a computation
+        # stops XLA:CPU from vectorising it (the ray cast ran 2x slower).
+        u_step, active, origins, directions, measured, in_view = _store(*x)
+        # obs.estimate: X[ii] from X[state.step].
+        gap = (u_step - step).astype(dtype)
+        rotation1, position1, twist1, wrench1 = _materialise_state(
+            *_propagate(rotation, position, twist, wrench, gap, dt)
+        )
+        ray, eps, min_range = _predict(
+            rotation1, position1, size, origins, directions, target, dtype
+        )
+        predicted, incidence = _cast(
+            ray, target.frames(size), eps, min_range, bias_model is not None
+        )
+        if bias_model is not None:
+            measured = obs.compensate_bias(measured, incidence, bias_model)
+        rotation2, position2, twist2, wrench2 = _materialise_state(
+            *_propagate(rotation1, position1, twist1, wrench1, jnp.asarray(1, dtype), dt)
+        )
+        vectors = _update_vectors(size, origins, directions, measured, in_view, predicted, config)
+        new = _correct(rotation2, position2, twist2, wrench2, size, *vectors, config, gains)
+        new_state = jax.tree.map(lambda a, b: jnp.where(active, a, b), (*new, u_step + 1), state)
+        before = metric(rotation1, position1, size, table[:, jnp.clip(u_step, 0, n - 1)])
+        after = metric(
+            new_state[0], new_state[1], new_state[4], table[:, jnp.clip(new_state[5], 0, n - 1)]
+        )
+        # Stored once: the accumulator reads each error several times.
+        samples = _materialise((*before, *after))
+        sampled = simulate._accumulate(acc, u_step * dt, _errors(samples[:3]))
+        sampled = simulate._accumulate(sampled, new_state[5] * dt, _errors(samples[3:]))
+        acc = jax.tree.map(lambda a, b: jnp.where(active, a, b), sampled, acc)
+        return (new_state, acc), None
+
+    (state, acc), _ = jax.lax.scan(jax.checkpoint(body), (state0, acc0), xs)
+
+    # The run ends at its last step, n - 1 (the vmap path's own functions, per member).
+    rotation, position, twist, wrench, size, step = state
+    S = lie.make_pose(
+        jnp.stack(rotation, axis=-1).reshape(batch, 3, 3), jnp.stack(position, axis=-1)
+    )
+    final_state = RigidState(S=S, T=jnp.stack(twist, axis=-1), W=jnp.stack(wrench, axis=-1))
+
+    def at_end(state, size, step):
+        end = obs.propagate(state, jnp.maximum(step, n - 1) - step, dt)
+        return simulate._errors(scenario, truth, end.S, size, n - 1)
+
+    final_errors = jax.vmap(at_end)(final_state, size, step)
+    acc = simulate._accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
+    duration = max(n - 1, 1) * dt
+    return simulate.Summary(
+        final_orientation_error=final_errors.orientation,
+        final_position_error=final_errors.position,
+        final_size_error=final_errors.size,
+        mean_orientation_error=acc.integral.orientation / duration,
+        mean_position_error=acc.integral.position / duration,
+        mean_size_error=acc.integral.size / duration,
+        settling_orientation=jnp.where(
+            acc.outside.orientation, jnp.inf, acc.settled_since.orientation
+        ),
+        settling_position=jnp.where(acc.outside.position, jnp.inf, acc.settled_since.position),
+        settling_size=jnp.where(acc.outside.size, jnp.inf, acc.settled_since.size),
+        n_updates=count,
+        update_overflow=count > max_updates,
+    )
+
+
+def _errors(rows):
+    orientation, position, size = rows
+    return simulate._Errors(orientation=orientation, position=position, size=size)
+
+
+def _with_initial_error(scenario, error):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda s: s.initial_error, scenario, error)
