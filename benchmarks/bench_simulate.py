@@ -5,7 +5,8 @@ scenario-steps/s = simulated time steps x scenarios / wall-clock seconds, timed 
 reported apart (first call minus the best steady-state call). Batches of 1, 64 and 1024
 scenarios (different initial errors and noise keys, one ground-truth motion, Hokuyo noise on),
 1 s of simulated time, float32 and float64, summary-only saving; and, in the same run, the
-thesis-style NumPy per-step loop (`tests/observer_reference.py`). Peak memory of summary-only
+thesis-style NumPy per-step loop (`tests/observer_reference.py`) and, as the baseline of the
+batch-last path, `simulate_batch`'s batch-first `vmap` path. Peak memory of summary-only
 runs of 1e4 and 1e5 steps is measured in fresh subprocesses.
 
     .venv/bin/python benchmarks/bench_simulate.py [--quick]
