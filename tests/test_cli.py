@@ -14,12 +14,22 @@ def test_help_lists_usage(capsys):
 
 
 def test_import_is_fast_and_compiles_nothing():
-    code = "import time; t = time.perf_counter(); import jaxscan; print(time.perf_counter() - t)"
+    # jaxscan's own import work is timed apart from its dependencies': importing jax,
+    # equinox and jaxlie alone takes 2.5-4 s on a slow 2-core CI machine, which says
+    # nothing about jaxscan. What jaxscan adds (module bodies, no tracing, no compiling)
+    # is about 0.2 s there.
+    code = (
+        "import time\n"
+        "import numpy, jax, jax.numpy, equinox, jaxlie, optimistix, jaxtyping\n"
+        "t = time.perf_counter()\n"
+        "import jaxscan\n"
+        "print(time.perf_counter() - t)\n"
+    )
     env = {**os.environ, "JAX_LOG_COMPILES": "1"}
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     )
-    assert float(done.stdout) < 3.0
+    assert float(done.stdout) < 1.0
     assert "compil" not in done.stderr.lower()
 
 
