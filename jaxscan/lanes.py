@@ -3,33 +3,46 @@
 `simulate.simulate_batch` runs a batch of scenarios (noise keys, initial errors, gains) by
 `jax.vmap` of the observer's scan: every op then works on (B, 4, 12, 3)-like arrays whose
 minor axes are 3 to 12 wide, which XLA:CPU vectorises badly. `observe_summary` runs the same
-observer for the same batch with the batch axis last: every small axis (xyz, matrix
-entries, the 12 triangles of the target) is unrolled in Python into separate (B,) or (4, B)
-arrays (the four rays of u(ii) stay a leading axis during the ray cast), so each op is an
-elementwise op over the B lanes that XLA fuses and vectorises. It returns the
-`simulate.Summary` that `simulate._observe_batch(..., save="summary")` returns for the same
-inputs (the same formulas in the same order; see `observe_summary` for what can differ).
+observer on the same gathered inputs with the batch axis last: every small axis (xyz, the
+3x3 entries, the 12 triangles of the target, the 24 cube symmetries, the 4 rays of u(ii)
+outside the ray cast) is unrolled in Python into separate (B,) arrays, and the ray cast runs
+on (4, B) arrays, so each op is an elementwise op over the lanes that XLA fuses and
+vectorises. It returns the `simulate.Summary` that `simulate._observe_batch(...,
+save="summary")` returns: the same formulas, evaluated in the same order (see
+`observe_summary` for what can still differ).
 
-Layout of the scan (over the K update slots):
+Layout of the scan over the K update slots:
 
-- carry: the estimate as 9 rotation entries, 3 position, 6 twist and 6 wrench components,
-  size and step, each a (B,) array, and the summary accumulator `simulate._Accumulator`
-  with (B,) leaves;
-- xs: the gathered `UpdateInputs` transposed once to (K, ..., B) (origins and directions
-  (K, 4, 3, B), measured ranges and field-of-view flags (K, 4, B)), and the true pose is
-  read in the body from a (12, n) table at the lanes' steps.
+- carry: the estimate as (B,) rows (9 rotation entries row-major, 3 position, 6 twist, 6
+  wrench), size (B,), step (B,) int32; the accumulator `simulate._Accumulator` with (B,)
+  leaves (the vmap path's own `_accumulate` updates it);
+- xs: the (B, K) `UpdateInputs` transposed once to (K, ..., B); the true pose is read in the
+  body from a (12, n) table at each lane's step.
 
-Only `simulate._observe`'s thesis path is implemented (`supports`): variant "thesis",
-predictions "current", no window, the exact update (no relaxation temperature); bias
-compensation, the pi/4 rule on or off, any size signs and a size floor are supported.
-With a concrete target mesh, its vertex coordinates are baked in as constants and the
-terms that are exactly zero (the cube's axis-aligned edges) are dropped at trace time; a
-traced mesh (e.g. a scenario passed through `eqx.filter_jit`) runs the same arithmetic
-with every term kept.
+What XLA:CPU needs to make this fast (measured; see `_store`): a value read by several
+outputs is stored once (`_store`: XLA:CPU has no multi-output fusion and otherwise
+recomputes it in every consumer), the stored arrays stay separate (a fusion whose root
+stacks rows, or packs a complex number, is not vectorised), and the scan's input slices
+are stored before use (a dynamic slice fused into the ray cast stopped its vectorisation).
+Reductions over the 24 symmetries are unrolled chains (a reduction holding another in its
+operand was re-evaluated per element).
+
+Only the thesis observer is implemented (`supports`): variant "thesis", predictions
+"current", no window, the exact update (no relaxation temperature); bias compensation
+(at the predicted incidence), the pi/4 rule on or off, any size signs and a size floor are
+supported. With a concrete target mesh and symmetry group (a scenario closed over by the
+jitted function), the vertex coordinates and the group's coefficients are baked in as
+constants and the terms that are exactly zero (the cube's axis-aligned edges, the signed
+permutations) are dropped at trace time; traced ones (a scenario passed through
+`eqx.filter_jit`) run the same arithmetic with every term kept.
+
+Differentiable with respect to the gains (reverse mode: `jax.grad`, `jax.vjp`; the stores
+are `custom_vjp`, so forward mode is not available).
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,10 +100,6 @@ def _mul(a, b):
     return a * b
 
 
-def _neg(a):
-    return _Z if _zero(a) else -a
-
-
 def _dot3(a, b):
     """a . b in the order (a0 b0 + a1 b1) + a2 b2."""
     return _add(_add(_mul(a[0], b[0]), _mul(a[1], b[1])), _mul(a[2], b[2]))
@@ -111,6 +120,7 @@ def _dense(x, like):
 
 
 def _loop_store(arrays):
+    """`arrays` passed through a `while_loop` that never runs (see `_store`)."""
     probe = arrays[0].reshape(-1)[0]
     never = probe > jnp.inf
 
@@ -158,9 +168,17 @@ def _store_bwd(_, cotangents):
 _store.defvjp(_store_fwd, _store_bwd)
 
 
-def _materialise(components):
-    """The (B,) (or (4, B)) float arrays `components`, each computed once (`_store`)."""
-    return _store(*components)
+@jax.custom_vjp
+def _store_cotangents(*arrays):
+    """Identity; in the backward pass the cotangents of `arrays` are stored (`_store`)."""
+    return arrays
+
+
+def _store_cotangents_fwd(*arrays):
+    return arrays, None
+
+
+_store_cotangents.defvjp(_store_cotangents_fwd, _store_bwd)
 
 
 def _split(flat, sizes):
@@ -171,9 +189,9 @@ def _split(flat, sizes):
     return tuple(out)
 
 
-def _materialise_state(rotation, position, twist, wrench):
-    flat = _materialise((*rotation, *position, *twist, *wrench))
-    return _split(flat, (9, 3, 6, 6))
+def _store_state(rotation, position, twist, wrench):
+    """A propagated estimate, stored: the ray cast, the update and the errors read it."""
+    return _split(_store(*rotation, *position, *twist, *wrench), (9, 3, 6, 6))
 
 
 # --------------------------------------------------------------------------- Lie groups
@@ -394,9 +412,10 @@ def _cast(ray, frames, eps, min_range, with_incidence: bool):
     return _store(ranges, jnp.where(hit, incidence, nan))
 
 
-def _predict(rotation, position, size, origins, directions, target, dtype):
-    """`observer.predict_hits` for the 4 rays of every lane: rays into {B}, then the cast
-    against the target scaled by the lane's size. origins, directions: (4, 3, B)."""
+def _body_rays(rotation, position, origins, directions):
+    """The 4 rays of every lane moved into {B} of the estimate (`observer.predict_hits`),
+    directions normalised (`raycast._unit_rays`): (ox, oy, oz, dx, dy, dz), each (4, B).
+    origins, directions: (4, 3, B)."""
     relative = tuple(origins[:, k] - position[k] for k in range(3))
     origins_body = _rotate_transposed(rotation, relative)
     directions_body = _rotate_transposed(rotation, tuple(directions[:, k] for k in range(3)))
@@ -404,9 +423,7 @@ def _predict(rotation, position, size, origins, directions, target, dtype):
     dx, dy, dz = directions_body
     d_sq = dx * dx + dy * dy + dz * dz
     d_inv = jnp.where(d_sq > 0, jax.lax.rsqrt(jnp.where(d_sq > 0, d_sq, 1)), 0)
-    ray = (*origins_body, dx * d_inv, dy * d_inv, dz * d_inv)
-    eps, min_range = raycast_lib._resolve_tolerances(dtype, None, None)
-    return ray, eps, min_range
+    return (*origins_body, dx * d_inv, dy * d_inv, dz * d_inv)
 
 
 # --------------------------------------------------------------------------- update
@@ -504,12 +521,10 @@ def _update_vectors(size, origins, directions, measured_in, in_view, predicted, 
     n_predicted = count(predicted_present)
 
     # Orientation, eq. 4.25-4.28.
-    # The corner selection feeds every output: materialised once (see `_materialise`).
-    crosses = _materialise(
-        (
-            *_plane_cross(predicted_points, predicted_present),
-            *_plane_cross(measured_points, measured_present),
-        )
+    # The planes feed every update vector: stored once (`_store`).
+    crosses = _store(
+        *_plane_cross(predicted_points, predicted_present),
+        *_plane_cross(measured_points, measured_present),
     )
     normal_predicted = _safe_normalize3(crosses[:3])
     normal_measured = _safe_normalize3(crosses[3:])
@@ -565,9 +580,7 @@ def _update_vectors(size, origins, directions, measured_in, in_view, predicted, 
     size_ok = (n_measured >= 1) & (n_predicted >= 1)
     size_update = jnp.where(size_ok, size_update, 0.0)
 
-    r_update, p_update, size_update = _split(
-        _materialise((*r_update, *p_update, size_update)), (3, 3, 1)
-    )
+    r_update, p_update, size_update = _split(_store(*r_update, *p_update, size_update), (3, 3, 1))
     return r_update, p_update, size_update[0]
 
 
@@ -722,9 +735,9 @@ class _Metric:
         rel = _matmul3(
             tuple(true_rotation[3 * j + i] for i in range(3) for j in range(3)), rotation
         )
-        # Stored (and so its cotangent in the backward pass, which otherwise is
-        # recomputed into every consumer).
-        rel = _store(*rel)
+        # Its cotangent is stored in the backward pass (else recomputed into every
+        # consumer: minutes of compilation).
+        rel = _store_cotangents(*rel)
         if self.concrete:
             # Each term is a signed sum of a few entries of rel (a signed permutation
             # group): unrolled, zero coefficients dropped. (XLA rewrites a product with a
@@ -797,11 +810,16 @@ def observe_summary(
     Returns:
         `simulate.Summary` with leading axis B, what `simulate._observe_batch(...,
         save="summary")` returns for the same members. The formulas and their order of
-        evaluation are those of the vmap path; sums XLA evaluates as dots or reductions
-        there (3x3 products, the group terms, the means over rays) may round differently
-        in the last bit, and the observer's discrete choices (hit or miss, the pi/4 rule)
-        can turn such a difference into a different trajectory when a quantity sits on a
-        threshold.
+        evaluation are those of the vmap path, but XLA rounds the two programs differently
+        in the last bit (sums it evaluates as dots or reductions there, fused
+        multiply-adds). In float64 that stays at rounding level (1 s runs of 1024 members:
+        final errors within 4e-13 deg and 2e-14 relative size). In float32 most members
+        agree to ~1e-4 deg, but a trajectory that is sensitive to rounding can end up
+        apart (a few members in a thousand, up to degrees): the vmap path differs from
+        itself by as much between batch sizes (B = 1 against B = 1024) for such members.
+
+    Pure and jit-able (`max_updates` = K and B are the static shapes of `inputs`), and
+    differentiable with respect to the gains in reverse mode.
     """
     config = scenario.observer
     if not supports(config):
@@ -864,6 +882,7 @@ def observe_summary(
     pose = truth.target_pose
     table = jnp.concatenate([pose[:, :3, :3].reshape(n, 9), pose[:, :3, 3]], axis=1).T  # (12, n)
     target = _Target(config.target)
+    eps, min_range = raycast_lib._resolve_tolerances(dtype, None, None)
     metric = _Metric(scenario, dtype)
     bias_model = config.bias_model
 
@@ -875,18 +894,17 @@ def observe_summary(
         u_step, active, origins, directions, measured, in_view = _store(*x)
         # obs.estimate: X[ii] from X[state.step].
         gap = (u_step - step).astype(dtype)
-        rotation1, position1, twist1, wrench1 = _materialise_state(
+        rotation1, position1, twist1, wrench1 = _store_state(
             *_propagate(rotation, position, twist, wrench, gap, dt)
         )
-        ray, eps, min_range = _predict(
-            rotation1, position1, size, origins, directions, target, dtype
-        )
+        # obs.predict_hits against X[ii].
+        ray = _body_rays(rotation1, position1, origins, directions)
         predicted, incidence = _cast(
             ray, target.frames(size), eps, min_range, bias_model is not None
         )
         if bias_model is not None:
             measured = obs.compensate_bias(measured, incidence, bias_model)
-        rotation2, position2, twist2, wrench2 = _materialise_state(
+        rotation2, position2, twist2, wrench2 = _store_state(
             *_propagate(rotation1, position1, twist1, wrench1, jnp.asarray(1, dtype), dt)
         )
         vectors = _update_vectors(size, origins, directions, measured, in_view, predicted, config)
@@ -897,7 +915,7 @@ def observe_summary(
             new_state[0], new_state[1], new_state[4], table[:, jnp.clip(new_state[5], 0, n - 1)]
         )
         # Stored once: the accumulator reads each error several times.
-        samples = _materialise((*before, *after))
+        samples = _store(*before, *after)
         sampled = simulate._accumulate(acc, u_step * dt, _errors(samples[:3]))
         sampled = simulate._accumulate(sampled, new_state[5] * dt, _errors(samples[3:]))
         acc = jax.tree.map(lambda a, b: jnp.where(active, a, b), sampled, acc)
@@ -942,6 +960,4 @@ def _errors(rows):
 
 
 def _with_initial_error(scenario, error):
-    import equinox as eqx
-
     return eqx.tree_at(lambda s: s.initial_error, scenario, error)
