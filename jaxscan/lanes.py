@@ -797,7 +797,25 @@ def observe_summary(
     *,
     batched_gains: bool = False,
 ) -> simulate.Summary:
-    """The summary of the thesis observer for a batch of B members, batch-last.
+    """The summary of `observe` (the same arguments); see there."""
+    summary, _ = observe(
+        scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
+    )
+    return summary
+
+
+def observe(
+    scenario: simulate.Scenario,
+    gains: obs.Gains,
+    truth: simulate.GroundTruth,
+    inputs: obs.UpdateInputs,
+    count,
+    initial_errors: simulate.InitialError,
+    *,
+    batched_gains: bool = False,
+) -> tuple[simulate.Summary, obs.ObserverState]:
+    """The summary and final state of the thesis observer for a batch of B members,
+    batch-last.
 
     Arguments:
         scenario: the common Scenario (its observer config must pass `supports`).
@@ -808,8 +826,10 @@ def observe_summary(
         count: (B,) the number of active updates of each member.
         initial_errors: `simulate.InitialError` with leading axis B.
     Returns:
-        `simulate.Summary` with leading axis B, what `simulate._observe_batch(...,
-        save="summary")` returns for the same members. The formulas and their order of
+        (`simulate.Summary`, `observer.ObserverState`) with leading axis B: what
+        `simulate._observe_batch(..., save="summary")` returns for the same members as
+        `SimResult.summary` and `SimResult.final` (the state after the last update, at
+        its own step). The formulas and their order of
         evaluation are those of the vmap path, but XLA rounds the two programs differently
         in the last bit (sums it evaluates as dots or reductions there, fused
         multiply-adds). In float64 that stays at rounding level (1 s runs of 1024 members:
@@ -937,7 +957,15 @@ def observe_summary(
     final_errors = jax.vmap(at_end)(final_state, size, step)
     acc = simulate._accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
     duration = max(n - 1, 1) * dt
-    return simulate.Summary(
+
+    # The final ObserverState as the vmap path's: with predictions "current" the history
+    # slots keep the initial estimate (`observer.init_state`).
+    def final_of(estimate0, size0, estimate, size, step):
+        state = obs.init_state(estimate0, size0, config)
+        return eqx.tree_at(lambda s: (s.estimate, s.size, s.step), state, (estimate, size, step))
+
+    final = jax.vmap(final_of)(estimate0, size0, final_state, size, step)
+    summary = simulate.Summary(
         final_orientation_error=final_errors.orientation,
         final_position_error=final_errors.position,
         final_size_error=final_errors.size,
@@ -952,6 +980,7 @@ def observe_summary(
         n_updates=count,
         update_overflow=count > max_updates,
     )
+    return summary, final
 
 
 def _errors(rows):

@@ -24,8 +24,10 @@ computed once (`_cached_rays`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
+import os
 from typing import Literal
 
 import equinox as eqx
@@ -823,27 +825,87 @@ def _simulate_batch_lanes(
     """`simulate_batch` with summaries only, batch-last: the ground truth once; noise and
     separation only at the steps that can reach the observer (`gated`), bit-identical there
     to `measure` and `identify`; the observer with the batch axis last (`lanes`). The same
-    observer as `_simulate_batch_vmap` (tests/test_simulate.py compares them)."""
+    observer as `_simulate_batch_vmap` (tests/test_simulate.py compares them).
+
+    A large batch is split into equal chunks, one a CPU core, run from threads: XLA:CPU
+    runs the observer's scan body (about 200 small kernels an update) on one thread, and
+    two chunks from two threads ran 1.5x faster than one call on the 2-core CI machine
+    (`benchmarks/bench_simulate.py`). The members are independent lanes, so a member's
+    result does not depend on the chunking (tests/test_simulate.py).
+    """
     from jaxscan import gated as gated_lib
 
     truth = _ground_truth_jit(scenario, _eager_rays(scenario))
     gated = gated_lib.gate_steps(scenario, truth)
-    measured, is_target = _measure_gated_batch(scenario, truth, gated, keys)
+    batch = keys.shape[0]
+    chunks = _lane_chunks(batch)
+    member_gains = gains if batched_gains else None
+
+    def measure_chunk(index):
+        return _measure_gated_batch(scenario, truth, gated, keys[index])
+
+    measured_chunks = _run_chunks(measure_chunk, chunks)
+    is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
     max_updates = _static_length(
         max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
     )
-    summary = _observe_lanes(
-        scenario,
-        gains,
-        truth,
-        gated,
-        measured,
-        is_target,
-        initial_errors,
-        batched_gains,
-        max_updates,
-    )
-    return SimResult(summary, None, None, None, None, None)
+
+    def observe_chunk(index, measured_flags):
+        measured, flags = measured_flags
+        return _observe_lanes(
+            scenario,
+            gains if member_gains is None else _take(member_gains, index),
+            truth,
+            gated,
+            measured,
+            flags,
+            _take(initial_errors, index),
+            batched_gains,
+            max_updates,
+        )
+
+    results = _run_chunks(observe_chunk, chunks, measured_chunks)
+    summary, final = jax.tree.map(lambda *parts: jnp.concatenate(parts)[:batch], *results)
+    return SimResult(summary, final, None, None, None, None)
+
+
+# Members a chunk holds at least before `_simulate_batch_lanes` splits a batch: below, one
+# call's fixed cost an update (its ~200 kernel launches) outweighs the second core.
+_MIN_CHUNK = 64
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _lane_chunks(batch: int) -> list[np.ndarray]:
+    """Member indices of each chunk: as many equal chunks as CPU cores (at least
+    `_MIN_CHUNK` members each, one chunk on an accelerator), the last padded by repeating
+    the last member so that every chunk has one shape (one compilation)."""
+    workers = 1
+    if jax.default_backend() == "cpu":
+        workers = max(1, min(_cpu_count(), batch // _MIN_CHUNK))
+    size = -(-batch // workers)
+    index = np.minimum(np.arange(workers * size), batch - 1)
+    return [index[k * size : (k + 1) * size] for k in range(workers)]
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def _run_chunks(fn, chunks, *per_chunk):
+    """fn(chunk, *per_chunk[k]) for every chunk: in threads when there are several (XLA
+    runs each call on the calling thread and releases the GIL), results in chunk order."""
+    args = [(chunk, *(values[k] for values in per_chunk)) for k, chunk in enumerate(chunks)]
+    if len(chunks) == 1:
+        return [jax.block_until_ready(fn(*args[0]))]
+    with concurrent.futures.ThreadPoolExecutor(len(chunks)) as pool:
+        futures = [pool.submit(lambda a: jax.block_until_ready(fn(*a)), a) for a in args]
+        return [future.result() for future in futures]
 
 
 _ground_truth_jit = eqx.filter_jit(ground_truth)
@@ -895,7 +957,7 @@ def _observe_lanes(
     inputs, count = jax.vmap(lambda m, t: _gated_inputs(scenario, truth, gated, m, t, max_updates))(
         measured, is_target
     )
-    return lanes.observe_summary(
+    return lanes.observe(
         scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
     )
 

@@ -196,6 +196,18 @@ def test_batch_last_path_equals_vmap_path(monkeypatch):
         a = np.asarray(getattr(fast.summary, name))
         b = np.asarray(getattr(reference.summary, name))
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=name)
+    # The final observer state too (history slots, step and the estimate).
+    for a, b in zip(jax.tree.leaves(fast.final), jax.tree.leaves(reference.final), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    # Split into chunks run from threads (3 chunks of 2, the last padded): each member's
+    # result is the unsplit one's.
+    monkeypatch.setattr(sim, "_MIN_CHUNK", 1)
+    monkeypatch.setattr(sim, "_cpu_count", lambda: 3)
+    assert [list(c) for c in sim._lane_chunks(4)] == [[0, 1], [2, 3], [3, 3]]
+    split = sim.simulate_batch(scenario, gains, keys=keys, batched_gains=True)
+    for a, b in zip(jax.tree.leaves(split), jax.tree.leaves(fast), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     # Inside a user's jit the gated steps cannot be chosen on the host: the vmap path runs.
     calls = []
     monkeypatch.setattr(sim, "_simulate_batch_lanes", lambda *a: calls.append(a))
