@@ -948,11 +948,65 @@ def _gated_inputs(scenario, truth, gated, measured, is_target, max_updates: int)
     return inputs, count
 
 
-@eqx.filter_jit
+class _Constant:
+    """A concrete array passed to `jit` as a static argument, hashed and compared by value,
+    so that the traced function sees a constant: `lanes` bakes a concrete target mesh and
+    symmetry group into its code (zero terms dropped), which a traced one cannot be."""
+
+    def __init__(self, array):
+        self.array = np.asarray(array)
+        self._key = (self.array.dtype.str, self.array.shape, self.array.tobytes())
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Constant) and self._key == other._key
+
+
 def _observe_lanes(
     scenario, gains, truth, gated, measured, is_target, initial_errors, batched_gains, max_updates
 ):
+    """`lanes.observe` of the gathered inputs, with the observer's target mesh and the
+    symmetry group as compile-time constants (measured on the benchmark batch of 1024:
+    see benchmarks/results/simulate.md). A scenario with other values compiles anew;
+    equal values hit the cache."""
+    target = scenario.observer.target
+    constants = tuple(_Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry))
+    return _observe_lanes_jit(
+        scenario,
+        constants,
+        gains,
+        truth,
+        gated,
+        measured,
+        is_target,
+        initial_errors,
+        batched_gains,
+        max_updates,
+    )
+
+
+@eqx.filter_jit
+def _observe_lanes_jit(
+    scenario,
+    constants,
+    gains,
+    truth,
+    gated,
+    measured,
+    is_target,
+    initial_errors,
+    batched_gains,
+    max_updates,
+):
     from jaxscan import lanes
+
+    scenario = eqx.tree_at(
+        lambda s: (s.observer.target.vertices, s.observer.target.triangles, s.symmetry),
+        scenario,
+        tuple(constant.array for constant in constants),
+    )
 
     inputs, count = jax.vmap(lambda m, t: _gated_inputs(scenario, truth, gated, m, t, max_updates))(
         measured, is_target

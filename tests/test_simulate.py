@@ -270,7 +270,7 @@ def test_batch_last_path_float32_and_gradient():
     max_updates = sim._count_updates(flags)
 
     def loss(g):
-        summary = sim._observe_lanes(
+        summary, _ = sim._observe_lanes(
             scenario, g, truth, gated, measured, flags, errors, False, max_updates
         )
         return jnp.sum(summary.mean_size_error + summary.mean_orientation_error)
