@@ -297,10 +297,12 @@ class _Target:
         concrete = not isinstance(vertices, jax.core.Tracer) and not isinstance(
             triangles, jax.core.Tracer
         )
+        self.box_half = None
         if concrete:
             v = np.asarray(vertices)
             t = np.asarray(triangles)
             corners = v[t]  # (T, 3, 3)
+            self.box_half = _box_half_extents(v, t)
 
             def term(x):
                 return _Z if x == 0 else np.asarray(x, v.dtype)[()]
@@ -410,6 +412,81 @@ def _cast(ray, frames, eps, min_range, with_incidence: bool):
     sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
     incidence = raycast_lib._angle(sin, jnp.abs(cos))
     return _store(ranges, jnp.where(hit, incidence, nan))
+
+
+# The box's slab test instead of its 12 triangle tests (`_cast_box`); False for the
+# triangle tests (tests compare the two).
+_BOX_SLAB = True
+
+
+def _box_half_extents(vertices: np.ndarray, triangles: np.ndarray):
+    """(hx, hy, hz) at unit size if the mesh is `mesh.box`'s (the cube's 8 points scaled
+    per axis, its 12 triangles), else None."""
+    from jaxscan.mesh import CUBE_POINTS, CUBE_TRIANGLES
+
+    if vertices.shape != (8, 3) or not np.array_equal(triangles, np.asarray(CUBE_TRIANGLES)):
+        return None
+    half = np.abs(vertices).max(axis=0)
+    if not (np.all(half > 0) and np.array_equal(vertices, np.asarray(CUBE_POINTS) * half)):
+        return None
+    return tuple(half[k] for k in range(3))
+
+
+def _cast_box(ray, half, size, eps, min_range, with_incidence: bool):
+    """`_cast` for a box target (`_Target.box_half`): the slab test in the box's frame, 3
+    divisions a ray instead of 12 triangle tests (the observer's ray cast was about 40% of
+    its update). The same hits as the triangle tests of `raycast._test` up to rounding: a
+    face is hit only where |d . n| > eps (the parallel test), hits at s <= min_range are
+    skipped (from inside the box the far face is hit, as the two-sided triangles are), a
+    box of size 0 is missed (degenerate triangles); only a ray within rounding of a face's
+    diagonal or an edge can differ (the triangle tests may miss both triangles there).
+    ray: (ox, oy, oz, dx, dy, dz), unit directions, each (4, B); half: (3,) half extents at
+    unit size; size: (B,). Returns (range, incidence or None), NaN on a miss."""
+    ox, oy, oz, dx, dy, dz = ray
+    origin, direction = (ox, oy, oz), (dx, dy, dz)
+    dtype = ox.dtype
+    scale = jnp.abs(size)
+    inf = jnp.asarray(jnp.inf, dtype)
+    near, far, inside = [], [], []
+    for k in range(3):
+        h = scale * half[k]
+        usable = jnp.abs(direction[k]) > eps
+        # Double where: a parallel axis divides by 1 (its 1 / 0 would give a NaN cotangent).
+        inverse = 1 / jnp.where(usable, direction[k], 1)
+        t_a = (-h - origin[k]) * inverse
+        t_b = (h - origin[k]) * inverse
+        near.append(jnp.where(usable, jnp.minimum(t_a, t_b), -inf))
+        far.append(jnp.where(usable, jnp.maximum(t_a, t_b), inf))
+        # Parallel to the slab: inside it or never in the box.
+        inside.append(usable | (jnp.abs(origin[k]) < h))
+    enter = jnp.maximum(jnp.maximum(near[0], near[1]), near[2])
+    leave = jnp.minimum(jnp.minimum(far[0], far[1]), far[2])
+    through = inside[0] & inside[1] & inside[2] & (enter <= leave) & (size != 0)
+    min_range = jnp.asarray(min_range, dtype)
+    from_outside = through & (enter > min_range)
+    from_inside = through & ~(enter > min_range) & (leave > min_range)
+    nan = jnp.asarray(jnp.nan, dtype)
+    ranges = jnp.where(from_outside, enter, jnp.where(from_inside, leave, nan))
+    if not with_incidence:
+        return _store(ranges)[0], None
+    # The face's axis: the last slab entered (from outside) or the first one left.
+    axis_enter = jnp.where(
+        near[2] >= jnp.maximum(near[0], near[1]), 2, jnp.where(near[1] >= near[0], 1, 0)
+    )
+    axis_leave = jnp.where(
+        far[2] <= jnp.minimum(far[0], far[1]), 2, jnp.where(far[1] <= far[0], 1, 0)
+    )
+    axis = jnp.where(from_outside, axis_enter, axis_leave)
+    squares = (dx * dx, dy * dy, dz * dz)
+    cos = jnp.where(axis == 0, dx, jnp.where(axis == 1, dy, dz))
+    sin_sq = jnp.where(
+        axis == 0,
+        squares[1] + squares[2],
+        jnp.where(axis == 1, squares[0] + squares[2], squares[0] + squares[1]),
+    )
+    sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
+    incidence = raycast_lib._angle(sin, jnp.abs(cos))
+    return _store(ranges, jnp.where(from_outside | from_inside, incidence, nan))
 
 
 def _body_rays(rotation, position, origins, directions):
@@ -919,9 +996,14 @@ def observe(
         )
         # obs.predict_hits against X[ii].
         ray = _body_rays(rotation1, position1, origins, directions)
-        predicted, incidence = _cast(
-            ray, target.frames(size), eps, min_range, bias_model is not None
-        )
+        if target.box_half is not None and _BOX_SLAB:
+            predicted, incidence = _cast_box(
+                ray, target.box_half, size, eps, min_range, bias_model is not None
+            )
+        else:
+            predicted, incidence = _cast(
+                ray, target.frames(size), eps, min_range, bias_model is not None
+            )
         if bias_model is not None:
             measured = obs.compensate_bias(measured, incidence, bias_model)
         rotation2, position2, twist2, wrench2 = _store_state(

@@ -324,3 +324,40 @@ def test_gradient_with_respect_to_the_gains_is_finite():
     grad = loss(obs.Gains(R=0.005, p=0.001, s=0.003, omega=0.001, v=0.001))
     values = np.array([float(getattr(grad, name)) for name in obs.Gains.names()])
     assert np.all(np.isfinite(values)) and np.all(values[[0, 3, 6]] != 0), values
+
+
+def test_box_slab_cast_equals_the_triangle_tests():
+    """`_cast_box` (the slab test the observer uses for a box target) against the triangle
+    tests `_cast` on the cube's 12 triangles: random rays from outside and inside, negative
+    and zero sizes; the same hits, ranges to rounding, the same incidence, and the same
+    gradient with respect to the size (float64)."""
+    rng = np.random.default_rng(0)
+    batch = 2048
+    target = lanes._Target(mesh.cube(1.0, dtype=jnp.float64))
+    assert target.box_half == (0.5, 0.5, 0.5)
+    assert lanes._Target(mesh.tetrahedron(1.0, dtype=jnp.float64)).box_half is None
+    origins = rng.normal(size=(3, 4, batch)) * 0.2
+    directions = rng.normal(size=(3, 4, batch))
+    directions /= np.linalg.norm(directions, axis=0)
+    directions[:, 0, :8] = [[1.0], [0.0], [0.0]]  # parallel to two slabs
+    size = jnp.asarray(rng.uniform(-0.2, 0.3, batch)).at[:5].set(0.0)
+    ray = tuple(jnp.asarray(x) for x in (*origins, *directions))
+    eps, min_range = 3.6e-15, 1e-9
+
+    def box(s):
+        return lanes._cast_box(ray, target.box_half, s, eps, min_range, True)
+
+    def triangles(s):
+        return lanes._cast(ray, target.frames(s), eps, min_range, True)
+
+    (r_box, i_box), (r_tri, i_tri) = box(size), triangles(size)
+    np.testing.assert_array_equal(np.isfinite(r_box), np.isfinite(r_tri))
+    inside = np.all(np.abs(origins) < np.abs(np.asarray(size)) / 2, axis=0)
+    assert np.sum(np.isfinite(r_box)) > 500 and np.sum(inside & np.isfinite(r_box)) > 100
+    assert not np.isfinite(np.asarray(r_box)[:, :5]).any()  # size 0
+    np.testing.assert_allclose(r_box, r_tri, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(i_box, i_tri, rtol=1e-14, atol=1e-15)
+    grad_box = jax.grad(lambda s: jnp.nansum(box(s)[0]))(size)
+    grad_tri = jax.grad(lambda s: jnp.nansum(triangles(s)[0]))(size)
+    assert np.isfinite(np.asarray(grad_box)).all()
+    np.testing.assert_allclose(grad_box, grad_tri, rtol=1e-12, atol=1e-14)
