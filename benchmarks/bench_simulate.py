@@ -178,6 +178,7 @@ def main() -> None:
     batches = (1, 64) if args.quick else (1, 64, 1024)
     repeats = 2 if args.quick else 3
 
+    load_at_start = os.getloadavg()[0]
     rows = []
     for dtype in ("float32", "float64"):
         for batch in batches:
@@ -206,6 +207,7 @@ def main() -> None:
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "jax": jax.__version__,
         "quick": args.quick,
+        "load_average_at_start": load_at_start,
         "jax_rows": rows,
         "vmap_path_rows": list(baseline.values()),
         "numpy_loop": numpy_row,
@@ -219,6 +221,7 @@ def main() -> None:
         "",
         f"{results['date']}, {results['machine']}, jax {results['jax']}"
         + (" (--quick)" if args.quick else "")
+        + f", load average {load_at_start:.1f} at the start"
         + ". `simulate_batch`, summary only, Hokuyo noise, default scene; best of "
         f"{repeats} after the first call. NumPy: the thesis-style per-step loop "
         f"({numpy_row['steps']} steps). vmap path: `simulate_batch`'s batch-first `vmap` "
