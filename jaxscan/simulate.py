@@ -829,8 +829,9 @@ def _simulate_batch_lanes(
 
     A large batch is split into equal chunks, one a CPU core, run from threads: XLA:CPU
     runs the observer's scan body (about 200 small kernels an update) on one thread, and
-    two chunks from two threads ran 1.5x faster than one call on the 2-core CI machine
-    (`benchmarks/bench_simulate.py`). The members are independent lanes, so a member's
+    two chunks of 512 from two threads ran 1.47x faster than one call of 1024 on the
+    2-core machine (the observer alone, measured by hand; the benchmark times the whole
+    call). The members are independent lanes, so a member's
     result does not depend on the chunking (tests/test_simulate.py).
     """
     from jaxscan import gated as gated_lib
@@ -869,8 +870,9 @@ def _simulate_batch_lanes(
     return SimResult(summary, final, None, None, None, None)
 
 
-# Members a chunk holds at least before `_simulate_batch_lanes` splits a batch: below, one
-# call's fixed cost an update (its ~200 kernel launches) outweighs the second core.
+# Members a chunk holds at least before `_simulate_batch_lanes` splits a batch. Splitting
+# was measured at 256 and 1024 members (faster); below 128 it is not tried: a call's fixed
+# cost an update (its ~200 kernel launches) is the same for 1 lane as for 64.
 _MIN_CHUNK = 64
 
 
@@ -968,9 +970,9 @@ def _observe_lanes(
     scenario, gains, truth, gated, measured, is_target, initial_errors, batched_gains, max_updates
 ):
     """`lanes.observe` of the gathered inputs, with the observer's target mesh and the
-    symmetry group as compile-time constants (measured on the benchmark batch of 1024:
-    see benchmarks/results/simulate.md). A scenario with other values compiles anew;
-    equal values hit the cache."""
+    symmetry group as compile-time constants (the observer alone on the benchmark batch
+    of 1024 ran 1.3x faster than with them traced, A/B in one process on a loaded machine).
+    A scenario with other values compiles anew; equal values hit the cache."""
     target = scenario.observer.target
     constants = tuple(_Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry))
     return _observe_lanes_jit(
