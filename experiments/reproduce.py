@@ -44,6 +44,11 @@ from jaxscan import config as config_lib
 
 QUICK_DURATION = 4.0
 QUICK_SWEEP_CELLS = 4
+# The robust observer re-fits a window of 1024 rays every update: about 5 s of CPU per
+# simulated second on one core against 0.1 s for the thesis's (December 2026), so with
+# --quick its counterparts run 1 s (its settling times on these cases are 0.3-2.4 s: the
+# quick robust table is a smoke test, not a verdict).
+QUICK_ROBUST_DURATION = 1.0
 
 
 @dataclass
@@ -63,8 +68,13 @@ def _log(message: str) -> None:
 def effective_config(config: config_lib.SimulationConfig, quick: bool):
     """The configuration as run: decimated history, durations capped with --quick."""
     run = config.run
-    duration = min(run.duration, QUICK_DURATION) if quick else run.duration
+    duration = min(run.duration, quick_duration(config)) if quick else run.duration
     return replace(config, run=replace(run, duration=duration, save="decimated"))
+
+
+def quick_duration(config: config_lib.SimulationConfig) -> float:
+    """The --quick duration cap of a configuration, s (shorter for the robust observer)."""
+    return QUICK_ROBUST_DURATION if config.observer.variant == "robust" else QUICK_DURATION
 
 
 # The robust observer's gains on the paths a thesis case uses (`jaxscan.robust`: fractions of
@@ -378,7 +388,7 @@ def run_sweeps(
             config = transform(config)
         if quick:
             spec = sweep_lib.reduced(spec, QUICK_SWEEP_CELLS)
-            run = replace(config.run, duration=min(config.run.duration, QUICK_DURATION))
+            run = replace(config.run, duration=min(config.run.duration, quick_duration(config)))
             config = replace(config, run=run)
         folder_path = out / folder / meta["name"]
         # The chunks are this report's own intermediate files: a new report starts afresh.
@@ -430,8 +440,9 @@ def report_markdown(
 ) -> str:
     """REPORT.md: claims, cases, thesis vs robust, figures, sweeps (both observers)."""
     mode = (
-        f"--quick: durations capped at {QUICK_DURATION:g} s, sweep {QUICK_SWEEP_CELLS} x "
-        f"{QUICK_SWEEP_CELLS}; verdicts come from these shorter runs"
+        f"--quick: durations capped at {QUICK_DURATION:g} s ({QUICK_ROBUST_DURATION:g} s for "
+        f"the robust observer), sweep {QUICK_SWEEP_CELLS} x {QUICK_SWEEP_CELLS}; verdicts come "
+        "from these shorter runs"
         if quick
         else "full: the durations and grids of the configuration files"
     )
@@ -489,7 +500,7 @@ def report_markdown(
             f"{_fmt(100 * s['final_size_error_rel'], '+.3g')} | {settling} | {s['n_updates']} |"
         )
     if robust_runs:
-        lines += _robust_table(cases, runs, robust_runs)
+        lines += _robust_table(cases, runs, robust_runs, quick)
     if comparison:
         scope = "3 faces only (--quick)" if quick else "1, 2 and 3 faces"
         icp = any(r["method"].startswith("icp") for r in comparison)
@@ -534,16 +545,28 @@ def report_markdown(
     return "\n".join(lines) + "\n"
 
 
-def _robust_table(cases, runs, robust_runs) -> list[str]:
+def _robust_window() -> int:
+    from jaxscan import robust
+
+    return robust.DEFAULT_WINDOW
+
+
+def _robust_table(cases, runs, robust_runs, quick: bool = False) -> list[str]:
     """The thesis-vs-robust table: every case with both observers, final errors, settling."""
+    durations = (
+        f" With --quick the thesis observer ran {QUICK_DURATION:g} s and the robust one "
+        f"{QUICK_ROBUST_DURATION:g} s: the columns are not at the same time."
+        if quick
+        else ""
+    )
     lines = [
         "",
         "## Thesis vs robust observer, every case",
         "",
         "The same scenario, initial error and noise with the robust observer "
         "(`experiments.reproduce.robust_counterpart`: variant 'robust', bias compensation, its "
-        "gains on the paths the thesis case uses, window 1024 rays or 128 for a moving "
-        "target). Final errors; settling o / p / s in s.",
+        "gains on the paths the thesis case uses, its default window of "
+        f"{_robust_window()} rays). Final errors; settling o / p / s in s.{durations}",
         "",
         "| case | noise | orientation deg thesis / robust | position mm thesis / robust "
         "| size % thesis / robust | settling thesis | settling robust |",

@@ -17,8 +17,11 @@ Three pieces, each usable alone:
   skips the chunks already there: an interrupted run loses no finished chunk and recomputes
   none. A tqdm bar shows the items done and the ETA.
 
-Sharding changes where a member runs, not its arithmetic: a member's result does not depend on
-how many devices share the batch (tests/test_batch.py compares 1 and 2 devices).
+Sharding changes where a member runs, not what it computes: with 2 devices each runs a batch
+of another shape, which XLA:CPU vectorises differently, so a member's floats agree with the
+single-device run to rounding (1e-14 relative measured in float64 on a 2-core x86-64 CPU),
+not always bit for bit; counts and flags are equal (tests/test_batch.py compares 1 and 2
+devices).
 """
 
 from __future__ import annotations
