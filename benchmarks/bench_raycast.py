@@ -309,11 +309,14 @@ def main(argv=None):
     md = render_markdown(records, info, checks)
     print(md)
     if not args.quick or args.write:
-        os.makedirs(RESULTS, exist_ok=True)
-        with open(os.path.join(RESULTS, "raycast.json"), "w") as fh:
-            json.dump({"machine": info, "records": records, "checks": checks}, fh, indent=1)
-        with open(os.path.join(RESULTS, "raycast.md"), "w") as fh:
-            fh.write(md)
+        from jaxscan import _files
+
+        # Atomic (temporary file, then rename): an interrupted run leaves the last results.
+        _files.write_text(
+            os.path.join(RESULTS, "raycast.json"),
+            json.dumps({"machine": info, "records": records, "checks": checks}, indent=1),
+        )
+        _files.write_text(os.path.join(RESULTS, "raycast.md"), md)
         print(f"wrote {RESULTS}/raycast.json and raycast.md")
 
 

@@ -215,7 +215,10 @@ def main() -> None:
     }
     out = HERE / "results"
     out.mkdir(exist_ok=True)
-    (out / "simulate.json").write_text(json.dumps(results, indent=2) + "\n")
+    from jaxscan import _files
+
+    # Atomic (temporary file, then rename): an interrupted run leaves the last results whole.
+    _files.write_json(out / "simulate.json", results)
     lines = [
         "# Simulation throughput (scenario-steps per second)",
         "",
@@ -252,7 +255,7 @@ def main() -> None:
         + ", ".join(f"{k} steps: {v:.0f} MB" for k, v in memory.items()),
         "",
     ]
-    (out / "simulate.md").write_text("\n".join(lines))
+    _files.write_text(out / "simulate.md", "\n".join(lines))
     print("\n".join(lines))
 
 

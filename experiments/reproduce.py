@@ -17,8 +17,10 @@
 Cases with one static structure (duration, scanner, observer settings, target mesh) run as
 one batch split across all devices (`jaxscan.batch.simulate_cases`); noise-free cases get a
 noise model that adds exactly nothing so that they batch with the noisy ones. `--quick` caps
-every duration at 4 s and the sweep at 4 x 4 cells (CI; under 5 minutes on 2 CPU cores, where
-compiling dominates); the verdicts then come from those shorter runs.
+every duration at 4 s (1 s for the robust observer's counterparts) and the sweep at 4 x 4
+cells (CI; about 27 minutes on one busy core of the 2-core machine, most of it the robust
+observer, which re-fits a window of 1024 rays every update); the verdicts then come from those
+shorter runs.
 """
 
 from __future__ import annotations
