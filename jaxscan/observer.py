@@ -58,7 +58,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import noise as noise_lib
 from jaxscan.kinematics import RigidState
-from jaxscan.lie import se3_exp, so3_exp
+from jaxscan.lie import se3_exp, small_matmul, so3_exp
 from jaxscan.mesh import Mesh
 from jaxscan.noise import NoiseModel
 from jaxscan.raycast import is_convex, raycast, soft_hits
@@ -351,7 +351,7 @@ def propagate(state: RigidState, n_steps, dt: float) -> RigidState:
     """
     n = jnp.asarray(n_steps, dtype=state.S.dtype)[..., None]
     mean_twist = state.T + 0.5 * (n - 1.0) * dt * state.W
-    S = state.S @ se3_exp(n * dt * mean_twist)
+    S = small_matmul(state.S, se3_exp(n * dt * mean_twist))
     return RigidState(S=S, T=state.T + n * dt * state.W, W=state.W)
 
 

@@ -188,6 +188,13 @@ def test_hat_vee(rng):
     np.testing.assert_allclose(L.se3_vee(X), xi)
 
 
+def test_small_matmul_is_matmul_with_broadcast_batches(rng):
+    a = rng.normal(size=(5, 1, 4, 4))
+    b = rng.normal(size=(3, 4, 2))
+    np.testing.assert_allclose(L.small_matmul(a, b), np.matmul(a, b), rtol=1e-13, atol=1e-14)
+    assert L.small_matmul(a.astype(np.float32), b.astype(np.float32)).dtype == jnp.float32
+
+
 def test_se3_exp_matches_matrix_exponential(rng):
     xi = np.concatenate([random_rotvecs(rng, 20, 3.0), rng.normal(size=(20, 3))], axis=-1)
     xi[0, :3] = 0.0
