@@ -547,14 +547,10 @@ def report_markdown(
     return "\n".join(lines) + "\n"
 
 
-def _robust_window() -> int:
-    from jaxscan import robust
-
-    return robust.DEFAULT_WINDOW
-
-
 def _robust_table(cases, runs, robust_runs, quick: bool = False) -> list[str]:
     """The thesis-vs-robust table: every case with both observers, final errors, settling."""
+    from jaxscan import robust
+
     durations = (
         f" With --quick the thesis observer ran {QUICK_DURATION:g} s and the robust one "
         f"{QUICK_ROBUST_DURATION:g} s: the columns are not at the same time."
@@ -568,7 +564,7 @@ def _robust_table(cases, runs, robust_runs, quick: bool = False) -> list[str]:
         "The same scenario, initial error and noise with the robust observer "
         "(`experiments.reproduce.robust_counterpart`: variant 'robust', bias compensation, its "
         "gains on the paths the thesis case uses, its default window of "
-        f"{_robust_window()} rays). Final errors; settling o / p / s in s.{durations}",
+        f"{robust.DEFAULT_WINDOW} rays). Final errors; settling o / p / s in s.{durations}",
         "",
         "| case | noise | orientation deg thesis / robust | position mm thesis / robust "
         "| size % thesis / robust | settling thesis | settling robust |",
