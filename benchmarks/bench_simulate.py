@@ -6,8 +6,9 @@ reported apart (first call minus the best steady-state call). Batches of 1, 64 a
 scenarios (different initial errors and noise keys, one ground-truth motion, Hokuyo noise on),
 1 s of simulated time, float32 and float64, summary-only saving; and, in the same run, the
 thesis-style NumPy per-step loop (`tests/observer_reference.py`) and, as the baseline of the
-batch-last path, `simulate_batch`'s batch-first `vmap` path. Peak memory of summary-only
-runs of 1e4 and 1e5 steps is measured in fresh subprocesses.
+batch-last path, `simulate_batch`'s batch-first `vmap` path. Rows of 3 s (109714 steps) at
+batch 64 and 1024 take the time-segmented path (`jaxscan.segmented`). Peak memory of
+summary-only runs of 1e4, 1e5 and 1e6 steps is measured in fresh subprocesses.
 
     .venv/bin/python benchmarks/bench_simulate.py [--quick]
 
@@ -186,6 +187,13 @@ def main() -> None:
             row = _in_subprocess("measure_jax", batch, dtype, duration, repeats)
             rows.append(row)
             print(json.dumps(row), flush=True)
+    # Longer runs take the segmented path (`jaxscan.segmented`, constant memory).
+    long_rows = []
+    if not args.quick:
+        for batch in (64, 1024):
+            row = _in_subprocess("measure_jax", batch, "float32", 3.0, 2)
+            long_rows.append(row)
+            print(json.dumps(row), flush=True)
     # The vmap path (batch axis first, noise and separation at every step), same run.
     baseline = {}
     for batch in batches:
@@ -196,7 +204,7 @@ def main() -> None:
     print(json.dumps(numpy_row), flush=True)
     memory = {
         str(steps): peak_memory(steps, 64)
-        for steps in ((10_000, 100_000) if not args.quick else (10_000,))
+        for steps in ((10_000, 100_000, 1_000_000) if not args.quick else (10_000, 100_000))
     }
     print(json.dumps({"peak_memory_mb_batch64": memory}), flush=True)
 
@@ -209,6 +217,7 @@ def main() -> None:
         "quick": args.quick,
         "load_average_at_start": load_at_start,
         "jax_rows": rows,
+        "long_rows": long_rows,
         "vmap_path_rows": list(baseline.values()),
         "numpy_loop": numpy_row,
         "peak_memory_mb_batch64_summary": memory,
@@ -235,7 +244,7 @@ def main() -> None:
         "| compile (s) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows + list(baseline.values()):
+    for row in rows + long_rows + list(baseline.values()):
         ratio = row["scenario_steps_per_s"] / numpy_row["scenario_steps_per_s"]
         versus = "-"
         if row["path"] != "vmap" and row["dtype"] == "float32" and row["batch"] in baseline:
@@ -253,6 +262,11 @@ def main() -> None:
         "",
         "Peak resident memory, summary only, batch 64, float32: "
         + ", ".join(f"{k} steps: {v:.0f} MB" for k, v in memory.items()),
+        "",
+        "Runs longer than `segmented.DEFAULT_SEGMENT_LINES` scan lines (65536 steps for the "
+        "Hokuyo preset) run in time segments (`jaxscan.segmented`): the rows of "
+        f"{long_rows[0]['steps'] if long_rows else 'longer'} steps and the memory of the "
+        "runs above that length; memory then stays flat whatever the number of steps.",
         "",
     ]
     _files.write_text(out / "simulate.md", "\n".join(lines))

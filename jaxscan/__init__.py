@@ -18,6 +18,7 @@ from jaxscan import (  # noqa: I001
     plotting,
     raycast,
     scanner,
+    segmented,
     simulate,
 )
 from jaxscan.kinematics import Pose as Pose
@@ -49,6 +50,7 @@ __all__ = [
     "plotting",
     "raycast",
     "scanner",
+    "segmented",
     "simulate",
     "Pose",
     "RigidState",

@@ -121,6 +121,8 @@ __all__ = [
     "bits_to_uniform",
     "gate_steps",
     "identify_gated",
+    "identify_gated_from",
+    "identify_state",
     "measure_gated",
     "normal_at",
     "rademacher_at",
@@ -291,6 +293,9 @@ class GatedSteps(eqx.Module):
             so ground truths padded to one K share compiled programs; `n_relevant` is it as
             an int, outside jit).
         n_steps: n (static).
+        far_after: () bool, a certainly-far step lies after the last entry (or anywhere,
+            with no entry): a run cut into time segments resets Algorithm 3's state at the
+            end of this one (`jaxscan.segmented`).
     """
 
     steps: Int[Array, " K"]
@@ -299,6 +304,7 @@ class GatedSteps(eqx.Module):
     reset_before: Bool[Array, " K"]
     count: Int[Array, ""]
     n_steps: int = eqx.field(static=True)
+    far_after: Bool[Array, ""] = eqx.field(default=False, converter=jnp.asarray)
 
     @property
     def n_relevant(self) -> int:
@@ -458,6 +464,7 @@ def gate_steps(
     first_of_segment[1:] = segment[steps[1:]] != segment[steps[:-1]]
     position = np.full(n, -1, np.int32)
     position[steps] = np.arange(count, dtype=np.int32)
+    far_after = skipped_far[n] - skipped_far[steps[-1] + 1 if count else 0] > 0
     pad = size - count
     return GatedSteps(
         steps=jnp.asarray(np.concatenate([steps, np.full(pad, n, np.int32)])),
@@ -466,6 +473,7 @@ def gate_steps(
         reset_before=jnp.asarray(np.concatenate([reset, np.zeros(pad, bool)])),
         n_steps=n,
         count=jnp.asarray(count, jnp.int32),
+        far_after=jnp.asarray(far_after),
     )
 
 
@@ -481,7 +489,9 @@ def _check_gated(scenario, gated: GatedSteps, name: str) -> None:
 
 
 @eqx.filter_jit
-def measure_gated(scenario, truth, gated: GatedSteps, key: PRNGKeyArray) -> Float[Array, " K"]:
+def measure_gated(
+    scenario, truth, gated: GatedSteps, key: PRNGKeyArray, first_step: Int[ArrayLike, ""] = 0
+) -> Float[Array, " K"]:
     """`simulate.measure(scenario, truth, key)[gated.steps]`, bit for bit, drawing the noise
     at the relevant steps only.
 
@@ -490,6 +500,10 @@ def measure_gated(scenario, truth, gated: GatedSteps, key: PRNGKeyArray) -> Floa
         truth: its `simulate.GroundTruth` (n steps).
         gated: `gate_steps(scenario, truth)`.
         key: one PRNG key (threefry2x32); `vmap` over a batch of keys.
+        first_step: the global step of the truth's first step (int32 scalar, may be
+            traced): the noise of local step k is the whole run's at step first_step + k,
+            so a run cut into windows that start on scan lines (`jaxscan.segmented`) draws
+            the same noise. The default 0: the truth is the whole run.
     Returns:
         (K,) measured ranges at `gated.steps`, m; NaN where missing and at padding.
     """
@@ -507,7 +521,8 @@ def measure_gated(scenario, truth, gated: GatedSteps, key: PRNGKeyArray) -> Floa
     size = steps.shape[0]
     # noise.surface_walk's segmented sum, over whole segments.
     key_normal, key_walk = jax.random.split(key)
-    signs = rademacher_at(key_walk, steps, jnp.int32)
+    noise_index = steps + jnp.asarray(first_step, jnp.int32)
+    signs = rademacher_at(key_walk, noise_index, jnp.int32)
     counts = jnp.cumsum(signs)
     index = jnp.arange(size, dtype=jnp.int32)
     latest = lax.cummax(jnp.where(gated.segment_start, index, 0))
@@ -525,7 +540,7 @@ def measure_gated(scenario, truth, gated: GatedSteps, key: PRNGKeyArray) -> Floa
     finite = jnp.isfinite(r) & jnp.isfinite(theta)
     r_safe = jnp.where(finite, r, 1.0)
     theta_safe = jnp.where(finite, theta, 0.0)
-    z = normal_at(key_normal, steps.reshape(shape), dtype)
+    z = normal_at(key_normal, noise_index.reshape(shape), dtype)
     measured = (
         r_safe
         + noise_lib.mean(model, r_safe, theta_safe)
@@ -564,13 +579,35 @@ def identify_gated(
         (..., K) bool: the flags c at `gated.steps` (false at padding).
     """
     _check_gated(scenario, gated, "identify_gated")
-    config = scenario.observer
     measured = jnp.asarray(measured)
-    batch = measured.shape[:-1]
+    state = identify_state(measured.shape[:-1], measured.dtype)
+    flags, _ = identify_gated_from(scenario.observer, gated.reset_before, measured, state)
+    return flags
+
+
+def identify_state(batch: tuple[int, ...], dtype) -> tuple[Array, Array, Array, Array]:
+    """Algorithm 3's state before the first step, for a batch of shape `batch`: (c, last,
+    known, far): the flag; the last valid range; whether there is one; whether it was a
+    skipped far step (any value above r_max + delta_max, module docstring)."""
+    false = jnp.zeros(batch, bool)
+    return (false, jnp.zeros(batch, dtype), false, false)
+
+
+def identify_gated_from(config, reset_before: Bool[Array, " K"], measured, state):
+    """Algorithm 3 on compressed measured ranges (..., K) from a given state
+    (`identify_state`, or the state a previous call returned): the core of
+    `identify_gated`, which a run cut into time segments continues segment by segment.
+
+    Arguments:
+        config: the `observer.ObserverConfig` (separation settings).
+        reset_before: (K,) `GatedSteps.reset_before`.
+        measured: (..., K) m (NaN: missing).
+        state: the state before the first entry.
+    Returns:
+        ((..., K) flags c, the state after the last entry).
+    """
 
     def step(carry, inputs):
-        # c: the flag; last: the last valid range; known: there is one; far: it was a skipped
-        # far step (any value above r_max + delta_max, module docstring).
         c, last, known, far = carry
         m, reset = inputs
         c = c & ~reset
@@ -589,8 +626,8 @@ def identify_gated(
         far = far & ~valid
         return (c, last, known, far), c & valid
 
-    false = jnp.zeros(batch, bool)
-    carry = (false, jnp.zeros(batch, measured.dtype), false, false)
-    inputs = (jnp.moveaxis(measured, -1, 0), gated.reset_before.reshape((-1,) + (1,) * len(batch)))
-    _, flags = jax.lax.scan(step, carry, inputs)
-    return jnp.moveaxis(flags, 0, -1)
+    measured = jnp.asarray(measured)
+    batch = measured.shape[:-1]
+    inputs = (jnp.moveaxis(measured, -1, 0), reset_before.reshape((-1,) + (1,) * len(batch)))
+    state, flags = jax.lax.scan(step, state, inputs)
+    return jnp.moveaxis(flags, 0, -1), state

@@ -46,7 +46,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Int
+from jaxtyping import Array, Float, Int
 
 from jaxscan import lie, metrics, simulate
 from jaxscan import observer as obs
@@ -918,7 +918,22 @@ def observe(
     Pure and jit-able (`max_updates` = K and B are the static shapes of `inputs`), and
     differentiable with respect to the gains in reverse mode.
     """
-    config = scenario.observer
+    _check_supported(scenario.observer, inputs)
+    carry = initial_carry(scenario, truth.target_pose[0], initial_errors)
+    table = _pose_table(truth.target_pose)
+    carry = run_updates(scenario, gains, carry, inputs, table, 0, batched_gains=batched_gains)
+    max_updates = inputs.step.shape[1]
+    return finish(
+        scenario,
+        carry,
+        initial_errors,
+        truth.target_pose[scenario.n_steps - 1],
+        count,
+        count > max_updates,
+    )
+
+
+def _check_supported(config: obs.ObserverConfig, inputs: obs.UpdateInputs) -> None:
     if not supports(config):
         raise ValueError(
             "lanes.observe_summary supports variant 'thesis', predictions 'current', "
@@ -928,26 +943,41 @@ def observe(
         )
     if inputs.window is not None:
         raise ValueError("lanes.observe_summary: inputs.window must be None")
-    dt = scenario.scanner.dt
-    n = scenario.n_steps
-    batch, max_updates = inputs.step.shape
 
-    # Initial estimates and errors with the vmap path's own functions.
-    def initial(error):
-        member = _with_initial_error(scenario, error)
-        estimate0, size0 = simulate.initial_estimate(member)
-        size0 = jnp.asarray(size0, dtype=estimate0.S.dtype)
-        errors0 = simulate._errors(scenario, truth, estimate0.S, size0, 0)
-        return estimate0, size0, errors0
 
-    estimate0, size0, errors0 = jax.vmap(initial)(initial_errors)
+def _pose_table(poses: Float[Array, "m 4 4"]) -> Float[Array, "12 m"]:
+    """True poses (m, 4, 4) as the (12, m) table the scan body reads: the rotation entries
+    row-major, then the position."""
+    m = poses.shape[0]
+    return jnp.concatenate([poses[:, :3, :3].reshape(m, 9), poses[:, :3, 3]], axis=1).T
+
+
+def _initial(scenario, error, true_pose0):
+    """One member's initial estimate, size and errors (the vmap path's own functions)."""
+    member = _with_initial_error(scenario, error)
+    estimate0, size0 = simulate.initial_estimate(member)
+    size0 = jnp.asarray(size0, dtype=estimate0.S.dtype)
+    errors0 = simulate._errors_at(scenario, true_pose0, estimate0.S, size0)
+    return estimate0, size0, errors0
+
+
+def initial_carry(scenario: simulate.Scenario, true_pose0: Float[Array, "4 4"], initial_errors):
+    """The scan's carry before the first update, for a batch of B members.
+
+    Arguments:
+        scenario: the common Scenario.
+        true_pose0: (4, 4) the target's true pose at step 0.
+        initial_errors: `simulate.InitialError` with leading axis B.
+    Returns:
+        (state, accumulator): the estimate as (B,) rows (9 rotation entries row-major, 3
+        position, 6 twist, 6 wrench), size (B,) and step (B,) int32; the accumulator
+        `simulate._Accumulator` with (B,) leaves.
+    """
+    estimate0, size0, errors0 = jax.vmap(lambda e: _initial(scenario, e, true_pose0))(
+        initial_errors
+    )
+    batch = size0.shape[0]
     dtype = estimate0.S.dtype
-    gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
-    if batched_gains:
-        gains = jax.tree.map(lambda gain: jnp.reshape(gain, (batch,)), gains)
-
-    # The carry: the estimate as (B,) rows (rotation entries row-major, position, twist,
-    # wrench), size and step, and the accumulator with (B,) leaves.
     S0 = estimate0.S
     state0 = (
         tuple(S0[:, i, j] for i in range(3) for j in range(3)),
@@ -966,6 +996,40 @@ def observe(
         settled_since=zeros,
         outside=jax.tree.map(lambda e: jnp.zeros(e.shape, bool), errors0),
     )
+    return state0, acc0
+
+
+def run_updates(
+    scenario: simulate.Scenario,
+    gains: obs.Gains,
+    carry,
+    inputs: obs.UpdateInputs,
+    pose_table: Float[Array, "12 m"],
+    table_first_step,
+    *,
+    batched_gains: bool = False,
+):
+    """The update scan over K slots of (B, K) `inputs`, from `carry` (`initial_carry`, or
+    the carry a previous call returned: a run can be cut into time segments).
+
+    Arguments:
+        pose_table: (12, m) the true poses (`_pose_table`) at global steps
+            table_first_step ... table_first_step + m - 1; an update at step ii reads the
+            entries at min(ii, n - 1) and min(ii + 1, n - 1), which must lie in the table.
+        table_first_step: int32 scalar (may be traced).
+    Returns:
+        the carry after the last active slot.
+    """
+    config = scenario.observer
+    _check_supported(config, inputs)
+    dt = scenario.scanner.dt
+    n = scenario.n_steps
+    state0, acc0 = carry
+    batch = state0[4].shape[0]
+    dtype = state0[4].dtype
+    gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
+    if batched_gains:
+        gains = jax.tree.map(lambda gain: jnp.reshape(gain, (batch,)), gains)
 
     # Batch-last inputs, transposed once.
     xs = (
@@ -976,8 +1040,12 @@ def observe(
         jnp.transpose(inputs.measured, (1, 2, 0)),
         jnp.transpose(inputs.in_view, (1, 2, 0)),
     )
-    pose = truth.target_pose
-    table = jnp.concatenate([pose[:, :3, :3].reshape(n, 9), pose[:, :3, 3]], axis=1).T  # (12, n)
+    table = pose_table
+    last_entry = table.shape[1] - 1
+
+    def true_pose(step):
+        return table[:, jnp.clip(jnp.clip(step, 0, n - 1) - table_first_step, 0, last_entry)]
+
     target = _Target(config.target)
     eps, min_range = raycast_lib._resolve_tolerances(dtype, None, None)
     metric = _Metric(scenario, dtype)
@@ -1012,10 +1080,8 @@ def observe(
         vectors = _update_vectors(size, origins, directions, measured, in_view, predicted, config)
         new = _correct(rotation2, position2, twist2, wrench2, size, *vectors, config, gains)
         new_state = jax.tree.map(lambda a, b: jnp.where(active, a, b), (*new, u_step + 1), state)
-        before = metric(rotation1, position1, size, table[:, jnp.clip(u_step, 0, n - 1)])
-        after = metric(
-            new_state[0], new_state[1], new_state[4], table[:, jnp.clip(new_state[5], 0, n - 1)]
-        )
+        before = metric(rotation1, position1, size, true_pose(u_step))
+        after = metric(new_state[0], new_state[1], new_state[4], true_pose(new_state[5]))
         # Stored once: the accumulator reads each error several times.
         samples = _store(*before, *after)
         sampled = simulate._accumulate(acc, u_step * dt, _errors(samples[:3]))
@@ -1024,9 +1090,33 @@ def observe(
         return (new_state, acc), None
 
     (state, acc), _ = jax.lax.scan(jax.checkpoint(body), (state0, acc0), xs)
+    return state, acc
 
-    # The run ends at its last step, n - 1 (the vmap path's own functions, per member).
+
+def finish(
+    scenario: simulate.Scenario,
+    carry,
+    initial_errors,
+    final_true_pose: Float[Array, "4 4"],
+    count,
+    overflow,
+) -> tuple[simulate.Summary, obs.ObserverState]:
+    """The summary and final state of a run from the carry after its last update.
+
+    Arguments:
+        carry: `run_updates`' carry after the run's last update.
+        initial_errors: the `simulate.InitialError` (leading axis B) the run started from.
+        final_true_pose: (4, 4) the target's true pose at the last step, n - 1.
+        count: (B,) the number of updates; overflow: (B,) whether some were dropped.
+    """
+    config = scenario.observer
+    dt = scenario.scanner.dt
+    n = scenario.n_steps
+    state, acc = carry
     rotation, position, twist, wrench, size, step = state
+    batch = size.shape[0]
+    dtype = size.dtype
+    # The run ends at its last step, n - 1 (the vmap path's own functions, per member).
     S = lie.make_pose(
         jnp.stack(rotation, axis=-1).reshape(batch, 3, 3), jnp.stack(position, axis=-1)
     )
@@ -1034,7 +1124,7 @@ def observe(
 
     def at_end(state, size, step):
         end = obs.propagate(state, jnp.maximum(step, n - 1) - step, dt)
-        return simulate._errors(scenario, truth, end.S, size, n - 1)
+        return simulate._errors_at(scenario, final_true_pose, end.S, size)
 
     final_errors = jax.vmap(at_end)(final_state, size, step)
     acc = simulate._accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
@@ -1042,11 +1132,14 @@ def observe(
 
     # The final ObserverState as the vmap path's: with predictions "current" the history
     # slots keep the initial estimate (`observer.init_state`).
-    def final_of(estimate0, size0, estimate, size, step):
+    def final_of(error, estimate, size, step):
+        member = _with_initial_error(scenario, error)
+        estimate0, size0 = simulate.initial_estimate(member)
+        size0 = jnp.asarray(size0, dtype=dtype)
         state = obs.init_state(estimate0, size0, config)
         return eqx.tree_at(lambda s: (s.estimate, s.size, s.step), state, (estimate, size, step))
 
-    final = jax.vmap(final_of)(estimate0, size0, final_state, size, step)
+    final = jax.vmap(final_of)(initial_errors, final_state, size, step)
     summary = simulate.Summary(
         final_orientation_error=final_errors.orientation,
         final_position_error=final_errors.position,
@@ -1060,7 +1153,7 @@ def observe(
         settling_position=jnp.where(acc.outside.position, jnp.inf, acc.settled_since.position),
         settling_size=jnp.where(acc.outside.size, jnp.inf, acc.settled_since.size),
         n_updates=count,
-        update_overflow=count > max_updates,
+        update_overflow=overflow,
     )
     return summary, final
 

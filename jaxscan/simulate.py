@@ -213,16 +213,29 @@ def scenario_rays(scenario: Scenario):
     return scanner_lib.rays(scenario.scanner, steps, dtype=scenario.motion.S.dtype)
 
 
-def ground_truth(scenario: Scenario, rays=None) -> GroundTruth:
+def ground_truth(scenario: Scenario, rays=None, steps=None) -> GroundTruth:
     """Cast every step's ray against the true scene (Algorithm 1 lines 6-10).
 
     `rays` (from `scenario_rays`) may be given: `simulate` computes them outside its `jit`,
     op by op, exactly as `jaxscan.io.recording_rays` rebuilds them from a recording, so that a
     replayed recording sees the same rays to the bit.
+
+    `steps` (m,) int32 global steps, instead of all n (with `rays` None): the truth of a
+    window of the run (`jaxscan.segmented`); steps outside [0, n) are out of view (no
+    range), their pose is the motion's, extrapolated.
     """
     config = scenario.scanner
-    steps = jnp.arange(scenario.n_steps, dtype=jnp.int32)
-    origins, directions, in_view = scenario_rays(scenario) if rays is None else rays
+    if steps is None:
+        steps = jnp.arange(scenario.n_steps, dtype=jnp.int32)
+        origins, directions, in_view = scenario_rays(scenario) if rays is None else rays
+    else:
+        if rays is not None:
+            raise ValueError("ground_truth: give rays or steps, not both")
+        steps = jnp.asarray(steps, jnp.int32)
+        origins, directions, in_view = scanner_lib.rays(
+            config, steps, dtype=scenario.motion.S.dtype
+        )
+        in_view = in_view & (steps >= 0) & (steps < scenario.n_steps)
     true_pose = obs.propagate(scenario.motion, steps, config.dt).S
     target = Mesh(
         vertices=scenario.true_size * scenario.target.vertices,
@@ -386,6 +399,11 @@ class _Accumulator(eqx.Module):
 
 def _errors(scenario: Scenario, truth: GroundTruth, pose, size, step) -> _Errors:
     true_pose = truth.target_pose[jnp.clip(step, 0, scenario.n_steps - 1)]
+    return _errors_at(scenario, true_pose, pose, size)
+
+
+def _errors_at(scenario: Scenario, true_pose, pose, size) -> _Errors:
+    """The errors of an estimated pose (..., 4, 4) and size against a true pose (..., 4, 4)."""
     return _Errors(
         orientation=metrics.orientation_error(
             pose[..., :3, :3], true_pose[..., :3, :3], scenario.symmetry
@@ -742,6 +760,7 @@ def simulate_batch(
     save: SaveMode = "summary",
     save_every: int = 64,
     max_updates: int | None = None,
+    segment_steps: int | None = None,
 ) -> SimResult:
     """Run a batch of noise keys, initial errors and/or gains against one ground truth.
 
@@ -753,10 +772,19 @@ def simulate_batch(
         keys: (B,) PRNG keys of the noise.
         initial_errors: InitialError with leading axis B on each field.
         batched_gains: whether `gains` carries a leading axis B.
+        segment_steps: summaries on the batch-last path (the thesis observer, outside any
+            trace) of runs longer than this are computed in time segments of at most this
+            many steps (whole scan lines, >= 2 of them; None: `segmented.DEFAULT_SEGMENT_LINES`
+            lines), so that memory does not grow with the number of steps
+            (`jaxscan.segmented`). `max_updates` then does not apply: each segment's update
+            scan is as long as its most updated member needs.
     Returns:
         SimResult with a leading axis B.
     """
     _check_save(save, save_every)
+    from jaxscan import segmented
+
+    segment_steps = segmented.check_segment_steps(scenario, segment_steps)
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     sizes = []
     if keys is not None:
@@ -777,6 +805,10 @@ def simulate_batch(
             lambda x: jnp.broadcast_to(x, (batch,) + x.shape), scenario.initial_error
         )
     if _lanes_apply(scenario, save, gains, keys, initial_errors):
+        if scenario.n_steps > segment_steps:
+            return segmented.simulate_batch_segmented(
+                scenario, gains, keys, initial_errors, batched_gains, segment_steps
+            )
         return _simulate_batch_lanes(
             scenario, gains, keys, initial_errors, batched_gains, max_updates
         )
@@ -928,9 +960,25 @@ def _gated_inputs(scenario, truth, gated, measured, is_target, max_updates: int)
     """`observer.gather_inputs` of one member from its gated measured ranges and flags (K,)
     (`gated.measure_gated`, `identify_gated`), without the (n,) arrays: a step off the gated
     set is never the target. Returns (UpdateInputs with leading axis max_updates, count)."""
-    count = jnp.sum(is_target)
-    (positions,) = jnp.nonzero(is_target, size=max_updates, fill_value=0)
+    positions, count = _update_positions(is_target, max_updates)
     active = jnp.arange(max_updates) < count
+    return _gated_inputs_at(scenario, truth, gated, measured, is_target, positions, active), count
+
+
+def _update_positions(is_update, max_updates: int):
+    """The gated positions (max_updates,) of the update entries, in order (padding 0), and
+    their number."""
+    (positions,) = jnp.nonzero(is_update, size=max_updates, fill_value=0)
+    return positions, jnp.sum(is_update)
+
+
+def _gated_inputs_at(scenario, truth, gated, measured, is_target, positions, active, first_step=0):
+    """The UpdateInputs (m,) of one member's updates at gated `positions` (m,), `active`
+    (m,) marking the real ones (`_gated_inputs`).
+
+    For a window of the run (`jaxscan.segmented`): `truth` and `gated` are the window's,
+    whose local step 0 is the global step `first_step`; `UpdateInputs.step` holds global
+    steps."""
     update_steps = jnp.where(active, gated.steps[positions], 0).astype(jnp.int32)
     n_scans = scenario.observer.n_scans
     index = update_steps[:, None] - jnp.array([0, 1, n_scans, n_scans + 1], jnp.int32)
@@ -939,15 +987,14 @@ def _gated_inputs(scenario, truth, gated, measured, is_target, max_updates: int)
     position = gated.position[safe_index]
     safe_position = jnp.maximum(position, 0)
     target = view & (position >= 0) & is_target[safe_position]
-    inputs = obs.UpdateInputs(
-        step=update_steps,
+    return obs.UpdateInputs(
+        step=jnp.where(active, update_steps + first_step, 0).astype(jnp.int32),
         active=active,
         origins=truth.origins[safe_index],
         directions=truth.directions[safe_index],
         measured=jnp.where(target, measured[safe_position], jnp.nan),
         in_view=view,
     )
-    return inputs, count
 
 
 class _Constant:
@@ -1004,17 +1051,22 @@ def _observe_lanes_jit(
 ):
     from jaxscan import lanes
 
-    scenario = eqx.tree_at(
-        lambda s: (s.observer.target.vertices, s.observer.target.triangles, s.symmetry),
-        scenario,
-        tuple(constant.array for constant in constants),
-    )
-
+    scenario = _with_constants(scenario, constants)
     inputs, count = jax.vmap(lambda m, t: _gated_inputs(scenario, truth, gated, m, t, max_updates))(
         measured, is_target
     )
     return lanes.observe(
         scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
+    )
+
+
+def _with_constants(scenario, constants):
+    """The scenario with the observer's target mesh and symmetry group replaced by the
+    concrete arrays of `constants` (`_Constant`s: static arguments of the caller's jit)."""
+    return eqx.tree_at(
+        lambda s: (s.observer.target.vertices, s.observer.target.triangles, s.symmetry),
+        scenario,
+        tuple(constant.array for constant in constants),
     )
 
 
