@@ -228,12 +228,24 @@ def main() -> None:
 
     # Atomic (temporary file, then rename): an interrupted run leaves the last results whole.
     _files.write_json(out / "simulate.json", results)
+    text = markdown(results, repeats)
+    _files.write_text(out / "simulate.md", text)
+    print(text)
+
+
+def markdown(results: dict, repeats: int) -> str:
+    """The committed table (benchmarks/results/simulate.md) of a run's results."""
+    rows = results["jax_rows"]
+    long_rows = results.get("long_rows", [])
+    baseline = {row["batch"]: row for row in results["vmap_path_rows"]}
+    numpy_row = results["numpy_loop"]
+    memory = results["peak_memory_mb_batch64_summary"]
     lines = [
         "# Simulation throughput (scenario-steps per second)",
         "",
         f"{results['date']}, {results['machine']}, jax {results['jax']}"
-        + (" (--quick)" if args.quick else "")
-        + f", load average {load_at_start:.1f} at the start"
+        + (" (--quick)" if results["quick"] else "")
+        + f", load average {results['load_average_at_start']:.1f} at the start"
         + ". `simulate_batch`, summary only, Hokuyo noise, default scene; best of "
         f"{repeats} after the first call. NumPy: the thesis-style per-step loop "
         f"({numpy_row['steps']} steps). vmap path: `simulate_batch`'s batch-first `vmap` "
@@ -247,9 +259,14 @@ def main() -> None:
     for row in rows + long_rows + list(baseline.values()):
         ratio = row["scenario_steps_per_s"] / numpy_row["scenario_steps_per_s"]
         versus = "-"
-        if row["path"] != "vmap" and row["dtype"] == "float32" and row["batch"] in baseline:
-            speedup = row["scenario_steps_per_s"] / baseline[row["batch"]]["scenario_steps_per_s"]
-            versus = f"{speedup:.1f}"
+        same = baseline.get(row["batch"])
+        if (
+            row["path"] != "vmap"
+            and row["dtype"] == "float32"
+            and same is not None
+            and same["steps"] == row["steps"]
+        ):
+            versus = f"{row['scenario_steps_per_s'] / same['scenario_steps_per_s']:.1f}"
         path = "vmap" if row["path"] == "vmap" else "simulate_batch"
         lines.append(
             f"| {path} | {row['dtype']} | {row['batch']} | {row['steps']} | "
@@ -265,12 +282,11 @@ def main() -> None:
         "",
         "Runs longer than `segmented.DEFAULT_SEGMENT_LINES` scan lines (65536 steps for the "
         "Hokuyo preset) run in time segments (`jaxscan.segmented`): the rows of "
-        f"{long_rows[0]['steps'] if long_rows else 'longer'} steps and the memory of the "
+        f"{long_rows[0]['steps'] if long_rows else 'more'} steps and the memory of the "
         "runs above that length; memory then stays flat whatever the number of steps.",
         "",
     ]
-    _files.write_text(out / "simulate.md", "\n".join(lines))
-    print("\n".join(lines))
+    return "\n".join(lines)
 
 
 def _in_subprocess(name: str, *args) -> dict:
