@@ -403,3 +403,31 @@ def test_gate_steps_refuses_tracers_and_other_scenarios(bench):
         gated.gate_steps(scenario, truth, walk_tail=0.0)
     with pytest.raises(ValueError, match="size"):
         gated.gate_steps(scenario, truth, size=100)
+
+
+def test_window_draws_the_whole_runs_noise(bench):
+    """`measure_gated(..., first_step=a)` on a window of the truth that starts on a scan line
+    draws the whole run's noise there: bit for bit the dense draw at the global steps
+    (what `jaxscan.segmented` relies on); `far_after` says whether a certainly-far step
+    follows the last entry."""
+    scenario, truth = bench
+    plain = _reference_observer(scenario)
+    n_scans = scenario.scanner.n_scans
+    first, length = 3 * n_scans, 4 * n_scans
+    window = jax.tree.map(lambda x: x[first : first + length], truth)
+    window_scenario = dataclasses.replace(plain, n_steps=length)
+    steps = gated.gate_steps(window_scenario, window)
+    index = np.asarray(steps.steps)[: steps.n_relevant]
+    assert index.size > 0
+    keys = jax.random.split(jax.random.key(4), BATCH)
+    windowed = np.asarray(
+        jax.vmap(lambda key: gated.measure_gated(window_scenario, window, steps, key, first))(keys)
+    )
+    dense = np.asarray(_dense_measure(plain, truth, keys))
+    np.testing.assert_array_equal(_bits(windowed[:, : index.size]), _bits(dense[:, first + index]))
+    # The walls after the cube's last segment in the window are certainly far: every key
+    # measures them above r_max + delta_max.
+    assert bool(steps.far_after)
+    limit = scenario.observer.r_max + scenario.observer.delta_max
+    after = dense[:, first + index[-1] + 1 : first + length]
+    assert np.any(np.all(after > limit, axis=0))
