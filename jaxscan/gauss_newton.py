@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from jaxscan import _options
 from jaxscan import noise as noise_lib
 from jaxscan import observer as obs
 from jaxscan.faces import Faces, chord, mesh_faces
@@ -84,10 +85,7 @@ class GaussNewtonOptions(eqx.Module):
 
     def __check_init__(self):
         names = ("range_sigma", "range_sigma_floor", "edge_sigma", "damping", "min_size")
-        for name in names + ("twist_prior_sigma",):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"GaussNewtonOptions.{name} = {value!r}: must be > 0")
+        _options.check_positive(self, names + ("twist_prior_sigma",))
         if not self.outlier_scale >= 0:
             raise ValueError(
                 f"GaussNewtonOptions.outlier_scale = {self.outlier_scale!r}: must be >= 0"
@@ -104,22 +102,7 @@ def options_from_dict(values: dict) -> GaussNewtonOptions:
     allowed = {name: float for name in ("range_sigma", "range_sigma_floor", "edge_sigma")}
     allowed |= {"outlier_scale": float, "damping": float, "edges": bool, "min_size": float}
     allowed |= {"twist_prior_sigma": float}
-    parsed = {}
-    for key, value in values.items():
-        if key not in allowed:
-            raise ValueError(
-                f"{key}: unknown for variant 'gauss_newton'; allowed {', '.join(allowed)}"
-            )
-        if allowed[key] is bool:
-            if not isinstance(value, bool):
-                raise ValueError(f"{key} = {value!r}: must be true or false")
-        elif isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{key} = {value!r}: must be a number")
-        parsed[key] = allowed[key](value)
-    try:
-        return GaussNewtonOptions(**parsed)
-    except ValueError as error:
-        raise ValueError(str(error).removeprefix("GaussNewtonOptions.")) from None
+    return _options.build(GaussNewtonOptions, _options.parse_table(values, allowed, "gauss_newton"))
 
 
 def check_config(config: obs.ObserverConfig) -> None:

@@ -84,6 +84,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxscan import _options
 from jaxscan import observer as obs
 from jaxscan.faces import Faces, chord, mesh_faces, tangent_basis
 from jaxscan.kinematics import RigidState
@@ -132,19 +133,19 @@ class RobustOptions(eqx.Module):
             raise ValueError(
                 f"RobustOptions.min_face_points = {self.min_face_points!r}: must be an int >= 3"
             )
-        for name in (
-            "flat_length",
-            "damping",
-            "min_size",
-            "range_sigma",
-            "edge_sigma",
-            "rate_time",
-            "twist_gate_angle",
-            "twist_gate_length",
-        ):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"RobustOptions.{name} = {value!r}: must be > 0")
+        _options.check_positive(
+            self,
+            (
+                "flat_length",
+                "damping",
+                "min_size",
+                "range_sigma",
+                "edge_sigma",
+                "rate_time",
+                "twist_gate_angle",
+                "twist_gate_length",
+            ),
+        )
         if not self.outlier_scale >= 0:
             raise ValueError(
                 f"RobustOptions.outlier_scale = {self.outlier_scale!r}: must be >= 0 m"
@@ -168,23 +169,7 @@ def options_from_dict(values: dict) -> RobustOptions:
     allowed |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
     allowed |= {"twist_gate_angle": float, "twist_gate_length": float}
     allowed |= {"silhouette_orientation": bool}
-    parsed = {}
-    for key, value in values.items():
-        if key not in allowed:
-            raise ValueError(f"{key}: unknown for variant 'robust'; allowed {', '.join(allowed)}")
-        if allowed[key] is bool:
-            if not isinstance(value, bool):
-                raise ValueError(f"{key} = {value!r}: must be true or false")
-        elif allowed[key] is int:
-            if not (isinstance(value, int) and not isinstance(value, bool)):
-                raise ValueError(f"{key} = {value!r}: must be an integer")
-        elif isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{key} = {value!r}: must be a number")
-        parsed[key] = allowed[key](value)
-    try:
-        return RobustOptions(**parsed)
-    except ValueError as error:
-        raise ValueError(str(error).removeprefix("RobustOptions.")) from None
+    return _options.build(RobustOptions, _options.parse_table(values, allowed, "robust"))
 
 
 def check_config(config: obs.ObserverConfig) -> None:
