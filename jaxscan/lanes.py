@@ -53,7 +53,15 @@ from jaxscan import observer as obs
 from jaxscan import raycast as raycast_lib
 from jaxscan.kinematics import RigidState
 
-__all__ = ["batch_inputs", "observe_summary", "supports"]
+__all__ = [
+    "batch_inputs",
+    "finish",
+    "initial_carry",
+    "observe",
+    "observe_summary",
+    "run_updates",
+    "supports",
+]
 
 
 def supports(config: obs.ObserverConfig) -> bool:
@@ -918,6 +926,7 @@ def observe(
     Pure and jit-able (`max_updates` = K and B are the static shapes of `inputs`), and
     differentiable with respect to the gains in reverse mode.
     """
+    # Checked first: an unsupported configuration is refused before any work.
     _check_supported(scenario.observer, inputs)
     carry = initial_carry(scenario, truth.target_pose[0], initial_errors)
     table = _pose_table(truth.target_pose)
