@@ -114,10 +114,7 @@ def simulate_batch_segmented(
     batch = keys.shape[0]
     chunks = simulate._lane_chunks(batch)
     member_gains = gains if batched_gains else None
-    target = scenario.observer.target
-    constants = tuple(
-        simulate._Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry)
-    )
+    constants = simulate._constants(scenario)
     motion_pose0 = _true_pose_jit(scenario, jnp.zeros((1,), jnp.int32))[0]
     carries = simulate._run_chunks(
         lambda index: _initial_jit(scenario, motion_pose0, simulate._take(initial_errors, index)),

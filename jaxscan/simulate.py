@@ -1020,11 +1020,9 @@ def _observe_lanes(
     symmetry group as compile-time constants (the observer alone on the benchmark batch
     of 1024 ran 1.3x faster than with them traced, A/B in one process on a loaded machine).
     A scenario with other values compiles anew; equal values hit the cache."""
-    target = scenario.observer.target
-    constants = tuple(_Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry))
     return _observe_lanes_jit(
         scenario,
-        constants,
+        _constants(scenario),
         gains,
         truth,
         gated,
@@ -1058,6 +1056,12 @@ def _observe_lanes_jit(
     return lanes.observe(
         scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
     )
+
+
+def _constants(scenario):
+    """The observer's target mesh and the symmetry group as `_Constant`s (`_with_constants`)."""
+    target = scenario.observer.target
+    return tuple(_Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry))
 
 
 def _with_constants(scenario, constants):
