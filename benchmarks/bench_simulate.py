@@ -283,7 +283,7 @@ def markdown(results: dict, repeats: int) -> str:
         "Runs longer than `segmented.DEFAULT_SEGMENT_LINES` scan lines (65536 steps for the "
         "Hokuyo preset) run in time segments (`jaxscan.segmented`): the rows of "
         f"{long_rows[0]['steps'] if long_rows else 'more'} steps and the memory of the "
-        "runs above that length; memory then stays flat whatever the number of steps.",
+        "runs above that length, whose memory stays flat from 1e5 to 1e6 steps.",
         "",
     ]
     return "\n".join(lines)

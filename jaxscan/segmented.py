@@ -20,9 +20,10 @@ restarts on every scan line, so they get the same values), but their flags are t
 ones and none of their steps is an update. Steps outside [0, n) are out of view.
 
 What differs from the one-piece run: the rays are computed inside `jit` (the one-piece path
-computes them op by op, `simulate._eager_rays`), which can round differently in the last bit,
-and each segment's update scan has its own padded length. In float64 the summaries agree to
-rounding level (tests/test_segmented.py).
+computes them op by op, `simulate._eager_rays`), which can round differently in the last bit.
+In float64 the summaries agree to rounding level (tests/test_segmented.py). Peak memory,
+summary only, batch 64, float32 (benchmarks/results/simulate.md): 688 MB at 1e4 steps (one
+piece), 629 MB at 1e5, 644 MB at 1e6.
 """
 
 from __future__ import annotations
@@ -46,9 +47,10 @@ __all__ = [
     "simulate_batch_segmented",
 ]
 
-# Scan lines a segment holds at most by default (16384 steps for the Hokuyo preset): long
-# enough that a 0.3 s run is one piece (no cost added), short enough that a window's
-# arrays (about 0.6 kB a step at batch 64) stay near 10 MB.
+# Scan lines a segment holds at most by default (65536 steps, 1.8 s, for the Hokuyo preset):
+# the 1-s benchmark runs in one piece (16-line segments made it 1.4-2x slower: each
+# segment recasts two lines, gates on the host and makes its own calls), and a window's
+# arrays (about 0.6 kB a step at batch 64) stay near 40 MB.
 DEFAULT_SEGMENT_LINES = 64
 
 # A segment's updates run as calls of one update scan of this many slots, as many as its
@@ -58,7 +60,8 @@ DEFAULT_SEGMENT_LINES = 64
 _SLOTS = 64
 
 # The gated entries of every window are padded to the longest so far, rounded up to this
-# (a multiple of `gated.PAD_MULTIPLE` and of `_SLOTS`): few distinct compilations.
+# (a multiple of `gated.PAD_MULTIPLE` and of `_SLOTS`), so that windows share compiled
+# programs.
 _GATED_MULTIPLE = 512
 
 
