@@ -282,8 +282,8 @@ def markdown(results: dict, repeats: int) -> str:
         "",
         "Runs longer than `segmented.DEFAULT_SEGMENT_LINES` scan lines (65536 steps for the "
         "Hokuyo preset) run in time segments (`jaxscan.segmented`): the rows of "
-        f"{long_rows[0]['steps'] if long_rows else 'more'} steps and the memory of the "
-        "runs above that length, whose memory stays flat from 1e5 to 1e6 steps.",
+        f"{long_rows[0]['steps'] if long_rows else 'more'} steps, and the memory runs of "
+        "1e5 and 1e6 steps (flat between them).",
         "",
     ]
     return "\n".join(lines)
