@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxscan import gated as gated_lib
 from jaxscan import observer as obs
@@ -91,12 +93,16 @@ def test_identify_continues_from_a_carried_state():
     assert np.asarray(whole).any() and not np.asarray(whole).all()
 
 
-@pytest.mark.parametrize(
-    ("n_steps", "segment_steps"), [(10971, 2048), (10000, 16384), (100000, 16384), (5, 2048)]
+@settings(max_examples=300, deadline=None)
+@given(
+    n_steps=st.integers(1, 3_000_000),
+    n_scans=st.integers(2, 2048),
+    segment_lines=st.integers(2, 200),
 )
-def test_segment_plan_covers_the_run_in_whole_lines(n_steps, segment_steps):
-    segments, length = segmented.segment_plan(n_steps, N_SCANS, segment_steps)
-    assert length % N_SCANS == 0 and 2 * N_SCANS <= length <= max(segment_steps, 2 * N_SCANS)
+def test_segment_plan_covers_the_run_in_whole_lines(n_steps, n_scans, segment_lines):
+    segment_steps = segment_lines * n_scans
+    segments, length = segmented.segment_plan(n_steps, n_scans, segment_steps)
+    assert length % n_scans == 0 and 2 * n_scans <= length <= segment_steps
     assert (segments - 1) * length < n_steps <= segments * length
     assert segments == -(-n_steps // segment_steps)
 
