@@ -116,7 +116,6 @@ def simulate_batch_segmented(
     window_scenario = dataclasses.replace(scenario, n_steps=window)
     batch = keys.shape[0]
     chunks = simulate._lane_chunks(batch)
-    member_gains = gains if batched_gains else None
     constants = simulate._constants(scenario)
     motion_pose0 = _true_pose_jit(scenario, jnp.zeros((1,), jnp.int32))[0]
     carries = simulate._run_chunks(
@@ -129,7 +128,7 @@ def simulate_batch_segmented(
     counts = [jnp.zeros((len(chunk),), jnp.int32) for chunk in chunks]
     gated_size = _GATED_MULTIPLE
 
-    context = (scenario, window_scenario, constants, gains, member_gains, keys, batched_gains)
+    run = _Run(scenario, window_scenario, constants, gains, batched_gains, keys)
     for segment in range(segments):
         first = jnp.asarray(segment * length - lookback, jnp.int32)
         truth = _window_truth_jit(scenario, first, window)
@@ -137,7 +136,7 @@ def simulate_batch_segmented(
         gated_size = max(gated_size, -(-gated.steps.shape[0] // _GATED_MULTIPLE) * _GATED_MULTIPLE)
         gated = _pad_gated(gated, gated_size)
         measured = simulate._run_chunks(
-            functools.partial(_measure_chunk, context, truth, gated, first),
+            functools.partial(_measure_chunk, run, truth, gated, first),
             chunks,
             identify_states,
             tails,
@@ -145,7 +144,7 @@ def simulate_batch_segmented(
         most = max(int(jnp.max(jnp.sum(part[2], axis=-1))) for part in measured)
         calls = -(-most // _SLOTS)
         observed = simulate._run_chunks(
-            functools.partial(_observe_chunk, context, truth, gated, first, calls),
+            functools.partial(_observe_chunk, run, truth, gated, first, calls),
             chunks,
             measured,
             carries,
@@ -168,22 +167,33 @@ def simulate_batch_segmented(
     return simulate.SimResult(summary, final, None, None, None, None)
 
 
-def _measure_chunk(context, truth, gated, first, index, state, tail):
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What every segment of one `simulate_batch_segmented` call shares."""
+
+    scenario: simulate.Scenario
+    window_scenario: simulate.Scenario  # n_steps: the window's length
+    constants: tuple  # `simulate._constants(scenario)`
+    gains: obs.Gains
+    batched_gains: bool
+    keys: PRNGKeyArray
+
+
+def _measure_chunk(run: _Run, truth, gated, first, index, state, tail):
     """One chunk of members: measured ranges, flags, update entries, Algorithm 3's state
     and the last lines' flags of the window (`_measure_segment_jit`)."""
-    scenario, window_scenario, _, _, _, keys, _ = context
-    lookback = 2 * scenario.scanner.n_scans
+    lookback = 2 * run.scenario.scanner.n_scans
     return _measure_segment_jit(
-        window_scenario, truth, gated, keys[index], first, state, tail, lookback
+        run.window_scenario, truth, gated, run.keys[index], first, state, tail, lookback
     )
 
 
-def _observe_chunk(context, truth, gated, first, calls, index, part, carry):
+def _observe_chunk(run: _Run, truth, gated, first, calls, index, part, carry):
     """One chunk of members: the observer's carry after the window's updates, run as
     `calls` calls of `_SLOTS` slots, and their number (B,)."""
-    scenario, _, constants, gains, member_gains, _, batched_gains = context
+    scenario, constants, batched_gains = run.scenario, run.constants, run.batched_gains
     values, flags, is_update, _, _ = part
-    gains = gains if member_gains is None else simulate._take(member_gains, index)
+    gains = simulate._take(run.gains, index) if batched_gains else run.gains
     positions, count, table = _segment_positions_jit(scenario, truth, is_update, first)
     for call in range(calls):
         offset = jnp.asarray(call * _SLOTS, jnp.int32)
