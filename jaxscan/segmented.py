@@ -118,9 +118,10 @@ def simulate_batch_segmented(
     chunks = simulate._lane_chunks(batch)
     constants = simulate._constants(scenario)
     motion_pose0 = _true_pose_jit(scenario, jnp.zeros((1,), jnp.int32))[0]
+    # Each chunk's keys, initial errors and (batched) gains, gathered once.
+    parts = simulate._split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
     carries = simulate._run_chunks(
-        lambda index: _initial_jit(scenario, motion_pose0, simulate._take(initial_errors, index)),
-        chunks,
+        lambda _, part: _initial_jit(scenario, motion_pose0, part[1]), chunks, parts
     )
     dtype = scenario.motion.S.dtype
     identify_states = [gated_lib.identify_state((len(chunk),), dtype) for chunk in chunks]
@@ -128,7 +129,7 @@ def simulate_batch_segmented(
     counts = [jnp.zeros((len(chunk),), jnp.int32) for chunk in chunks]
     gated_size = _GATED_MULTIPLE
 
-    run = _Run(scenario, window_scenario, constants, gains, batched_gains, keys)
+    run = _Run(scenario, window_scenario, constants, gains, batched_gains)
     for segment in range(segments):
         first = jnp.asarray(segment * length - lookback, jnp.int32)
         truth = _window_truth_jit(scenario, first, window)
@@ -138,6 +139,7 @@ def simulate_batch_segmented(
         measured = simulate._run_chunks(
             functools.partial(_measure_chunk, run, truth, gated, first),
             chunks,
+            parts,
             identify_states,
             tails,
         )
@@ -146,6 +148,7 @@ def simulate_batch_segmented(
         observed = simulate._run_chunks(
             functools.partial(_observe_chunk, run, truth, gated, first, calls),
             chunks,
+            parts,
             measured,
             carries,
         )
@@ -156,14 +159,13 @@ def simulate_batch_segmented(
 
     final_pose = _true_pose_jit(scenario, jnp.full((1,), n - 1, jnp.int32))[0]
     results = simulate._run_chunks(
-        lambda index, carry, count: _finish_jit(
-            scenario, carry, simulate._take(initial_errors, index), final_pose, count
-        ),
+        lambda _, part, carry, count: _finish_jit(scenario, carry, part[1], final_pose, count),
         chunks,
+        parts,
         carries,
         counts,
     )
-    summary, final = jax.tree.map(lambda *parts: jnp.concatenate(parts)[:batch], *results)
+    summary, final = simulate._join_chunks(results, batch)
     return simulate.SimResult(summary, final, None, None, None, None)
 
 
@@ -174,26 +176,27 @@ class _Run:
     scenario: simulate.Scenario
     window_scenario: simulate.Scenario  # n_steps: the window's length
     constants: tuple  # `simulate._constants(scenario)`
-    gains: obs.Gains
+    gains: obs.Gains  # unbatched, or the whole batch's (each chunk's are in its part)
     batched_gains: bool
-    keys: PRNGKeyArray
 
 
-def _measure_chunk(run: _Run, truth, gated, first, index, state, tail):
-    """One chunk of members: measured ranges, flags, update entries, Algorithm 3's state
-    and the last lines' flags of the window (`_measure_segment_jit`)."""
+def _measure_chunk(run: _Run, truth, gated, first, _, part, state, tail):
+    """One chunk of members (`part`: its keys, initial errors, gains): measured ranges,
+    flags, update entries, Algorithm 3's state and the last lines' flags of the window
+    (`_measure_segment_jit`)."""
     lookback = 2 * run.scenario.scanner.n_scans
     return _measure_segment_jit(
-        run.window_scenario, truth, gated, run.keys[index], first, state, tail, lookback
+        run.window_scenario, truth, gated, part[0], first, state, tail, lookback
     )
 
 
-def _observe_chunk(run: _Run, truth, gated, first, calls, index, part, carry):
-    """One chunk of members: the observer's carry after the window's updates, run as
-    `calls` calls of `_SLOTS` slots, and their number (B,)."""
+def _observe_chunk(run: _Run, truth, gated, first, calls, _, part, measured, carry):
+    """One chunk of members (`part`: its keys, initial errors, gains): the observer's
+    carry after the window's updates, run as `calls` calls of `_SLOTS` slots, and their
+    number (B,)."""
     scenario, constants, batched_gains = run.scenario, run.constants, run.batched_gains
-    values, flags, is_update, _, _ = part
-    gains = simulate._take(run.gains, index) if batched_gains else run.gains
+    values, flags, is_update, _, _ = measured
+    gains = part[2] if batched_gains else run.gains
     positions, count, table = _segment_positions_jit(scenario, truth, is_update, first)
     for call in range(calls):
         offset = jnp.asarray(call * _SLOTS, jnp.int32)

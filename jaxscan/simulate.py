@@ -872,33 +872,34 @@ def _simulate_batch_lanes(
     gated = gated_lib.gate_steps(scenario, truth)
     batch = keys.shape[0]
     chunks = _lane_chunks(batch)
-    member_gains = gains if batched_gains else None
+    parts = _split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
 
-    def measure_chunk(index):
-        return _measure_gated_batch(scenario, truth, gated, keys[index])
+    def measure_chunk(_, part):
+        return _measure_gated_batch(scenario, truth, gated, part[0])
 
-    measured_chunks = _run_chunks(measure_chunk, chunks)
+    measured_chunks = _run_chunks(measure_chunk, chunks, parts)
     is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
     max_updates = _static_length(
         max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
     )
 
-    def observe_chunk(index, measured_flags):
+    def observe_chunk(_, part, measured_flags):
+        _, member_errors, member_gains = part
         measured, flags = measured_flags
         return _observe_lanes(
             scenario,
-            gains if member_gains is None else _take(member_gains, index),
+            gains if member_gains is None else member_gains,
             truth,
             gated,
             measured,
             flags,
-            _take(initial_errors, index),
+            member_errors,
             batched_gains,
             max_updates,
         )
 
-    results = _run_chunks(observe_chunk, chunks, measured_chunks)
-    summary, final = jax.tree.map(lambda *parts: jnp.concatenate(parts)[:batch], *results)
+    results = _run_chunks(observe_chunk, chunks, parts, measured_chunks)
+    summary, final = _join_chunks(results, batch)
     return SimResult(summary, final, None, None, None, None)
 
 
@@ -927,8 +928,35 @@ def _lane_chunks(batch: int) -> list[np.ndarray]:
     return [index[k * size : (k + 1) * size] for k in range(workers)]
 
 
-def _take(tree, index):
-    return jax.tree.map(lambda x: x[index], tree)
+def _split_chunks(tree, chunks: list[np.ndarray]) -> list:
+    """`tree`'s members (leading axis) at each chunk's indices (`_lane_chunks`), as one
+    jitted gather: indexing op by op cost 1.5 ms a chunk for the keys and 6.5 ms for an
+    `InitialError`, on the calling thread (batch 1024, measured). None leaves stay None."""
+    if len(chunks) == 1 and np.array_equal(chunks[0], np.arange(len(chunks[0]))):
+        return [tree]
+    return _split_jit(tree, jnp.asarray(np.stack(chunks)))
+
+
+@jax.jit
+def _split_jit(tree, index):
+    return [jax.tree.map(functools.partial(_rows, row=row), tree) for row in index]
+
+
+def _rows(x, row):
+    return x[row]
+
+
+def _join_chunks(parts: list, batch: int):
+    """The chunks' results (leading axis: their members) concatenated and cut to the
+    first `batch` members (the padding repeats the last one), as one jitted call."""
+    if len(parts) == 1 and jax.tree.leaves(parts[0])[0].shape[0] == batch:
+        return parts[0]
+    return _join_jit(parts, batch)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _join_jit(parts, batch: int):
+    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves)[:batch], *parts)
 
 
 def _run_chunks(fn, chunks, *per_chunk):
