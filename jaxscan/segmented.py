@@ -323,4 +323,5 @@ def _observe_slots_jit(
 @eqx.filter_jit
 def _finish_jit(scenario, carry, initial_errors, final_pose, count):
     # Every segment's updates run (no slot limit): none is dropped.
-    return lanes.finish(scenario, carry, initial_errors, final_pose, count, count < 0)
+    overflow = jnp.zeros_like(count, dtype=bool)
+    return lanes.finish(scenario, carry, initial_errors, final_pose, count, overflow)

@@ -860,11 +860,12 @@ def _simulate_batch_lanes(
     observer as `_simulate_batch_vmap` (tests/test_simulate.py compares them).
 
     A large batch is split into equal chunks, one a CPU core, run from threads: XLA:CPU
-    runs the observer's scan body (about 200 small kernels an update) on one thread, and
-    two chunks of 512 from two threads ran 1.47x faster than one call of 1024 on the
-    2-core machine (the observer alone, measured by hand; the benchmark times the whole
-    call). The members are independent lanes, so a member's
-    result does not depend on the chunking (tests/test_simulate.py).
+    runs the observer's scan body (about 200 small kernels an update) one kernel after
+    another. On the 2-core machine, the observer alone at batch 1024, two chunks of 512
+    from two threads took 0.38 s (median of 6) against 0.40 s for one call of 1024 and
+    0.41 s for one call holding both chunks' scans (1.47x in an earlier, loaded
+    measurement). The members are independent lanes, so a member's result does not
+    depend on the chunking (tests/test_simulate.py).
     """
     from jaxscan import gated as gated_lib
 
@@ -960,8 +961,8 @@ def _join_jit(parts, batch: int):
 
 
 def _run_chunks(fn, chunks, *per_chunk):
-    """fn(chunk, *per_chunk[k]) for every chunk: in threads when there are several (XLA
-    runs each call on the calling thread and releases the GIL), results in chunk order."""
+    """fn(chunk, *per_chunk[k]) for every chunk: in threads when there are several (a
+    call releases the GIL while XLA runs it), results in chunk order."""
     args = [(chunk, *(values[k] for values in per_chunk)) for k, chunk in enumerate(chunks)]
     if len(chunks) == 1:
         return [jax.block_until_ready(fn(*args[0]))]
