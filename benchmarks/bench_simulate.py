@@ -4,7 +4,8 @@ scenario-steps/s = simulated time steps x scenarios / wall-clock seconds, timed 
 `simulate_batch`: ground-truth cast, noise, separation and observer all included, compile time
 reported apart (first call minus the best steady-state call). Batches of 1, 64 and 1024
 scenarios (different initial errors and noise keys, one ground-truth motion, Hokuyo noise on),
-1 s of simulated time, float32 and float64, summary-only saving; and, in the same run, the
+1 s of simulated time, float32 and float64, summary-only saving, each row in `PROCESSES`
+fresh processes (best and median call); and, in the same run, the
 thesis-style NumPy per-step loop (`tests/observer_reference.py`) and, as the baseline of the
 batch-last path, `simulate_batch`'s batch-first `vmap` path. Rows of 3 s (109714 steps) at
 batch 64 and 1024 take the time-segmented path (`jaxscan.segmented`). Peak memory of
@@ -27,6 +28,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+# Fresh processes each 1-s row is measured in (`merge_processes`).
+PROCESSES = 3
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 
@@ -111,7 +114,32 @@ def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str
         "compile_s": max(first_time - best, 0.0),
         "best_s": best,
         "scenario_steps_per_s": steps / best,
+        "times_s": times,
     }
+
+
+def merge_processes(rows: list[dict]) -> dict:
+    """One row from the same measurement run in several fresh processes: the best call of
+    all (the rate), the median call and each process's best. On the 2-core machine a
+    process's steady calls agree within a few percent, but the level moves by up to 1.5x
+    from process to process and over tens of seconds (host load), so one process's best
+    is not a stable figure."""
+    import numpy as np
+
+    times = [t for row in rows for t in row["times_s"]]
+    steps = rows[0]["steps"] * rows[0]["batch"]
+    merged = dict(rows[0])
+    merged.update(
+        processes=len(rows),
+        times_s=times,
+        best_s=min(times),
+        median_s=float(np.median(times)),
+        scenario_steps_per_s=steps / min(times),
+        median_scenario_steps_per_s=steps / float(np.median(times)),
+        process_best_s=[row["best_s"] for row in rows],
+        compile_s=float(np.median([row["compile_s"] for row in rows])),
+    )
+    return merged
 
 
 def measure_numpy(duration: float, max_steps: int) -> dict:
@@ -178,13 +206,19 @@ def main() -> None:
     duration = 0.25 if args.quick else 1.0
     batches = (1, 64) if args.quick else (1, 64, 1024)
     repeats = 2 if args.quick else 3
+    processes = 1 if args.quick else PROCESSES
 
     load_at_start = os.getloadavg()[0]
     rows = []
     for dtype in ("float32", "float64"):
         for batch in batches:
             # One subprocess per dtype would isolate x64; the flag is set before any array.
-            row = _in_subprocess("measure_jax", batch, dtype, duration, repeats)
+            row = merge_processes(
+                [
+                    _in_subprocess("measure_jax", batch, dtype, duration, repeats)
+                    for _ in range(processes)
+                ]
+            )
             rows.append(row)
             print(json.dumps(row), flush=True)
     # Longer runs take the segmented path (`jaxscan.segmented`, constant memory).
@@ -246,15 +280,19 @@ def markdown(results: dict, repeats: int) -> str:
         f"{results['date']}, {results['machine']}, jax {results['jax']}"
         + (" (--quick)" if results["quick"] else "")
         + f", load average {results['load_average_at_start']:.1f} at the start"
-        + ". `simulate_batch`, summary only, Hokuyo noise, default scene; best of "
-        f"{repeats} after the first call. NumPy: the thesis-style per-step loop "
+        + ". `simulate_batch`, summary only, Hokuyo noise, default scene. scenario-steps/s: "
+        f"the best of {repeats} calls after the first in each of "
+        f"{max(row.get('processes', 1) for row in rows)} fresh processes (the rows of 1 s; "
+        "one process for the others); median: the median of those calls (the level moves "
+        "by up to 1.5x from process to process on this machine). NumPy: the thesis-style "
+        "per-step loop "
         f"({numpy_row['steps']} steps). vmap path: `simulate_batch`'s batch-first `vmap` "
         "of the one-scenario functions (noise and separation at every step), the path it "
         "takes for configurations the batch-last path does not implement.",
         "",
-        "| path | dtype | batch | steps | scenario-steps/s | x NumPy loop | x vmap path "
-        "| compile (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| path | dtype | batch | steps | scenario-steps/s | median | x NumPy loop "
+        "| x vmap path | compile (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows + long_rows + list(baseline.values()):
         ratio = row["scenario_steps_per_s"] / numpy_row["scenario_steps_per_s"]
@@ -268,14 +306,16 @@ def markdown(results: dict, repeats: int) -> str:
         ):
             versus = f"{row['scenario_steps_per_s'] / same['scenario_steps_per_s']:.1f}"
         path = "vmap" if row["path"] == "vmap" else "simulate_batch"
+        median = row.get("median_scenario_steps_per_s")
         lines.append(
             f"| {path} | {row['dtype']} | {row['batch']} | {row['steps']} | "
-            f"{row['scenario_steps_per_s']:.3g} | {ratio:.0f} | {versus} | "
+            f"{row['scenario_steps_per_s']:.3g} | "
+            f"{'-' if median is None else f'{median:.3g}'} | {ratio:.0f} | {versus} | "
             f"{row['compile_s']:.1f} |"
         )
     lines += [
         f"| numpy loop | float64 | 1 | {numpy_row['steps']} | "
-        f"{numpy_row['scenario_steps_per_s']:.3g} | 1 | - | - |",
+        f"{numpy_row['scenario_steps_per_s']:.3g} | - | 1 | - | - |",
         "",
         "Peak resident memory, summary only, batch 64, float32: "
         + ", ".join(f"{k} steps: {v:.0f} MB" for k, v in memory.items()),
