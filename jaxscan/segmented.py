@@ -22,8 +22,8 @@ ones and none of their steps is an update. Steps outside [0, n) are out of view.
 What differs from the one-piece run: the rays are computed inside `jit` (the one-piece path
 computes them op by op, `simulate._eager_rays`), which can round differently in the last bit.
 In float64 the summaries agree to rounding level (tests/test_segmented.py). Peak memory,
-summary only, batch 64, float32 (benchmarks/results/simulate.md): 688 MB at 1e4 steps (one
-piece), 629 MB at 1e5, 644 MB at 1e6.
+summary only, batch 64, float32 (benchmarks/results/simulate.md, 2026-12-17): 667 MB at 1e4
+steps (one piece), 632 MB at 1e5, 632 MB at 1e6.
 """
 
 from __future__ import annotations
