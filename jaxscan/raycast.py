@@ -39,6 +39,14 @@ Implementation (measured on the 2-core benchmark machine; see benchmarks/bench_r
 - Everything else is cheap elementwise work on (s, index): range, point, normal (one gather
   from the (T, 3) normals) and incidence (a vectorisable atan, `_atan_unit`: XLA's atan2 is
   a scalar library call that cost more than the whole cast).
+- A batch of rays is cast as (blocks, `_RAY_BLOCK`) rows, the last block filled with
+  copies of the last ray where that adds at most 1/8 of the rays, and the results are cut
+  back (`_to_blocks`, `_from_blocks`). XLA:CPU splits a fusion's outer dimension over its
+  threads; when that length is not a multiple of the number of parts (2 here, so any odd
+  count) every element is bounds-checked and LLVM emits scalar code: float32 36,571 rays
+  took 10x as long as 36,572 (the dumped kernel had no vector instructions). Rows of 64
+  vectorise at any count and thread count. Each ray is computed on its own, so results
+  are bit for bit those of the unblocked cast.
 
 Gradients: the index is piecewise constant, so the exact derivative of the range is that
 of s for the selected triangle. `_selected_range` returns the kernel's s forward and, only
@@ -51,6 +59,7 @@ normal and incidence are differentiable through s, the rays and the vertices.
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -75,6 +84,14 @@ __all__ = [
 # chunks of _CHUNK. Compile time grows by about 35 ms a triangle unrolled (1 s at 24).
 _UNROLL_MAX = 32
 _CHUNK = 16
+# Rays a row of the (blocks, _RAY_BLOCK) layout every cast runs in (`_to_blocks`). XLA:CPU splits a
+# loop fusion's outer dimension over its threads ("outer_dimension_partitions", 2 on the
+# 2-core machine); when that dimension is not a multiple of the partition count, every
+# element is bounds-checked and LLVM emits scalar code (measured: 36,571 rays 10x slower
+# than 36,572; the kernel and the fusions after it alike). With the rays as rows of
+# _RAY_BLOCK only the rows are split, and the inner loop over a row vectorises for any ray
+# count and any thread count.
+_RAY_BLOCK = 64
 
 
 class Hits(eqx.Module):
@@ -537,15 +554,67 @@ def _finish(o, d_unit, s, index, n_sel):
     )
 
 
+def _blocked(batch_shape) -> bool:
+    """Whether rays of this batch shape are cast as (blocks, `_RAY_BLOCK`) rows: when the
+    padding is at most 1/8 of the rays (so from 512 rays always, never for a single ray, as
+    the observers cast one ray a call under `vmap`)."""
+    n = math.prod(batch_shape)
+    pad = -n % _RAY_BLOCK if _RAY_BLOCK > 1 else 0
+    return _RAY_BLOCK > 1 and n > 0 and 8 * pad <= n
+
+
+def _to_blocks(x, batch_shape, trailing):
+    """x broadcast to (*batch_shape, *trailing), as (blocks, `_RAY_BLOCK`, *trailing).
+
+    The rays are flattened in order and the last one is repeated to fill the last block
+    (a real ray, so the padding has finite values and finite derivatives; its outputs are
+    dropped by `_from_blocks`, so it receives zero cotangents). The result is stored
+    (`_barrier`): a pad fused into a consumer is a bounds test on each element, which
+    stops LLVM from vectorising that consumer just as the odd count did (measured 4x
+    slower at every count when the pad was fused into the kernel).
+    """
+    n = math.prod(batch_shape)
+    blocks = -(-n // _RAY_BLOCK)
+    flat = jnp.broadcast_to(x, batch_shape + trailing).reshape((n,) + trailing)
+    pad = blocks * _RAY_BLOCK - n
+    if pad == 0:
+        return flat.reshape((blocks, _RAY_BLOCK) + trailing)
+    widths = [(0, pad)] + [(0, 0)] * len(trailing)
+    padded = jnp.pad(flat, widths, mode="edge")
+    return _barrier(padded.reshape((blocks, _RAY_BLOCK) + trailing))
+
+
+def _from_blocks(tree, batch_shape):
+    """Every (blocks, `_RAY_BLOCK`, *trailing) leaf of tree back to (*batch_shape, *trailing):
+    the rays added by `_to_blocks` dropped."""
+    n = math.prod(batch_shape)
+
+    def unblock(x):
+        trailing = x.shape[2:]
+        return x.reshape((-1,) + trailing)[:n].reshape(batch_shape + trailing)
+
+    return jax.tree.map(unblock, tree)
+
+
 def _cast(o, d, vertices, triangles, eps, min_range, what):
-    """`raycast` on arrays already converted to one float dtype (float32 or float64)."""
+    """`raycast` on arrays already converted to one float dtype (float32 or float64).
+
+    Any batch shape is cast as (blocks, `_RAY_BLOCK`) rows (`_to_blocks`) and the result
+    brought back: each ray's answer is computed on its own, so it is bit for bit that of
+    the unblocked cast, and so are its derivatives.
+    """
     batch_shape = _check_rays(o, d, what)
     _check_mesh_arrays(vertices, triangles, what)
     eps, min_range = _resolve_tolerances(o.dtype, eps, min_range)
-    ray, d_unit = _unit_rays(o, d, batch_shape)
-    s, index, n_hat, _ = _cast_selected([(ray, vertices, triangles)], eps, min_range, batch_shape)
+    blocked = _blocked(batch_shape)
+    if blocked:
+        o, d = (_to_blocks(x, batch_shape, (3,)) for x in (o, d))
+    rays_shape = o.shape[:-1] if blocked else batch_shape
+    ray, d_unit = _unit_rays(o, d, rays_shape)
+    s, index, n_hat, _ = _cast_selected([(ray, vertices, triangles)], eps, min_range, rays_shape)
     n_sel = jnp.take(n_hat, jnp.where(index >= 0, index, 0), axis=0)
-    return Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
+    hits = Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
+    return _from_blocks(hits, batch_shape) if blocked else hits
 
 
 def _float_inputs(what, *xs):
@@ -642,11 +711,20 @@ def cast_scene(
             f"shape {batch_shape}"
         ) from None
     eps, min_range = _resolve_tolerances(dtype, eps, min_range)
-    o = jnp.broadcast_to(o, batch_shape + (3,))
-    d = jnp.broadcast_to(d, batch_shape + (3,))
+    # Cast as (blocks, _RAY_BLOCK) rows, as in `_cast`; one pose for all rays stays one.
+    blocked = _blocked(batch_shape)
+    if blocked:
+        o, d = (_to_blocks(x, batch_shape, (3,)) for x in (o, d))
+        if math.prod(pose.shape[:-2]) == 1:
+            pose = pose.reshape(4, 4)
+        else:
+            pose = _to_blocks(pose, batch_shape, (4, 4))
+    rays_shape = o.shape[:-1] if blocked else batch_shape
+    o = jnp.broadcast_to(o, rays_shape + (3,))
+    d = jnp.broadcast_to(d, rays_shape + (3,))
     rot = pose[..., :3, :3]
     pos = pose[..., :3, 3]
-    ray, d_unit = _unit_rays(o, d, batch_shape)
+    ray, d_unit = _unit_rays(o, d, rays_shape)
     ox, oy, oz, dx, dy, dz = ray
 
     # The target in {B}: rays moved by the inverse pose, o_B = R^T (o - p), d_B = R^T d,
@@ -659,7 +737,7 @@ def cast_scene(
         *rot_t(ox - pos[..., 0], oy - pos[..., 1], oz - pos[..., 2]),
         *rot_t(dx, dy, dz),
     )
-    ray_b = tuple(jnp.broadcast_to(c, batch_shape) for c in ray_b)
+    ray_b = tuple(jnp.broadcast_to(c, rays_shape) for c in ray_b)
     target = scene.target
     label = f"cast_scene (mesh {target.name!r})"
     _check_mesh_arrays(target.vertices, target.triangles, label)
@@ -669,7 +747,7 @@ def cast_scene(
         bg = concatenate(scene.background, name="background")
         _check_mesh_arrays(bg.vertices, bg.triangles, "cast_scene (background)")
         groups.append((ray, bg.vertices.astype(dtype), bg.triangles))
-    s, index, n_hat, _ = _cast_selected(groups, eps, min_range, batch_shape)
+    s, index, n_hat, _ = _cast_selected(groups, eps, min_range, rays_shape)
     hit = index >= 0
     n_target = target.n_triangles
     on_target = hit & (index < n_target)
@@ -686,7 +764,8 @@ def cast_scene(
         mesh_id = jnp.where(index >= int(first), k, mesh_id)
     local = index - jnp.asarray(firsts, jnp.int32)[jnp.maximum(mesh_id, 0)]
     fields = _finish(o, d_unit, s, index, n_sel)
-    return SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)
+    hits = SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)
+    return _from_blocks(hits, batch_shape) if blocked else hits
 
 
 class SoftHits(eqx.Module):

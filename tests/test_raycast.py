@@ -707,3 +707,78 @@ def test_batched_float32_reduction_canary():
     )
     rel = np.abs(np.asarray(got, np.float64) - want) / np.abs(want)
     assert np.mean(rel > 1e-2) == 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# Ray counts that are not a multiple of the block (issue 22, item 1)
+# ---------------------------------------------------------------------------------------
+
+
+def _cast_both_ways(monkeypatch, fn, *args):
+    """fn(*args) jitted with the (blocks, _RAY_BLOCK) layout and with the rays as given."""
+    blocked = jax.jit(lambda *a: fn(*a))(*args)
+    monkeypatch.setattr(raycast, "_RAY_BLOCK", 1)
+    plain = jax.jit(lambda *a: fn(*a))(*args)
+    monkeypatch.undo()
+    return blocked, plain
+
+
+def _assert_trees_identical(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # NaN == NaN here
+
+
+def test_odd_ray_counts_are_bit_identical_to_the_unblocked_cast(monkeypatch):
+    # 683 float32 rays (a URG-04LX revolution: 10 blocks of 64 and 43 rays of padding).
+    w = world(np.float32)
+    o, d = (x.astype(np.float32) for x in hokuyo_fan(683))
+    blocked, plain = _cast_both_ways(monkeypatch, raycast.raycast, o, d, w.vertices, w.triangles)
+    _assert_trees_identical(blocked, plain)
+    assert blocked.range.shape == (683,) and blocked.point.shape == (683, 3)
+    assert 0 < np.mean(np.asarray(blocked.hit))
+
+
+def test_odd_scene_casts_are_bit_identical_to_the_unblocked_cast(monkeypatch):
+    # A (3, 227) batch of rays with a pose per ray (681 rays: 11 blocks, 23 rays padding).
+    scene = mesh.thesis_scene(dtype=jnp.float32)
+    o, d = (x[1:].reshape(3, 227, 3).astype(np.float32) for x in hokuyo_fan(682))
+    poses = np.broadcast_to(np.asarray(scene.target_pose), (3, 227, 4, 4)).copy()
+    poses[:, :, 1, 3] += np.linspace(-0.01, 0.01, 681).reshape(3, 227)
+    assert raycast._blocked((3, 227)) and not raycast._blocked(()) and raycast._blocked((64,))
+    blocked, plain = _cast_both_ways(monkeypatch, raycast.cast_scene, scene, o, d, poses)
+    _assert_trees_identical(blocked, plain)
+    assert blocked.range.shape == (3, 227) and blocked.normal.shape == (3, 227, 3)
+    assert set(np.unique(np.asarray(blocked.mesh))) == {0, 1}
+
+
+def test_odd_ray_count_gradients_equal_the_unblocked_cast(monkeypatch):
+    # 505 rays (8 blocks, the last padded with copies of ray 504): hits and misses.
+    w = world()
+    o, d = _grad_rays()
+    o, d = np.concatenate([o, o, o[:105]]), np.concatenate([d, d, d[:105]])
+    assert raycast._blocked(o.shape[:-1])
+    grad = jax.grad(_loss_nansum, argnums=(0, 1, 2))
+    blocked, plain = _cast_both_ways(monkeypatch, grad, w.vertices, o, d, w.triangles)
+    for b, p in zip(blocked, plain, strict=True):
+        assert np.all(np.isfinite(b))
+        # The vertices' gradient sums over rays: equal to rounding (the blocked layout may
+        # sum in another order); the per-ray gradients bit for bit.
+        np.testing.assert_allclose(np.asarray(b), np.asarray(p), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(blocked[1]), np.asarray(plain[1]))
+    np.testing.assert_array_equal(np.asarray(blocked[2]), np.asarray(plain[2]))
+
+
+def test_odd_ray_count_pose_gradient_equals_the_unblocked_cast(monkeypatch):
+    scene = mesh.thesis_scene()
+    o, d = hokuyo_fan(459)  # 8 blocks, 53 rays of padding
+    assert raycast._blocked(o.shape[:-1])
+
+    def loss(p):
+        h = raycast.cast_scene(scene, o, d, p)
+        return jnp.sum(jnp.where(h.mesh == 0, h.range, 0.0))
+
+    pose = np.asarray(scene.target_pose)
+    blocked, plain = _cast_both_ways(monkeypatch, jax.grad(loss), pose)
+    assert np.any(np.asarray(blocked) != 0)
+    np.testing.assert_allclose(np.asarray(blocked), np.asarray(plain), rtol=1e-12, atol=1e-15)
