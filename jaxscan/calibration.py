@@ -308,7 +308,7 @@ def _polyval(table: np.ndarray, r: np.ndarray, theta: np.ndarray) -> np.ndarray:
 def _surfaces(model: NoiseModel, r: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, ...]:
     a = np.asarray(model.a, dtype=np.float64)
     b = np.asarray(model.b, dtype=np.float64)
-    return _polyval(a, r, theta), np.maximum(_polyval(b, r, theta), 0.0)
+    return _polyval(a, r, theta), np.maximum(_polyval(b, r, theta), float(model.sigma_floor))
 
 
 def noise_model_toml(model: NoiseModel, *, comment: str | None = None) -> str:

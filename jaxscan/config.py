@@ -4,7 +4,11 @@ Every section is a frozen dataclass; `load_config`/`config_from_dict` reject an 
 section or key, a value of the wrong type and a value out of range with a `ValueError` that
 names it (`[scene] true_size = -1.0: must be > 0`), before any work starts. Angles are in
 degrees in TOML files (`*_deg` keys) and radians everywhere in the library.
-`default_config_toml()` is the full default, what `jaxscan simulate --print-config` prints.
+`effective_config()` fills every option left out with the value it runs with (the scanner
+preset's fields, the preset's noise model, the variant's window, gains and options);
+`config_to_dict`/`config_toml` write that, what `jaxscan simulate --print-config` prints,
+and loading the printed file gives a configuration that runs the same simulation.
+`default_config_toml()` is the full default.
 """
 
 from __future__ import annotations
@@ -18,20 +22,25 @@ from typing import Any
 
 import tomli_w
 
+# [scanner] preset names (`jaxscan.scanner.PRESETS`; the same names as the noise presets).
+SCANNER_PRESETS = ("hokuyo_ubg04lx", "hokuyo_urg04lx", "hokuyo_utm30lx")
+
 
 @dataclass(frozen=True)
 class ScannerSection:
-    """[scanner]: the Hokuyo UBG-04LX preset with overrides."""
+    """[scanner]: a preset ("hokuyo_ubg04lx", the default; "hokuyo_urg04lx";
+    "hokuyo_utm30lx": `jaxscan.scanner`) with overrides; a field left out (None) takes the
+    preset's value (`effective_config`)."""
 
     preset: str = "hokuyo_ubg04lx"
-    half_fov_deg: float = 120.0
-    n_scans: int = 1024
-    rev_per_s: float = 1 / 0.028
-    r_min: float = 0.02
-    r_max: float = 5.6
-    pan_half_angle_deg: float = 12.0
-    pan_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    sweep_time: float = 1.0
+    half_fov_deg: float | None = None
+    n_scans: int | None = None
+    rev_per_s: float | None = None
+    r_min: float | None = None
+    r_max: float | None = None
+    pan_half_angle_deg: float | None = None
+    pan_axis: tuple[float, float, float] | None = None
+    sweep_time: float | None = None
 
 
 @dataclass(frozen=True)
@@ -57,9 +66,11 @@ class MotionSection:
 
 @dataclass(frozen=True)
 class NoiseSection:
-    """[noise]: "hokuyo_ubg04lx" (tables 5.1/5.2) or "none"."""
+    """[noise]: "hokuyo_ubg04lx" (tables 5.1/5.2), "hokuyo_urg04lx" or "hokuyo_utm30lx"
+    (data-sheet sigma models, `jaxscan.noise`), or "none"; left out (None), the [scanner]
+    preset's model. `printed_b01` applies to "hokuyo_ubg04lx" only."""
 
-    model: str = "hokuyo_ubg04lx"
+    model: str | None = None
     printed_b01: bool = False
     walk: bool = True
 
@@ -173,10 +184,43 @@ def _finite(x) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
+def _preset_section(name: str) -> dict[str, Any]:
+    """The [scanner] fields of preset `name` in the section's units (degrees)."""
+    from jaxscan import scanner
+
+    preset = scanner.preset(name)
+    # Degrees as written: radians(120) converted back is 119.99999999999999.
+    return {
+        "half_fov_deg": round(math.degrees(preset.half_fov), 9),
+        "n_scans": preset.n_scans,
+        "rev_per_s": preset.rev_per_s,
+        "r_min": preset.r_min,
+        "r_max": preset.r_max,
+        "pan_half_angle_deg": round(math.degrees(preset.pan_half_angle), 9),
+        "pan_axis": preset.pan_axis,
+        "sweep_time": preset.sweep_time,
+    }
+
+
+def _allowed(names) -> str:
+    return "allowed " + ", ".join(repr(n) for n in names)
+
+
+def effective_scanner(section: ScannerSection) -> ScannerSection:
+    """The section with every field left out (None) at its preset's value."""
+    _check("[scanner] preset", section.preset in SCANNER_PRESETS, section.preset,
+           _allowed(SCANNER_PRESETS))  # fmt: skip
+    given = {k: v for k, v in dataclasses.asdict(section).items() if v is not None}
+    return ScannerSection(**{**_preset_section(section.preset), **given})
+
+
+def _noise_model_name(config: SimulationConfig) -> str:
+    return config.scanner.preset if config.noise.model is None else config.noise.model
+
+
 def _validate(config: SimulationConfig) -> None:
     """Ranges and choices; types are checked while parsing."""
-    s = config.scanner
-    _check("[scanner] preset", s.preset == "hokuyo_ubg04lx", s.preset, "allowed 'hokuyo_ubg04lx'")
+    s = effective_scanner(config.scanner)
     _check(
         "[scanner] half_fov_deg", 0 < s.half_fov_deg <= 180, s.half_fov_deg, "must be in (0, 180]"
     )
@@ -222,11 +266,14 @@ def _validate(config: SimulationConfig) -> None:
             f"[motion] {name}", len(getattr(m, name)) == 6, getattr(m, name), "must have 6 values"
         )
     n = config.noise
+    model = _noise_model_name(config)
+    _check("[noise] model", model in (*SCANNER_PRESETS, "none"), model,
+           _allowed((*SCANNER_PRESETS, "none")))  # fmt: skip
     _check(
-        "[noise] model",
-        n.model in ("hokuyo_ubg04lx", "none"),
-        n.model,
-        "allowed 'hokuyo_ubg04lx', 'none'",
+        "[noise] printed_b01",
+        not n.printed_b01 or model == "hokuyo_ubg04lx",
+        n.printed_b01,
+        f"applies to model 'hokuyo_ubg04lx' only (the model is {model!r})",
     )
     e = config.initial_error
     _check(
@@ -424,8 +471,66 @@ def load_config(path: str | Path) -> SimulationConfig:
         raise ValueError(f"{path}: {error}") from None
 
 
+def _written(value: float) -> float:
+    """A float as a person writes it: a value that is exactly a float32 (a default that went
+    through float32, 0.019999999552965164) becomes the shortest decimal that rounds to that
+    float32 (0.02); any other float is kept (its repr round-trips)."""
+    import numpy as np
+
+    if isinstance(value, float) and math.isfinite(value) and float(np.float32(value)) == value:
+        return float(np.format_float_positional(np.float32(value), unique=True, trim="0"))
+    return value
+
+
+def _effective_options(config: SimulationConfig) -> ObserverOptionsSection:
+    """[observer_options] with every option of the variant at the value it runs with: the
+    given ones and the defaults of the variant's options (those its table accepts)."""
+    if config.observer.variant == "thesis":
+        return config.observer_options
+    from jaxscan.observer import _variant_module
+
+    module = _variant_module(config.observer.variant)
+    options = _variant_options(config)
+    values = dict(config.observer_options.values)
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        if f.name in values or not isinstance(value, bool | int | float | str):
+            continue
+        value = _written(value) if isinstance(value, float) else value
+        try:  # only the keys the variant's table accepts, at values it takes back
+            module.options_from_dict({f.name: value})
+        except (ValueError, TypeError):
+            continue
+        values[f.name] = value
+    return ObserverOptionsSection(tuple(sorted(values.items())))
+
+
+def effective_config(config: SimulationConfig) -> SimulationConfig:
+    """`config` with every option left out at the value it runs with: [scanner] fields from
+    the preset, [noise] model from the [scanner] preset, [observer] window_size 0 as the
+    variant's window, [observer_options] and [gains] from the variant's defaults. `build`
+    of the result makes the same scenario and gains as `build(config)`."""
+    from jaxscan import observer
+
+    o = config.observer
+    window = o.window_size or observer.default_window_size(o.variant)
+    gains = {name: _written(value) for name, value in resolved_gains(config).items()}
+    given = {name: getattr(config.gains, name) for name in observer.Gains.names()}
+    gains = {name: given[name] if given[name] is not None else gains[name] for name in gains}
+    return dataclasses.replace(
+        config,
+        scanner=effective_scanner(config.scanner),
+        noise=dataclasses.replace(config.noise, model=_noise_model_name(config)),
+        observer=dataclasses.replace(o, window_size=window),
+        observer_options=_effective_options(config),
+        gains=GainsSection(**gains),
+    )
+
+
 def config_to_dict(config: SimulationConfig) -> dict[str, Any]:
-    """Nested plain dict (TOML-writable: None values are left out)."""
+    """Nested plain dict of `effective_config(config)` (TOML-writable: None values, the
+    optional [scene] orientation when not given, are left out)."""
+    config = effective_config(config)
 
     def clean(section):
         if isinstance(section, ObserverOptionsSection):
@@ -437,14 +542,17 @@ def config_to_dict(config: SimulationConfig) -> dict[str, Any]:
             out[key] = list(value) if isinstance(value, tuple) else value
         return out
 
-    out = {f.name: clean(getattr(config, f.name)) for f in dataclasses.fields(config)}
-    out["gains"] = resolved_gains(config)
-    return out
+    return {f.name: clean(getattr(config, f.name)) for f in dataclasses.fields(config)}
+
+
+def config_toml(config: SimulationConfig) -> str:
+    """The effective configuration (`config_to_dict`) as TOML."""
+    return tomli_w.dumps(config_to_dict(config))
 
 
 def default_config_toml() -> str:
     """The full default configuration as TOML."""
-    return tomli_w.dumps(config_to_dict(SimulationConfig()))
+    return config_toml(SimulationConfig())
 
 
 def build(config: SimulationConfig):
@@ -466,8 +574,9 @@ def build(config: SimulationConfig):
     dtype = jnp.float64 if config.run.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
-    s = config.scanner
-    scan = scanner.hokuyo_ubg04lx(
+    s = effective_scanner(config.scanner)
+    scan = scanner.preset(
+        s.preset,
         half_fov=math.radians(s.half_fov_deg),
         n_scans=s.n_scans,
         rev_per_s=s.rev_per_s,
@@ -499,11 +608,13 @@ def build(config: SimulationConfig):
         W=wrench.astype(dtype),
     )
     room = mesh.box(jnp.asarray(c.room_extents))
-    noise_model = (
-        None
-        if config.noise.model == "none"
-        else noise.hokuyo_ubg04lx(printed_b01=config.noise.printed_b01)
-    )
+    model_name = _noise_model_name(config)
+    if model_name == "none":
+        noise_model = None
+    elif model_name == "hokuyo_ubg04lx":
+        noise_model = noise.hokuyo_ubg04lx(printed_b01=config.noise.printed_b01)
+    else:
+        noise_model = noise.preset(model_name)
     if noise_model is not None and not config.noise.walk:
         noise_model = eqx.tree_at(lambda model: model.walk_step, noise_model, jnp.asarray(0.0))
     e = config.initial_error

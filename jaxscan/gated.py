@@ -406,7 +406,8 @@ def gate_steps(
         b = np.asarray(model.b, np.float64)
         step = float(model.walk_step)
         mu = _poly_np(a, r_safe, theta_safe)
-        sigma = np.maximum(_poly_np(b, r_safe, theta_safe), 0.0)
+        floor = float(model.sigma_floor)
+        sigma = np.maximum(_poly_np(b, r_safe, theta_safe), floor)
         if walk_tail is None:
             walk = step * depth
         else:
@@ -414,7 +415,7 @@ def gate_steps(
         scale = (
             np.abs(r_safe)
             + _poly_np(np.abs(a), np.abs(r_safe), np.abs(theta_safe))
-            + Z_BOUND * _poly_np(np.abs(b), np.abs(r_safe), np.abs(theta_safe))
+            + Z_BOUND * (_poly_np(np.abs(b), np.abs(r_safe), np.abs(theta_safe)) + floor)
             + walk
             + 1.0
         )

@@ -6,7 +6,7 @@ plus a random walk along each scan line (the "surface noise" of eq. 5.4):
 
     measured = r + mu(r, theta) + sigma(r, theta) * N(0, 1) + walk        (5.1)
     mu       = sum_{i + j <= 4} a_ij r^i theta^j                           (5.2)
-    sigma    = max(0, sum_{i + j <= 4} b_ij r^i theta^j)                   (5.3)
+    sigma    = max(sigma_floor, sum_{i + j <= 4} b_ij r^i theta^j)         (5.3)
     walk_k   = walk_step * sum_{n = 1}^{k} s_n,  s_n = +-1 equiprobable    (5.4)
 
 A measurement is missing (NaN) when the ray missed (NaN range), when the drop-out rule fires
@@ -14,7 +14,12 @@ A measurement is missing (NaN) when the ray missed (NaN range), when the drop-ou
 the sensor's interval [r_min, r_max].
 
 `hokuyo_ubg04lx()` is the chapter-5 calibration of the Hokuyo UBG-04LX-F01; `fit()` repeats
-that calibration on new data. This module imports nothing from the project (floor 1).
+that calibration on new data. `hokuyo_urg04lx()` and `hokuyo_utm30lx()` are not calibrations:
+they are constant/linear sigma models read off the data sheets' accuracy figures (no bias,
+no surface walk, no drop-out rule); `PRESETS` maps each scanner preset name to its model.
+`sigma_floor` (default 0, the thesis's clip of eq. 5.3 at 0) is what lets a data-sheet
+figure such as "+-30 mm, or 3 % of the range beyond 1 m" be written as max(0.03, 0.03 r).
+This module imports nothing from the project (floor 1).
 """
 
 from __future__ import annotations
@@ -33,8 +38,12 @@ __all__ = [
     "NoiseModel",
     "fit",
     "from_dict",
+    "PRESETS",
     "hokuyo_ubg04lx",
+    "hokuyo_urg04lx",
+    "hokuyo_utm30lx",
     "mean",
+    "preset",
     "sample",
     "std",
     "surface_walk",
@@ -73,7 +82,10 @@ _TABLE_5_2 = (
 _PRINTED_B01 = 0.2126
 
 _SCALAR_FIELDS = ("dropout_incidence", "dropout_range", "walk_step", "r_min", "r_max")
-_DICT_KEYS = ("a", "b", *_SCALAR_FIELDS)
+# Scalars that `to_dict` writes only when they differ from 0, so that the files of the
+# polynomial (chapter-5) models keep their keys.
+_OPTIONAL_FIELDS = ("sigma_floor",)
+_DICT_KEYS = ("a", "b", *_SCALAR_FIELDS, *_OPTIONAL_FIELDS)
 
 
 def _as_float_array(x: Any) -> Array:
@@ -114,6 +126,8 @@ class NoiseModel(eqx.Module):
             draft reports. `tests/test_noise.py` checks the 5 mm extent.
         r_min: m, in [0, inf). Measured values below it are returned as NaN. Default 0.02 m.
         r_max: m, in (r_min, inf]. Measured values above it are returned as NaN. Default 5.6 m.
+        sigma_floor: m, in [0, inf): the least standard deviation, sigma = max(sigma_floor,
+            polynomial) (eq. 5.3 clips at 0, the default). Used by the data-sheet models.
 
     Raises:
         ValueError: naming the field, its value and the allowed range, for a wrong table shape,
@@ -130,6 +144,7 @@ class NoiseModel(eqx.Module):
     walk_step: Float[Array, ""] = eqx.field(default=_WALK_STEP, converter=_as_float_array)
     r_min: Float[Array, ""] = eqx.field(default=_R_MIN, converter=_as_float_array)
     r_max: Float[Array, ""] = eqx.field(default=_R_MAX, converter=_as_float_array)
+    sigma_floor: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float_array)
 
     def __check_init__(self) -> None:
         for name in ("a", "b"):
@@ -155,7 +170,7 @@ class NoiseModel(eqx.Module):
                     f"NoiseModel.{name}[{i}, {j}] = {values[i, j]} must be 0: only terms "
                     f"r^i theta^j with i + j <= {DEGREE} are allowed"
                 )
-        for name in _SCALAR_FIELDS:
+        for name in (*_SCALAR_FIELDS, *_OPTIONAL_FIELDS):
             value = getattr(self, name)
             if value.shape != ():
                 raise ValueError(f"NoiseModel.{name} must be a scalar, got shape {value.shape}")
@@ -172,6 +187,9 @@ class NoiseModel(eqx.Module):
                 f"NoiseModel.r_max = {r_max} is outside the allowed range (r_min, inf] m "
                 f"with r_min = {r_min}"
             )
+        if _is_concrete(self.sigma_floor):
+            floor = float(self.sigma_floor)
+            _check_range("NoiseModel.sigma_floor", floor, 0.0, math.inf, "[0, inf) m", finite=True)
 
 
 def _check_range(
@@ -201,6 +219,70 @@ def hokuyo_ubg04lx(*, printed_b01: bool = False) -> NoiseModel:
     if not printed_b01:
         b[0, 1] = 0.0
     return NoiseModel(a=np.array(_TABLE_5_1, dtype=np.float64), b=b)
+
+
+def _datasheet_model(*, sigma: float, sigma_per_m: float, r_min: float, r_max: float) -> NoiseModel:
+    """Zero-mean model with sigma(r) = max(sigma, sigma_per_m r) m, no walk, no drop-outs."""
+    b = np.zeros((_SIZE, _SIZE))
+    b[1, 0] = sigma_per_m
+    return NoiseModel(
+        a=np.zeros((_SIZE, _SIZE)),
+        b=b,
+        sigma_floor=sigma,
+        walk_step=0.0,
+        dropout_range=math.inf,
+        r_min=r_min,
+        r_max=r_max,
+    )
+
+
+def hokuyo_urg04lx() -> NoiseModel:
+    """A data-sheet sigma model of the Hokuyo URG-04LX (not a calibration).
+
+    The data sheet gives the accuracy as +-30 mm from 60 to 1000 mm and 3 % of the range
+    beyond (to 4095 mm). Taken as one standard deviation of a zero-mean Gaussian error,
+    sigma(r) = max(0.03 m, 0.03 r): constant 30 mm to 1 m, then linear (b_10 = 0.03,
+    `sigma_floor` = 0.03 m). No mean bias, no surface walk, no drop-out rule (the data sheet
+    states none); measured values outside 0.06-4.095 m are missing.
+
+    Returns:
+        The `NoiseModel`.
+    """
+    return _datasheet_model(sigma=0.03, sigma_per_m=0.03, r_min=0.06, r_max=4.095)
+
+
+def hokuyo_utm30lx() -> NoiseModel:
+    """A data-sheet sigma model of the Hokuyo UTM-30LX (not a calibration).
+
+    The data sheet gives the accuracy as +-30 mm from 0.1 to 10 m (+-50 mm from 10 to 30 m,
+    not modelled). Taken as one standard deviation of a zero-mean Gaussian error: a constant
+    sigma = 0.03 m at every range (b_00 = 0.03). No mean bias, no surface walk, no drop-out
+    rule; measured values outside 0.1-30 m are missing.
+
+    Returns:
+        The `NoiseModel`.
+    """
+    return _datasheet_model(sigma=0.03, sigma_per_m=0.0, r_min=0.1, r_max=30.0)
+
+
+# Scanner preset name (`jaxscan.scanner.PRESETS`) -> its noise model.
+PRESETS = {
+    "hokuyo_ubg04lx": hokuyo_ubg04lx,
+    "hokuyo_urg04lx": hokuyo_urg04lx,
+    "hokuyo_utm30lx": hokuyo_utm30lx,
+}
+
+
+def preset(name: str, **kwargs: Any) -> NoiseModel:
+    """The noise model of scanner preset `name` (`PRESETS`); kwargs go to its function
+    (`printed_b01` for "hokuyo_ubg04lx" only).
+
+    Raises:
+        ValueError: for an unknown name, listing the allowed ones.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"noise preset {name!r}: allowed " + ", ".join(repr(n) for n in PRESETS))
+    return PRESETS[name](**kwargs)
 
 
 def _float_dtype(*xs: ArrayLike) -> jnp.dtype:
@@ -246,7 +328,8 @@ def std(
 ) -> Float[Array, "*batch"]:
     """Standard deviation sigma(r, theta) of the range error, eq. 5.3 (with b_40 for a_40).
 
-    The polynomial can go negative off the range it was fitted on; it is clipped at 0.
+    The polynomial can go negative off the range it was fitted on; it is clipped at
+    `model.sigma_floor` (0 unless set).
 
     Args:
         model: the noise model.
@@ -259,7 +342,8 @@ def std(
     dtype = _float_dtype(r, theta)
     r = jnp.asarray(r, dtype)
     theta = jnp.asarray(theta, dtype)
-    return jnp.maximum(_polyval2(model.b.astype(dtype), r, theta), 0.0)
+    floor = model.sigma_floor.astype(dtype)
+    return jnp.maximum(_polyval2(model.b.astype(dtype), r, theta), floor)
 
 
 def surface_walk(
@@ -534,7 +618,8 @@ def to_dict(model: NoiseModel) -> dict[str, Any]:
 
     Returns:
         `{"a": 5x5 list, "b": 5x5 list, "dropout_incidence": rad, "dropout_range": m,
-        "walk_step": m, "r_min": m, "r_max": m}`; `from_dict` inverts it exactly.
+        "walk_step": m, "r_min": m, "r_max": m}` and "sigma_floor": m when it is not 0;
+        `from_dict` inverts it exactly.
     """
     out: dict[str, Any] = {
         "a": np.asarray(model.a, dtype=np.float64).tolist(),
@@ -542,6 +627,9 @@ def to_dict(model: NoiseModel) -> dict[str, Any]:
     }
     for name in _SCALAR_FIELDS:
         out[name] = float(getattr(model, name))
+    for name in _OPTIONAL_FIELDS:
+        if float(getattr(model, name)) != 0.0:
+            out[name] = float(getattr(model, name))
     return out
 
 
@@ -555,7 +643,8 @@ def from_dict(d: Mapping[str, Any]) -> NoiseModel:
     Args:
         d: mapping with the required keys "a" and "b" (5x5 nested lists of numbers, row i is
             the power of r) and the optional keys "dropout_incidence" (rad), "dropout_range"
-            (m), "walk_step" (m), "r_min" (m), "r_max" (m); missing optional keys take the
+            (m), "walk_step" (m), "r_min" (m), "r_max" (m), "sigma_floor" (m); missing
+            optional keys take the
             `NoiseModel` defaults.
 
     Returns:
@@ -588,7 +677,7 @@ def from_dict(d: Mapping[str, Any]) -> NoiseModel:
                 f"lists of {_SIZE} numbers), got {table!r}"
             )
         kwargs[name] = np.asarray(table, dtype=np.float64)
-    for name in _SCALAR_FIELDS:
+    for name in (*_SCALAR_FIELDS, *_OPTIONAL_FIELDS):
         if name in d:
             if not _is_number(d[name]):
                 raise ValueError(f"noise model: key {name!r} must be a number, got {d[name]!r}")

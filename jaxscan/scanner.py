@@ -28,8 +28,12 @@ __all__ = [
     "ScannerConfig",
     "direction_sensor",
     "direction_world",
+    "PRESETS",
     "hokuyo_ubg04lx",
+    "hokuyo_urg04lx",
+    "hokuyo_utm30lx",
     "in_view",
+    "preset",
     "rays",
     "scan_angle",
     "sensor_pose",
@@ -175,6 +179,71 @@ class ScannerConfig:
         return min(self.n_scans, last + 1)
 
 
+# The thesis's panning mount, shared by every preset: pan +-12 deg about inertial y, 1 s a
+# sweep, one back-and-forth loop, sensor at the origin of {F}.
+_MOUNT = {
+    "pan_half_angle": math.radians(12.0),
+    "pan_axis": (0.0, 1.0, 0.0),
+    "sweep_time": 1.0,
+    "n_loops": 1,
+    "position": (0.0, 0.0, 0.0),
+}
+
+# Each preset's sensor fields from its data sheet (the mount is `_MOUNT`).
+_SENSORS = {
+    # UBG-04LX-F01: 1024 steps a revolution, 240 deg, 28 ms a revolution, 0.02-5.6 m.
+    "hokuyo_ubg04lx": {
+        "half_fov": math.radians(120.0),
+        "n_scans": 1024,
+        "rev_per_s": 1.0 / 0.028,
+        "r_min": 0.02,
+        "r_max": 5.6,
+    },
+    # URG-04LX: 0.36 deg steps (1024 a revolution), 240 deg, 100 ms a scan, 0.06-4.095 m.
+    "hokuyo_urg04lx": {
+        "half_fov": math.radians(120.0),
+        "n_scans": 1024,
+        "rev_per_s": 10.0,
+        "r_min": 0.06,
+        "r_max": 4.095,
+    },
+    # UTM-30LX: 0.25 deg steps (1440 a revolution), 270 deg, 25 ms a scan, 0.1-30 m.
+    "hokuyo_utm30lx": {
+        "half_fov": math.radians(135.0),
+        "n_scans": 1440,
+        "rev_per_s": 40.0,
+        "r_min": 0.1,
+        "r_max": 30.0,
+    },
+}
+
+
+def preset(name: str, **overrides: Any) -> ScannerConfig:
+    """The ScannerConfig of preset `name` (a key of `PRESETS`) with field overrides.
+
+    Args:
+        name: "hokuyo_ubg04lx", "hokuyo_urg04lx" or "hokuyo_utm30lx".
+        **overrides: any ScannerConfig field, replacing the preset value.
+
+    Returns:
+        The validated ScannerConfig.
+
+    Raises:
+        ValueError: for an unknown name, listing the allowed presets.
+        TypeError: for an unknown field, listing the allowed fields.
+    """
+    if name not in _SENSORS:
+        raise ValueError(
+            f"scanner preset {name!r}: allowed " + ", ".join(repr(n) for n in _SENSORS)
+        )
+    fields = {**_SENSORS[name], **_MOUNT}
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise TypeError(f"{name} got unknown fields {unknown}; allowed: {sorted(fields)}")
+    fields.update(overrides)
+    return ScannerConfig(**fields)
+
+
 def hokuyo_ubg04lx(**overrides: Any) -> ScannerConfig:
     """Preset for the Hokuyo UBG-04LX-F01 on the thesis's panning mount (THESIS-NOTES).
 
@@ -189,23 +258,49 @@ def hokuyo_ubg04lx(**overrides: Any) -> ScannerConfig:
     Returns:
         The validated ScannerConfig.
     """
-    fields = {
-        "half_fov": math.radians(120.0),
-        "n_scans": 1024,
-        "rev_per_s": 1.0 / 0.028,
-        "r_min": 0.02,
-        "r_max": 5.6,
-        "pan_half_angle": math.radians(12.0),
-        "pan_axis": (0.0, 1.0, 0.0),
-        "sweep_time": 1.0,
-        "n_loops": 1,
-        "position": (0.0, 0.0, 0.0),
-    }
-    unknown = sorted(set(overrides) - set(fields))
-    if unknown:
-        raise TypeError(f"hokuyo_ubg04lx got unknown fields {unknown}; allowed: {sorted(fields)}")
-    fields.update(overrides)
-    return ScannerConfig(**fields)
+    return preset("hokuyo_ubg04lx", **overrides)
+
+
+def hokuyo_urg04lx(**overrides: Any) -> ScannerConfig:
+    """Preset for the Hokuyo URG-04LX (data sheet) on the thesis's panning mount.
+
+    0.36 deg angular resolution, i.e. 1024 mirror steps per revolution, over a 240 deg field
+    of view (half_fov = 120 deg): 683 beams a scan; 100 ms a scan (rev_per_s = 10 Hz);
+    ranges 0.06-4.095 m. Mount as `hokuyo_ubg04lx` (pan +-12 deg about y, 1 s a sweep): 10240
+    steps per sweep. Noise: `jaxscan.noise.hokuyo_urg04lx` (a data-sheet sigma).
+
+    Args:
+        **overrides: any ScannerConfig field, replacing the preset value.
+
+    Returns:
+        The validated ScannerConfig.
+    """
+    return preset("hokuyo_urg04lx", **overrides)
+
+
+def hokuyo_utm30lx(**overrides: Any) -> ScannerConfig:
+    """Preset for the Hokuyo UTM-30LX (data sheet) on the thesis's panning mount.
+
+    0.25 deg angular resolution, i.e. 1440 mirror steps per revolution, over a 270 deg field
+    of view (half_fov = 135 deg): 1081 beams a scan; 25 ms a scan (rev_per_s = 40 Hz);
+    ranges 0.1-30 m. Mount as `hokuyo_ubg04lx`: 57600 steps per sweep. Noise:
+    `jaxscan.noise.hokuyo_utm30lx` (a data-sheet sigma).
+
+    Args:
+        **overrides: any ScannerConfig field, replacing the preset value.
+
+    Returns:
+        The validated ScannerConfig.
+    """
+    return preset("hokuyo_utm30lx", **overrides)
+
+
+# Preset name -> its function (the names of `[scanner] preset` and `jaxscan.noise.PRESETS`).
+PRESETS = {
+    "hokuyo_ubg04lx": hokuyo_ubg04lx,
+    "hokuyo_urg04lx": hokuyo_urg04lx,
+    "hokuyo_utm30lx": hokuyo_utm30lx,
+}
 
 
 def _steps(step: ArrayLike) -> Array:

@@ -91,3 +91,31 @@ def test_gains_file(tmp_path):
     path.write_text("[gains]\nQ = 1.0\n")
     with pytest.raises(ValueError, match=r"gains.toml: unknown key \[gains\] Q"):
         config_lib.gains_from_toml(path)
+
+
+def test_scanner_presets_by_name_with_their_noise_models():
+    from jaxscan import noise, scanner
+
+    default = config_lib.build(config_lib.SimulationConfig())[0]
+    assert default.scanner == scanner.hokuyo_ubg04lx()
+    assert noise.to_dict(default.noise) == noise.to_dict(noise.hokuyo_ubg04lx())
+    for name, beams in (("hokuyo_urg04lx", 683), ("hokuyo_utm30lx", 1081)):
+        data = {"scanner": {"preset": name}, "run": {"duration": 0.05}}
+        scenario, _ = config_lib.build(config_lib.config_from_dict(data))
+        assert scenario.scanner == scanner.preset(name)
+        assert scenario.scanner.in_view_per_rev == beams
+        assert noise.to_dict(scenario.noise) == noise.to_dict(noise.preset(name))
+        assert scenario.observer.n_scans == scenario.scanner.n_scans
+    # Overrides replace the preset's value; the noise model can be chosen apart.
+    data = {"scanner": {"preset": "hokuyo_utm30lx", "r_max": 10.0}, "noise": {"model": "none"}}
+    scenario, _ = config_lib.build(config_lib.config_from_dict(data))
+    assert scenario.scanner.r_max == 10.0 and scenario.scanner.n_scans == 1440
+    assert scenario.noise is None
+    with pytest.raises(ValueError, match=r"\[scanner\] preset = 'utm'.*allowed 'hokuyo_ubg04lx'"):
+        config_lib.config_from_dict({"scanner": {"preset": "utm"}})
+    with pytest.raises(ValueError, match=r"\[noise\] model = 'x'.*'hokuyo_utm30lx', 'none'"):
+        config_lib.config_from_dict({"noise": {"model": "x"}})
+    with pytest.raises(ValueError, match=r"\[noise\] printed_b01"):
+        config_lib.config_from_dict(
+            {"scanner": {"preset": "hokuyo_urg04lx"}, "noise": {"printed_b01": True}}
+        )

@@ -475,3 +475,29 @@ def test_simulated_walk_restarts_on_the_target():
     walk = np.asarray(measured - truth.ranges)[on_cube]
     assert on_cube.sum() > 50
     assert np.sqrt(np.mean(walk**2)) < 0.008
+
+
+def test_data_sheet_sigma_models():
+    r = np.array([0.1, 0.5, 1.0, 2.0, 4.0])
+    theta = np.full_like(r, 0.3)
+    urg, utm = noise.hokuyo_urg04lx(), noise.hokuyo_utm30lx()
+    # URG-04LX: +-30 mm to 1 m, 3 % of the range beyond; UTM-30LX: +-30 mm.
+    np.testing.assert_allclose(noise.std(urg, r, theta), [0.03, 0.03, 0.03, 0.06, 0.12])
+    np.testing.assert_allclose(noise.std(utm, r * 5, theta), 0.03)
+    for model in (urg, utm):
+        np.testing.assert_array_equal(noise.mean(model, r, theta), 0.0)
+        assert float(model.walk_step) == 0.0 and math.isinf(float(model.dropout_range))
+        back = noise.from_dict(json.loads(json.dumps(noise.to_dict(model))))
+        assert noise.to_dict(back) == noise.to_dict(model)
+    assert noise.to_dict(urg)["sigma_floor"] == 0.03
+    assert "sigma_floor" not in noise.to_dict(noise.hokuyo_ubg04lx())
+    assert (float(urg.r_min), float(urg.r_max)) == (0.06, 4.095)
+    assert (float(utm.r_min), float(utm.r_max)) == (0.1, 30.0)
+    # Samples: the spread is the sigma, the values stay inside [r_min, r_max].
+    z = noise.sample(utm, jax.random.key(0), np.full(20000, 5.0), np.zeros(20000), walk=False)
+    assert abs(float(jnp.std(z)) - 0.03) < 0.002 and abs(float(jnp.mean(z)) - 5.0) < 0.002
+    assert noise.preset("hokuyo_ubg04lx", printed_b01=True).b[0, 1] == noise._PRINTED_B01
+    with pytest.raises(ValueError, match="allowed 'hokuyo_ubg04lx', 'hokuyo_urg04lx'"):
+        noise.preset("nope")
+    with pytest.raises(ValueError, match="sigma_floor"):
+        noise.NoiseModel(a=urg.a, b=urg.b, sigma_floor=-1.0)

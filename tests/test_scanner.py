@@ -268,3 +268,26 @@ def test_bad_config_field_raises(field, value):
 def test_unknown_override_raises():
     with pytest.raises(TypeError, match="n_scan"):
         sc.hokuyo_ubg04lx(n_scan=10)
+
+
+def test_presets_from_the_data_sheets():
+    scanner = sc
+    ubg, urg, utm = (
+        scanner.preset(n) for n in ("hokuyo_ubg04lx", "hokuyo_urg04lx", "hokuyo_utm30lx")
+    )
+    assert ubg == scanner.hokuyo_ubg04lx()  # the default preset is unchanged
+    assert (urg.in_view_per_rev, urg.n_scans, urg.rev_per_s) == (683, 1024, 10.0)
+    assert math.isclose(math.degrees(2 * urg.half_fov), 240.0)
+    assert (urg.r_min, urg.r_max) == (0.06, 4.095)
+    assert (utm.in_view_per_rev, utm.n_scans, utm.rev_per_s) == (1081, 1440, 40.0)
+    assert math.isclose(math.degrees(2 * utm.half_fov), 270.0)
+    assert (utm.r_min, utm.r_max) == (0.1, 30.0)
+    # The thesis's mount for all; overrides apply.
+    for c in (urg, utm):
+        assert (c.pan_half_angle, c.sweep_time) == (ubg.pan_half_angle, ubg.sweep_time)
+    assert scanner.hokuyo_utm30lx(n_scans=720).n_scans == 720
+    assert sorted(scanner.PRESETS) == ["hokuyo_ubg04lx", "hokuyo_urg04lx", "hokuyo_utm30lx"]
+    with pytest.raises(ValueError, match="allowed 'hokuyo_ubg04lx', 'hokuyo_urg04lx'"):
+        scanner.preset("hokuyo_lx")
+    with pytest.raises(TypeError, match="unknown fields"):
+        scanner.hokuyo_urg04lx(colour=1)
