@@ -476,7 +476,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command")
     add_sweep_parser(commands)
     args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from jaxscan import _interrupt
+
+    # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan sweep`).
+    return _interrupt.run(args.func, args)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,12 @@ built inside functions, so the first `jit` happens only when a user calls one.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from jaxscan import _interrupt
+
+# The `jaxscan` command: a Ctrl-C while its modules import says "interrupted" (status 130).
+if _interrupt.is_console_script():
+    _interrupt.install()
+
 # Modules, one thesis concept each (`jaxscan.simulate.simulate` is the main entry point).
 from jaxscan import (  # noqa: I001
     config,

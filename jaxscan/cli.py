@@ -247,7 +247,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return args.func(args)
+    from jaxscan import _interrupt
+
+    # Ctrl-C: "interrupted" on stderr and status 130, no traceback (`jaxscan._interrupt`).
+    return _interrupt.run(args.func, args)
 
 
 if __name__ == "__main__":

@@ -102,3 +102,58 @@ def test_print_config_is_the_full_default(capsys):
     assert cli.main(["simulate", "--print-config"]) == 0
     parsed = config.config_from_dict(tomllib.loads(capsys.readouterr().out))
     assert config.config_to_dict(parsed) == config.config_to_dict(config.SimulationConfig())
+
+
+def test_ctrl_c_of_a_real_simulate_prints_one_line_and_exits_130(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    jaxscan = os.path.join(os.path.dirname(sys.executable), "jaxscan")
+    process = subprocess.Popen(
+        [jaxscan, "simulate", "--out", str(out), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(2.0)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "interrupted"
+    assert not (out / "summary.json").exists()
+
+
+def _interrupting(*args, **kwargs):
+    import signal
+
+    os.kill(os.getpid(), signal.SIGINT)
+    raise AssertionError("not interrupted")
+
+
+def test_ctrl_c_of_every_subcommand_returns_130(tmp_path, capsys, monkeypatch):
+    import signal
+
+    import experiments.sweep
+    import tuning.cli
+    from jaxscan import calibration
+
+    monkeypatch.setattr(cli, "_simulate", _interrupting)
+    monkeypatch.setattr(cli, "_replay", _interrupting)
+    monkeypatch.setattr(calibration, "run_fit_noise", _interrupting)
+    monkeypatch.setattr(experiments.sweep, "_command", _interrupting)
+    monkeypatch.setattr(tuning.cli, "_command", _interrupting)
+    before = signal.getsignal(signal.SIGINT)
+    argvs = [
+        ["simulate"],
+        ["replay", "--input", "x.npz"],
+        ["fit-noise", "--input", "x.csv"],
+        ["sweep", "--config", "x.toml"],
+        ["tune"],
+    ]
+    for argv in argvs:
+        assert cli.main(argv) == 130, argv
+        assert capsys.readouterr().err == "interrupted\n"
+        # The caller's handler is back (it was replaced by the exit-at-once one inside).
+        signal.signal(signal.SIGINT, before)

@@ -347,7 +347,10 @@ def main(argv=None) -> int:
     commands = parser.add_subparsers(dest="command")
     add_tune_parser(commands)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    from jaxscan import _interrupt
+
+    # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan tune`).
+    return _interrupt.run(args.func, args)
 
 
 if __name__ == "__main__":
