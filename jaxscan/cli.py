@@ -12,17 +12,22 @@ from pathlib import Path
 def _simulate(args: argparse.Namespace) -> int:
     from jaxscan import config as config_lib
 
-    if args.print_config:
-        print(config_lib.default_config_toml(), end="")
-        return 0
     try:
         config = (
             config_lib.load_config(args.config) if args.config else config_lib.SimulationConfig()
         )
-        gains_override = config_lib.gains_from_toml(args.gains) if args.gains else None
+        if args.gains:
+            import dataclasses
+
+            # --gains replaces the [gains] table of the configuration.
+            config = dataclasses.replace(config, gains=config_lib.gains_from_toml(args.gains))
     except ValueError as error:
         print(f"jaxscan simulate: {error}", file=sys.stderr)
         return 2
+    if args.print_config:
+        # What runs: defaults, --config and --gains merged, every option at its value.
+        print(config_lib.config_toml(config), end="")
+        return 0
     out = Path(args.out)
 
     import numpy as np
@@ -31,10 +36,6 @@ def _simulate(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     scenario, gains = config_lib.build(config)
-    if gains_override is not None:
-        import dataclasses
-
-        _, gains = config_lib.build(dataclasses.replace(config, gains=gains_override))
     print(
         f"jaxscan simulate: {scenario.n_steps} steps ({scenario.duration:.2f} s simulated), "
         f"save={config.run.save}",
@@ -192,7 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--gains", metavar="FILE.toml", help="TOML file with a [gains] table")
     simulate.add_argument("--out", metavar="DIR", default="out/simulate", help="output folder")
     simulate.add_argument(
-        "--print-config", action="store_true", help="print the full default configuration"
+        "--print-config",
+        action="store_true",
+        help="print the effective configuration (defaults, --config and --gains merged) as "
+        "TOML, and exit",
     )
     simulate.add_argument("--no-progress", action="store_true", help="no progress bar")
     simulate.add_argument(

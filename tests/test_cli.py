@@ -157,3 +157,50 @@ def test_ctrl_c_of_every_subcommand_returns_130(tmp_path, capsys, monkeypatch):
         assert capsys.readouterr().err == "interrupted\n"
         # The caller's handler is back (it was replaced by the exit-at-once one inside).
         signal.signal(signal.SIGINT, before)
+
+
+def test_print_config_prints_what_runs_and_runs_the_same(tmp_path, capsys):
+    import json
+    import tomllib
+
+    from jaxscan import config as config_lib
+
+    base = tmp_path / "base.toml"
+    base.write_text(
+        "[scanner]\npreset = 'hokuyo_urg04lx'\nn_scans = 128\nsweep_time = 0.05\n"
+        "[observer]\nvariant = 'thesis'\n[run]\nduration = 0.06\nsave = 'summary'\n"
+    )
+    gains = tmp_path / "gains.toml"
+    gains.write_text("[gains]\nR = 0.05\ns = 0.004\n")
+    given = ["--config", str(base), "--gains", str(gains)]
+    assert cli.main(["simulate", *given, "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    data = tomllib.loads(printed)
+    # The file's values, the preset's and the gains file's; every defaulted option stated.
+    assert data["scanner"]["n_scans"] == 128 and data["scanner"]["rev_per_s"] == 10.0
+    assert data["scanner"]["r_max"] == 4.095 and data["noise"]["model"] == "hokuyo_urg04lx"
+    assert data["gains"]["R"] == 0.05 and data["gains"]["s"] == 0.004
+    assert data["gains"]["omega"] == 0.0 and data["observer"]["window_size"] == 0
+    again = tmp_path / "printed.toml"
+    again.write_text(printed)
+    assert cli.main(["simulate", "--config", str(again), "--print-config"]) == 0
+    assert capsys.readouterr().out == printed  # a fixed point
+
+    runs = []
+    for argv, out in ((given, "given"), (["--config", str(again)], "printed")):
+        argv = ["simulate", *argv, "--out", str(tmp_path / out), "--no-progress"]
+        assert cli.main(argv) == 0
+        summary = json.loads((tmp_path / out / "summary.json").read_text())
+        summary.pop("wall_time_s")
+        runs.append(summary)
+    assert runs[0] == runs[1]  # bit for bit: JSON floats are the float64 reprs
+
+    # The robust default: window 1024 and the float32-rounded gains written as 0.02.
+    default = config_lib.default_config_toml()
+    assert "window_size = 1024" in default and "R = 0.02\n" in default
+    assert "0.0199999" not in default
+    reloaded = config_lib.config_from_dict(tomllib.loads(default))
+    built = config_lib.build(reloaded)[0].observer
+    assert (
+        built.window_size == config_lib.build(config_lib.SimulationConfig())[0].observer.window_size
+    )
