@@ -20,7 +20,14 @@ repeats (the machine is shared, so the minimum is the least disturbed run), each
 `block_until_ready`. JAX returns the full `Hits` (range, triangle, incidence, point,
 normal, hit); Open3D returns t_hit, geometry and primitive ids, uvs and normals.
 
-Full runs write `benchmarks/results/raycast.json` and `benchmarks/results/raycast.md`.
+Ray counts that are not round (issue 22): 683 (a URG-04LX revolution), 1,081 (a UTM-30LX
+revolution), 36,571 (one simulated second of the default scanner) and 99,681, each timed
+round robin beside a round neighbour (688, 1,088, 36,572, 99,968 = 64 x 1562, the counts
+the issue compared them with) and Open3D at the same odd count; the ratio odd / round of
+rays per second is measured in the same rounds. Goal: no ratio below 0.8.
+
+Full runs write `benchmarks/results/raycast.json` and `benchmarks/results/raycast.md`
+(atomically: an interrupted run leaves the previous results).
 """
 
 from __future__ import annotations
@@ -44,6 +51,10 @@ from jaxscan import mesh, raycast  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 N_TRAJ = 64
+# (odd count, round neighbour): timed together in the "counts" section.
+COUNT_PAIRS = [(683, 688), (1081, 1088), (36571, 36572), (99681, 99968)]
+QUICK_PAIRS = [(683, 688), (36571, 36572)]
+GOAL_RATIO = 0.8
 
 
 def hokuyo_rays(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -168,14 +179,16 @@ def main(argv=None):
         o3d = None
         print(f"open3d not importable ({err}); skipping it")
 
+    pairs = QUICK_PAIRS if args.quick else COUNT_PAIRS
     info = machine_info()
     if o3d is not None:
         info["open3d"] = o3d.__version__
     print(json.dumps(info))
     records = []
 
-    def record(impl, dtype, layout, n, first, best, repeats, note=""):
+    def record(impl, dtype, layout, n, first, best, repeats, note="", section="sizes"):
         rec = {
+            "section": section,
             "impl": impl,
             "dtype": dtype,
             "layout": layout,
@@ -293,12 +306,15 @@ def main(argv=None):
     # Ratios against the references measured in the same run, at the same requested size.
     def ref_rate(impl, n):
         for r in records:
-            if r["impl"] == impl and abs(r["n_rays"] - n) <= N_TRAJ:
+            if r["section"] == "sizes" and r["impl"] == impl and abs(r["n_rays"] - n) <= N_TRAJ:
                 return r["rays_per_s"]
         return None
 
+    run_counts(pairs, args, o3d, v64, f32i, record)
+    count_ratios(records)
+
     for r in records:
-        if r["impl"].startswith("jax"):
+        if r["impl"].startswith("jax") and r["section"] == "sizes":
             n_req = min(sizes, key=lambda s, n=r["n_rays"]: abs(s - n))
             np_rate = ref_rate("numpy-mt", n_req)
             o3_rate = ref_rate("open3d-embree", n_req)
@@ -318,6 +334,118 @@ def main(argv=None):
         )
         _files.write_text(os.path.join(RESULTS, "raycast.md"), md)
         print(f"wrote {RESULTS}/raycast.json and raycast.md")
+
+
+def open3d_scene(o3d, scene64):
+    """Open3D's RaycastingScene of the thesis scene (the target moved to its pose)."""
+    o3_scene = o3d.t.geometry.RaycastingScene()
+    for m in (mesh.transform(scene64.target, scene64.target_pose), *scene64.background):
+        o3_scene.add_triangles(
+            o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+            o3d.core.Tensor(np.asarray(m.triangles, np.uint32)),
+        )
+    return o3_scene
+
+
+def run_counts(pairs, args, o3d, v64, f32i, record):
+    """Each (odd, round) pair of ray counts: flat `raycast`, `raycast` (range, triangle,
+    incidence) and `cast_scene`, float32 and float64, and Open3D at the odd count, all timed
+    round robin in the same rounds; records in section "counts"."""
+    scene64 = mesh.thesis_scene(dtype=jnp.float64)
+    o3_scene = None if o3d is None else open3d_scene(o3d, scene64)
+    for odd, even in pairs:
+        reps = args.repeats or (5 if args.quick else (50 if even < 10**4 else 20))
+        cases = []
+        if o3_scene is not None:
+            o_np, d_np = hokuyo_rays(odd)
+            rays_t = o3d.core.Tensor(np.concatenate([o_np, d_np], axis=1).astype(np.float32))
+            o3_scene.cast_rays(rays_t)
+            run = lambda s=o3_scene, r=rays_t: s.cast_rays(r)["t_hit"].numpy()  # noqa: E731
+            cases.append(("open3d-embree", "float32", odd, run, None))
+        for dt in ("float32", "float64"):
+            sc = mesh.thesis_scene(dtype=dt)
+            v = jnp.asarray(v64, dt)
+            f = jnp.asarray(f32i)
+            for n in (odd, even):
+                o_np, d_np = hokuyo_rays(n)
+                o, d = jnp.asarray(o_np, dt), jnp.asarray(d_np, dt)
+                # Fresh jitted functions: a count is one compile, timed apart from the runs.
+                fns = [
+                    ("jax-raycast", jax.jit(lambda *a: raycast.raycast(*a)), (o, d, v, f)),
+                    ("jax-raycast-rti", jax.jit(lambda *a: _rti(raycast.raycast(*a))),
+                     (o, d, v, f)),
+                    ("jax-cast_scene", jax.jit(lambda *a: raycast.cast_scene(*a)),
+                     (sc, o, d, sc.target_pose)),
+                ]  # fmt: skip
+                for impl, fn, fargs in fns:
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fn(*fargs))
+                    first = time.perf_counter() - t0
+                    run = lambda fn=fn, a=fargs: jax.block_until_ready(fn(*a))  # noqa: E731
+                    cases.append((impl, dt, n, run, first))
+        times = [[] for _ in cases]
+        for _ in range(reps):
+            for k, case in enumerate(cases):
+                t0 = time.perf_counter()
+                case[3]()
+                times[k].append(time.perf_counter() - t0)
+        for (impl, dt, n, _, first), ts in zip(cases, times, strict=True):
+            note = f"pair {odd}/{even}"
+            record(impl, dt, "flat", n, first, min(ts), len(ts), note=note, section="counts")
+
+
+def count_ratios(records):
+    """For each odd count's record: x_round (rays/s against its round neighbour, same
+    implementation and dtype, same rounds) and x_open3d (against Open3D at the odd count)."""
+    counts = [r for r in records if r["section"] == "counts"]
+    for r in counts:
+        odd, even = (int(x) for x in r["note"].split()[1].split("/"))
+        if r["n_rays"] != odd or not r["impl"].startswith("jax"):
+            continue
+        same = [c for c in counts if c["note"] == r["note"]]
+        for c in same:
+            if c["impl"] == r["impl"] and c["dtype"] == r["dtype"] and c["n_rays"] == even:
+                r["x_round"] = r["rays_per_s"] / c["rays_per_s"]
+            if c["impl"] == "open3d-embree":
+                r["x_open3d"] = r["rays_per_s"] / c["rays_per_s"]
+
+
+def render_counts(records):
+    """Markdown lines of the "counts" section (empty when it did not run)."""
+    odd = [r for r in records if r["section"] == "counts" and "x_round" in r]
+    if not odd:
+        return []
+    rate = {
+        (r["impl"], r["dtype"], r["n_rays"]): r["rays_per_s"]
+        for r in records
+        if r["section"] == "counts"
+    }
+    lines = [
+        "",
+        "## Ray counts that are not round (issue 22)",
+        "",
+        "Each odd count is timed round robin with its round neighbour (and Open3D at the odd "
+        "count) in the same rounds; `x round` = rays/s at the odd count / rays/s at the "
+        f"round one, same implementation and dtype. Goal: no `x round` below {GOAL_RATIO}.",
+        "",
+        "| implementation | dtype | rays | rays/s | round rays | round rays/s | x round "
+        f"| >= {GOAL_RATIO}x round | x Open3D |",
+        "|---|---|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for r in odd:
+        even = int(r["note"].split()[1].split("/")[1])
+        xo = "" if r.get("x_open3d") is None else f"{r['x_open3d']:.2f}"
+        ok = "yes" if r["x_round"] >= GOAL_RATIO else "no"
+        lines.append(
+            f"| {r['impl']} | {r['dtype']} | {r['n_rays']} | {r['rays_per_s']:.3e} | {even} | "
+            f"{rate[(r['impl'], r['dtype'], even)]:.3e} | {r['x_round']:.2f} | {ok} | {xo} |"
+        )
+    o3 = [r for r in records if r["section"] == "counts" and r["impl"] == "open3d-embree"]
+    if o3:
+        lines += ["", "Open3D at the odd counts: " + ", ".join(
+            f"{r['n_rays']} rays {r['rays_per_s']:.3e} rays/s" for r in o3
+        ) + "."]  # fmt: skip
+    return lines
 
 
 def render_markdown(records, info, checks):
@@ -346,6 +474,8 @@ def render_markdown(records, info, checks):
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in records:
+        if r["section"] != "sizes":
+            continue
         first = "" if r["first_call_s"] is None else f"{r['first_call_s']:.2f}"
         xn = "" if r.get("x_numpy") is None else f"{r['x_numpy']:.1f}"
         xo = "" if r.get("x_open3d") is None else f"{r['x_open3d']:.2f}"
@@ -361,12 +491,17 @@ def render_markdown(records, info, checks):
         "|---|---|---|---:|---|---|",
     ]
     for r in records:
-        if r["impl"].startswith("jax") and r["n_rays"] >= 10**5 - N_TRAJ:
+        if (
+            r["impl"].startswith("jax")
+            and r["section"] == "sizes"
+            and r["n_rays"] >= 10**5 - N_TRAJ
+        ):
             o3 = "n/a" if r.get("x_open3d") is None else ("yes" if r["x_open3d"] >= 1 else "no")
             xn = "n/a" if r.get("x_numpy") is None else ("yes" if r["x_numpy"] >= 8 else "no")
             lines.append(
                 f"| {r['impl']} | {r['dtype']} | {r['layout']} | {r['n_rays']} | {o3} | {xn} |"
             )
+    lines += render_counts(records)
     lines += ["", "Agreement checks (metres; fraction of rays for mismatches):", ""]
     lines += [f"- `{k}`: {v:.3g}" for k, v in checks.items()]
     return "\n".join(lines) + "\n"
