@@ -1,14 +1,45 @@
-"""Shared test set-up: float64 available everywhere so that references can be exact.
+"""Shared test set-up: float64 available everywhere so that references can be exact, and one
+compilation cache for the whole test run.
 
 Library functions keep the dtype they are given; float32 behaviour is tested by passing
 float32 arrays explicitly.
+
+Compiling dominates the suite's time (a simulation's observer is an XLA program of 5-50 s on
+the 2-core machine), and many tests of different modules compile the same programs. So a run
+keeps JAX's persistent compilation cache in one folder that its pytest-xdist workers, its
+modules (after `jax.clear_caches()` below) and the `jaxscan` subprocesses it starts all
+share. The folder is new for every run (it starts cold, as on a clean machine) and is removed
+at the end; `JAXSCAN_TEST_COMPILATION_CACHE=DIR` keeps one across runs, `=off` turns it off.
 """
+
+import os
+import shutil
+import tempfile
 
 import jax
 import numpy as np
 import pytest
 
+_CACHE_VARIABLE = "JAXSCAN_TEST_COMPILATION_CACHE"
+# Set before pytest-xdist starts its workers, so that they inherit the controller's folder;
+# `_OWNED` marks the process that made it (and removes it).
+_OWNED = _CACHE_VARIABLE not in os.environ
+if _OWNED:
+    os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="jaxscan-test-cache-")
+_CACHE_DIR = os.environ[_CACHE_VARIABLE]
+if _CACHE_DIR != "off":
+    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # Subprocesses (the CLI tests) read JAX's configuration from the environment.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_unconfigure(config):
+    if _OWNED and _CACHE_DIR != "off" and not hasattr(config, "workerinput"):
+        shutil.rmtree(_CACHE_DIR, ignore_errors=True)
 
 
 @pytest.fixture
@@ -18,12 +49,12 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop JAX's compiled programs after each test module.
+    """Drop JAX's in-memory compiled programs after each test module.
 
     One pytest process compiles several hundred programs (the windowed observers' Jacobians
     through the ray cast are large); keeping them all alive to the end of the session ended
     in a segmentation fault inside XLA's compiler on the 2-core CI machine, late in the run.
-    Tests do not share compiled programs across modules, so this costs nothing."""
+    A later module that needs one of them again reads it from the run's compilation cache."""
     yield
     import gc
 
