@@ -431,3 +431,14 @@ def test_window_draws_the_whole_runs_noise(bench):
     limit = scenario.observer.r_max + scenario.observer.delta_max
     after = dense[:, first + index[-1] + 1 : first + length]
     assert np.any(np.all(after > limit, axis=0))
+
+
+def test_data_sheet_noise_model_is_gated_exactly(bench):
+    """The URG-04LX's data-sheet model (sigma = max(30 mm, 3 % of r): `sigma_floor`) on the
+    benchmark scene: the gate's bounds hold it, the measured bits equal the dense ones."""
+    _, truth = bench
+    scenario = _config(noise={"model": "hokuyo_urg04lx"})
+    assert float(scenario.noise.sigma_floor) == 0.03
+    steps = gated.gate_steps(scenario, truth, size=LONG)
+    assert 0 < steps.n_relevant
+    _check_exact(scenario, truth, steps, seed=7, dense_flags=False)
