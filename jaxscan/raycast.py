@@ -45,8 +45,10 @@ Implementation (measured on the 2-core benchmark machine; see benchmarks/bench_r
   threads; when that length is not a multiple of the number of parts (2 here, so any odd
   count) every element is bounds-checked and LLVM emits scalar code: float32 36,571 rays
   took 10x as long as 36,572 (the dumped kernel had no vector instructions). Rows of 64
-  vectorise at any count and thread count. Each ray is computed on its own, so results
-  are bit for bit those of the unblocked cast.
+  vectorise at any count and thread count. Each ray is computed on its own, so a ray's
+  results no longer depend on how many rays are cast with it: bit for bit those of an
+  unblocked cast that vectorises (tested); the scalar code of the old odd counts rounded
+  a few float32 results 1 ulp differently (its rsqrt and divisions).
 
 Gradients: the index is piecewise constant, so the exact derivative of the range is that
 of s for the selected triangle. `_selected_range` returns the kernel's s forward and, only
@@ -601,7 +603,7 @@ def _cast(o, d, vertices, triangles, eps, min_range, what):
 
     Any batch shape is cast as (blocks, `_RAY_BLOCK`) rows (`_to_blocks`) and the result
     brought back: each ray's answer is computed on its own, so it is bit for bit that of
-    the unblocked cast, and so are its derivatives.
+    an unblocked cast that vectorises, and so are its derivatives.
     """
     batch_shape = _check_rays(o, d, what)
     _check_mesh_arrays(vertices, triangles, what)
