@@ -46,44 +46,30 @@ _TWO_DEVICES = textwrap.dedent(
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
     from experiments import sweep
-    from jaxscan import batch
     assert jax.device_count() == 2, jax.devices()
     spec, config, _ = sweep.sweep_from_dict(json.loads(sys.argv[1]))
-    out = sys.argv[2]
-    one = sweep.run_sweep(config, spec, out + "/one", progress=False,
-                          mesh=batch.device_mesh(jax.devices()[:1]))
-    two = sweep.run_sweep(config, spec, out + "/two", progress=False)
-    report = {}
-    for name in one:
-        if isinstance(one[name], np.ndarray) and one[name].dtype != object:
-            a, b = one[name], two[name]
-            if a.dtype.kind == "U":
-                continue
-            if a.dtype.kind == "f":
-                # Each device runs a batch of another shape, which XLA:CPU vectorises
-                # differently: floats agree to rounding (1e-14 relative measured), not bits.
-                same = a.shape == b.shape and np.allclose(a, b, rtol=1e-11, atol=1e-13,
-                                                          equal_nan=True)
-            else:
-                same = np.array_equal(a, b)
-            report[name] = bool(same)
-    print(json.dumps(report))
+    sweep.run_sweep(config, spec, sys.argv[2], progress=False)
     """
 )
 
 
 def test_two_devices_give_the_single_device_grid(tmp_path):
-    # 3 x 2 = 6 cells in chunks of 3: each chunk is padded to 4 for 2 devices.
+    # 3 x 2 = 6 cells in chunks of 3: each chunk is padded to 4 for 2 devices. The
+    # single-device grid is computed here (one device, chunks of 2: tests/test_sweep.py's
+    # sweep, whose compiled program this shares); a cell does not depend on its chunk.
+    from experiments import sweep
+
     data = {
         **TINY,
         "noise": {"model": "hokuyo_ubg04lx"},
         "sweep": {"angles_deg": [10.0, 25.0, 40.0], "size_errors": [-0.2, 0.3], "chunk_size": 3},
     }
+    spec, config, _ = sweep.sweep_from_dict(data)
+    one = sweep.run_sweep(config, spec, tmp_path / "one", chunk_size=2, progress=False)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     result = subprocess.run(
-        [sys.executable, "-c", _TWO_DEVICES, json.dumps(data), str(tmp_path)],
+        [sys.executable, "-c", _TWO_DEVICES, json.dumps(data), str(tmp_path / "two")],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -91,9 +77,21 @@ def test_two_devices_give_the_single_device_grid(tmp_path):
         timeout=240,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    report = json.loads(result.stdout.strip().splitlines()[-1])
-    assert report and all(report.values()), report
-    one = np.load(tmp_path / "one" / "sweep.npz")
+    two = np.load(tmp_path / "two" / "sweep.npz")
+    compared = []
+    for name, a in one.items():
+        if not isinstance(a, np.ndarray) or a.dtype == object or a.dtype.kind == "U":
+            continue
+        b = two[name]
+        assert a.shape == b.shape, name
+        if a.dtype.kind == "f":
+            # Each device runs a batch of another shape, which XLA:CPU vectorises
+            # differently: floats agree to rounding (1e-14 relative measured), not bits.
+            np.testing.assert_allclose(b, a, rtol=1e-11, atol=1e-13, err_msg=name)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=name)
+        compared.append(name)
+    assert "settling_orientation_s" in compared and "n_updates" in compared
     assert one["settling_orientation_s"].shape == (3, 2)
     assert int(one["n_updates"].min()) > 0
 

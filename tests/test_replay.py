@@ -58,9 +58,11 @@ def test_auto_initial_estimate_is_near_the_cube(direct):
 def test_recording_without_truth_runs_with_nan_errors(direct):
     _, _, recording = direct
     bare = dataclasses.replace(recording, target_pose=None, target_size=None)
-    result = replay.replay(bare, GAINS, save="summary")
+    # The default save ("full"): the program of the replays above (only traced values differ).
+    result = replay.replay(bare, GAINS)
     assert int(result.summary.n_updates) > 0
     assert np.isnan(float(result.summary.final_orientation_error))
+    assert np.all(np.isnan(np.asarray(result.history.orientation_error)))
     with pytest.raises(ValueError, match="initial = 'truth' needs"):
         replay.replay(bare, GAINS, initial="truth")
 
@@ -69,7 +71,16 @@ def test_replay_command_writes_outputs(direct, tmp_path):
     _, _, recording = direct
     io.write_recording(tmp_path / "run.npz", recording)
     out = tmp_path / "replayed"
-    assert cli.main(["replay", "--input", str(tmp_path / "run.npz"), "--out", str(out)]) == 0
+    # --config: the thesis observer, the gains and the initial estimate of the replays above,
+    # so that the command runs their compiled program (the default robust one is 20-45 s).
+    config = tmp_path / "replay.toml"
+    config.write_text(
+        "[observer]\nvariant = 'thesis'\nbias_compensation = false\n"
+        "[gains]\nR = 0.01\nomega = 0.0\nalpha = 0.0\np = 0.0003\nv = 0.0\na = 0.0\n"
+        "s = 0.003\n[replay]\ninitial = 'truth'\n"
+    )
+    argv = ["replay", "--input", str(tmp_path / "run.npz"), "--out", str(out)]
+    assert cli.main([*argv, "--config", str(config)]) == 0
     assert (out / "summary.json").exists() and (out / "errors.png").exists()
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")

@@ -17,6 +17,11 @@ DATA = {
     "sweep": {"angles_deg": [10.0, 25.0, 40.0], "size_errors": [-0.2, 0.3], "chunk_size": 2},
     "scanner": {"sweep_time": 0.25},
     "noise": {"model": "hokuyo_ubg04lx"},
+    # The thesis observer (this test's observer when it was written, before "robust" became
+    # the default): the sweep machinery is the same for every variant, and a robust program
+    # costs 20-45 s to compile against ~5 s. tests/test_batch.py's reference sweep is this
+    # one (the same compiled program).
+    "observer": {"variant": "thesis", "bias_compensation": False},
     "run": {"duration": 0.3, "save": "summary"},
 }
 QUANTITIES = ("orientation", "size", "position")
