@@ -36,8 +36,15 @@ def _x64():
 
 def _scenario(noise: bool) -> sim.Scenario:
     """The default 3-face scene with the EKF; without noise, the Hokuyo model zeroed (same
-    pytree, hence the same compiled functions)."""
+    pytree, hence the same compiled functions). The options are given (the defaults, which
+    `None` stands for) so that every test's configuration has the pytree of those that set
+    options: one compiled `_step` and `_run_updates` for all."""
     scenario = sim.default_scenario(noise=True, duration=DURATION, variant="ekf")
+    scenario = eqx.tree_at(
+        lambda s: s.observer,
+        scenario,
+        _with_options(scenario.observer, ekf.EKFOptions()),
+    )
     if not noise:
         model = scenario.noise
         zero = eqx.tree_at(
@@ -282,9 +289,12 @@ def test_noise_free_three_faces_converges_and_noisy_run_stays_close(noise_free, 
 def test_zero_gains_freeze_their_blocks(noise_free):
     scenario, _, _, inputs = noise_free
     state = _initial_state(scenario)
-    short = jax.tree.map(lambda x: x[:200], inputs)
+    # The first 200 updates; the rest made padding (which changes nothing), so that the run
+    # is the full-length program of the covariance test.
+    short = eqx.tree_at(lambda u: u.active, inputs, inputs.active & (jnp.arange(MAX_UPDATES) < 200))
     size_only = obs.Gains(R=0.0, omega=0.0, alpha=0.0, p=0.0, v=0.0, a=0.0, s=0.5)
     final, _ = _run_updates(state, short, scenario.observer, size_only)
+    assert int(final.step) == int(inputs.step[199]) + 1  # the padding did not advance it
     np.testing.assert_allclose(
         np.asarray(final.estimate.S), np.asarray(state.estimate.S), atol=1e-12
     )
