@@ -116,19 +116,20 @@ def _update_cases(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     target = cube(1.0)
     true_pose = make_pose(so3_exp(jnp.asarray([0.3, -0.5, 0.7])), jnp.asarray([0.5, 0.0, 0.0]))
-    cases = []
+    rotations, offsets, cases = [], [], []
     for _ in range(n):
-        estimate = make_pose(
-            so3_exp(jnp.asarray(rng.normal(0, 0.1, 3))) @ true_pose[:3, :3],
-            true_pose[:3, 3] + jnp.asarray(rng.normal(0, 0.005, 3)),
-        )
+        rotations.append(rng.normal(0, 0.1, 3))
+        offsets.append(rng.normal(0, 0.005, 3))
         centre = rng.normal(0, 0.06, 2)
         angles = centre + rng.normal(0, 0.01, (4, 2))
         directions = np.stack([np.ones(4), angles[:, 0], angles[:, 1]], axis=1)
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        cases.append((estimate, directions))
-    poses = jnp.stack([c[0] for c in cases])
-    directions = jnp.asarray(np.stack([c[1] for c in cases]))
+        cases.append(directions)
+    # The n estimates at once (a jnp.stack of n poses compiles for ~10 s).
+    poses = jax.vmap(lambda w, t: make_pose(so3_exp(w) @ true_pose[:3, :3], true_pose[:3, 3] + t))(
+        jnp.asarray(np.stack(rotations)), jnp.asarray(np.stack(offsets))
+    )
+    directions = jnp.asarray(np.stack(cases))
     origins = jnp.zeros_like(directions)
     # Measured: the true cube, s = 0.1.
     body = jnp.einsum("ji,nrj->nri", true_pose[:3, :3], origins - true_pose[:3, 3])
