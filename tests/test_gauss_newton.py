@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +20,16 @@ def _x64():
     jax.config.update("jax_enable_x64", previous)
 
 
-def _build(faces=2, duration=1.5, noise=False, window=256, **error):
+# One static structure serves every simulation (a Gauss-Newton observer program costs 20-45 s
+# to compile): the noise-free scene seen with a fast pan for DURATION, a window of WINDOW rays,
+# MAX_UPDATES scan entries and the whole history saved. The faces shown, the initial error and
+# the gains are traced values.
+DURATION = 1.5
+WINDOW = 256
+MAX_UPDATES = 1536
+
+
+def _build(faces=2, duration=DURATION, noise=False, window=WINDOW, **error):
     config = config_lib.config_from_dict(
         {
             "scene": {"faces_visible": faces},
@@ -31,6 +41,12 @@ def _build(faces=2, duration=1.5, noise=False, window=256, **error):
         }
     )
     return config_lib.build(config)
+
+
+def _simulate(scenario, gains):
+    result = sim.simulate(scenario, gains, save="full", max_updates=MAX_UPDATES)
+    assert not bool(result.summary.update_overflow)
+    return result
 
 
 def test_chord_of_the_unit_cube():
@@ -56,10 +72,25 @@ def test_chord_of_the_unit_cube():
     assert float(jnp.max(sweep)) > 0 > float(jnp.min(sweep))
 
 
+@eqx.filter_jit
+def _jacobians(state, window, config, faces, options, present, step):
+    """jacfwd of the residuals at x = 0 (columns) and their central differences (columns)."""
+
+    def values(x):
+        return gn.residuals(x, state, window, config, faces, options, present).values
+
+    jacobian = jax.jacfwd(values)(jnp.zeros(13))
+    deltas = step * jnp.eye(13)
+    numeric = (jax.vmap(values)(deltas) - jax.vmap(values)(-deltas)) / (2 * step)
+    return jacobian, numeric.T
+
+
 def test_jacobian_of_the_residuals_matches_finite_differences():
-    scenario, gains = _build(faces=2, duration=0.5, rotation_deg=3.0, position=[0.004, 0.0, 0.002])
+    # The simulation's scenario (its ground truth is compiled once); the window of the last
+    # update in the first 0.5 s.
+    scenario, gains = _build(faces=2, rotation_deg=3.0, position=[0.004, 0.0, 0.002])
     truth, measured, is_target = sim.prepare(scenario)
-    count = int(jnp.sum(is_target))
+    count = int(jnp.sum(is_target[: round(0.5 / scenario.scanner.dt)]))
     (update_steps,) = jnp.nonzero(is_target, size=count)
     window_size = 128
     source = obs.window_source(
@@ -83,32 +114,25 @@ def test_jacobian_of_the_residuals_matches_finite_differences():
     options = gn.GaussNewtonOptions()
     base = gn.residuals(jnp.zeros(13), state, window, scenario.observer, faces, options)
     assert int(jnp.sum(base.present)) > 100
-
-    def values(x):
-        return gn.residuals(
-            x, state, window, scenario.observer, faces, options, base.present
-        ).values
-
-    jacobian = jax.jacfwd(values)(jnp.zeros(13))
-    step = 1e-7
+    jacobian, numeric = _jacobians(
+        state, window, scenario.observer, faces, options, base.present, 1e-7
+    )
     for column in range(13):
-        delta = jnp.zeros(13).at[column].set(step)
-        numeric = (values(delta) - values(-delta)) / (2 * step)
-        np.testing.assert_allclose(jacobian[:, column], numeric, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(jacobian[:, column], numeric[:, column], rtol=1e-4, atol=1e-3)
 
 
 def test_noise_free_two_faces_converges_from_a_2_cm_position_error():
-    scenario, gains = _build(faces=2, duration=1.5, position=[0.0, 0.02, 0.0])
-    summary = sim.simulate(scenario, gains, save="summary").summary
+    scenario, gains = _build(faces=2, position=[0.0, 0.02, 0.0])
+    summary = _simulate(scenario, gains).summary
     assert float(summary.final_position_error) < 1e-3
     assert float(jnp.rad2deg(summary.final_orientation_error)) < 0.5
     assert abs(float(summary.final_size_error)) < 0.01
 
 
 def test_size_never_drops_below_its_floor():
-    scenario, _ = _build(faces=3, duration=0.4, size=-0.5)
+    scenario, _ = _build(faces=3, size=-0.5)
     gains = obs.Gains(R=3.0, omega=0.0, alpha=0.0, p=3.0, v=0.0, a=0.0, s=30.0)
-    result = sim.simulate(scenario, gains, save="full")
+    result = _simulate(scenario, gains)
     assert float(jnp.min(result.history.size)) >= gn.GaussNewtonOptions().min_size
 
 
