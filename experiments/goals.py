@@ -545,9 +545,17 @@ def markdown(results: dict[str, Any]) -> str:
 
 
 def run(
-    out: Path, *, quick: bool = False, only: list[str] | None = None, comparison: bool = True
+    out: Path,
+    *,
+    quick: bool = False,
+    only: list[str] | None = None,
+    comparison: bool = True,
+    duration: float | None = None,
 ) -> dict[str, Any]:
-    """Run every row (or those in `only`), write the outputs, return the results."""
+    """Run every row (or those in `only`), write the outputs, return the results.
+
+    `duration` (s), when given, replaces every row's duration (and the --quick cap): a test
+    hook for short smoke runs of every stage; None (the default) runs the rows' own."""
     rows = [row for row in ROWS if not only or row.id in only]
     unknown = set(only or ()) - {row.id for row in ROWS}
     if unknown:
@@ -557,15 +565,18 @@ def run(
     results: dict[str, Any] = {"variants": variants, "quick": quick, "rows": []}
     (out / "figures").mkdir(parents=True, exist_ok=True)
     for row in rows:
-        duration = min(row.duration, 2.0) if quick else row.duration
-        measured = run_row(row, variants, duration)
+        if duration is not None:
+            row_duration = duration
+        else:
+            row_duration = min(row.duration, 2.0) if quick else row.duration
+        measured = run_row(row, variants, row_duration)
         _figure(out / "figures" / f"{row.id}.png", row, measured["series"])
         results["rows"].append(
             {
                 "id": row.id,
                 "issue": row.issue,
                 "description": row.description,
-                "duration_s": duration,
+                "duration_s": row_duration,
                 "thesis_measured": row.thesis_measured,
                 "metrics": measured["metrics"],
                 "gains": measured["gains"],
@@ -575,7 +586,10 @@ def run(
         )
     if comparison:
         results["comparison"] = run_comparison(quick)
-    results["duration_s"] = "2 (quick)" if quick else "5 (3 for strong gains)"
+    if duration is not None:
+        results["duration_s"] = f"{duration:g}"
+    else:
+        results["duration_s"] = "2 (quick)" if quick else "5 (3 for strong gains)"
     results["wall_time_s"] = time.perf_counter() - started
     _files.write_text(out / "goals.json", json.dumps(results, indent=2, default=float))
     _files.write_text(out / "GOALS.md", markdown(results))

@@ -33,8 +33,13 @@ def config_has_bias_off_for_thesis(row):
 
 
 def test_one_row_runs_and_writes_the_table(tmp_path):
-    results = goals.run(tmp_path, quick=True, only=["size_3faces_noise"], comparison=False)
+    # Every stage (each variant's run, metrics, verdict, figure, goals.json, GOALS.md) on a
+    # 0.5 s run (the cube is in the beam from about 0.26 s): compiling dominates, not the run.
+    results = goals.run(
+        tmp_path, quick=True, only=["size_3faces_noise"], comparison=False, duration=0.5
+    )
     (row,) = results["rows"]
+    assert row["duration_s"] == 0.5
     assert set(row["metrics"]) >= {"thesis", "robust", "gauss_newton"}
     (verdict,) = row["verdicts"]
     assert verdict["variant"] == "robust" and isinstance(verdict["met"], bool)
