@@ -34,9 +34,12 @@ def test_import_is_fast_and_compiles_nothing():
 
 
 def _short_config(tmp_path, extra=""):
+    # The thesis observer: the command's outputs are the same for every variant, and its
+    # program compiles in a few seconds (the default robust one takes 20-45 s).
     path = tmp_path / "short.toml"
     path.write_text(
-        "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.3\n[noise]\nmodel = 'none'\n" + extra
+        "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.3\n[noise]\nmodel = 'none'\n"
+        "[observer]\nvariant = 'thesis'\n" + extra
     )
     return path
 
