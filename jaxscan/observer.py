@@ -118,8 +118,9 @@ class ObserverConfig(eqx.Module):
         quarter_pi_rule: the sign switch of eq. 4.27.
         size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see module doc).
         variant: the update rules. "thesis" is section 4.1.5.3 with the fixes above (this
-            module); "robust" (`jaxscan.robust`), "gauss_newton" (`jaxscan.gauss_newton`) and
-            "ekf" (`jaxscan.ekf`) are the observers beyond the thesis, each in its own module.
+            module); "robust" (`jaxscan.robust`), "gauss_newton" (`jaxscan.gauss_newton`),
+            "ekf" (`jaxscan.ekf`) and "recursive" (`jaxscan.recursive`) are the observers
+            beyond the thesis, each in its own module.
         window_size: how many of the most recent target rays (update steps, newest first) each
             update sees in `UpdateInputs.window`; 0: none (the thesis uses u(ii) only).
         options: the variant's own options (`robust.RobustOptions`,
@@ -145,7 +146,7 @@ class ObserverConfig(eqx.Module):
     history_size: int = eqx.field(default=64, static=True)
     quarter_pi_rule: bool = eqx.field(default=True, static=True)
     size_signs: tuple[float, float] = eqx.field(default=(1.0, -1.0), static=True)
-    variant: Literal["thesis", "robust", "gauss_newton", "ekf"] = eqx.field(
+    variant: Literal["thesis", "robust", "gauss_newton", "ekf", "recursive"] = eqx.field(
         default="thesis", static=True
     )
     bias_model: NoiseModel | None = None
@@ -216,7 +217,7 @@ class ObserverConfig(eqx.Module):
                 )
 
 
-VARIANTS = ("thesis", "robust", "gauss_newton", "ekf")
+VARIANTS = ("thesis", "robust", "gauss_newton", "ekf", "recursive")
 
 
 def default_gains(variant: str = "thesis") -> Gains:
@@ -252,6 +253,9 @@ class ObserverState(eqx.Module):
             updates (newest first) and the steps they refer to (-1 for an empty slot).
         covariance: (C, C) the error covariance of variant "ekf" (see `jaxscan.ekf`);
             (0, 0) for the other variants.
+        variant_state: a variant's own carry (a pytree its module's
+            `initial_variant_state(config, dtype)` builds, e.g. `recursive.RecursiveState`);
+            None for variants without one.
     """
 
     estimate: RigidState
@@ -263,6 +267,7 @@ class ObserverState(eqx.Module):
     history_size: Float[Array, " H"]
     history_step: Int[Array, " H"]
     covariance: Float[Array, "C C"]
+    variant_state: Any = None
 
 
 class Window(eqx.Module):
@@ -289,6 +294,22 @@ class Window(eqx.Module):
     edge_known_at: Int[Array, "W 2"]
 
 
+class EdgeRays(eqx.Module):
+    """The silhouette mid-rays next to update rays (`edge_rays`), leading axes (...).
+
+    Arguments:
+        present: (...,2) whether the scan line leaves the target between the update ray and
+            the previous (column 0) / next (column 1) mirror step.
+        origins, directions: (...,2,3) the mid-rays between them, in {F} (m, unit).
+        known_at: (...,2) the step at which each edge is known (the neighbour's step).
+    """
+
+    present: Bool[Array, "*batch 2"]
+    origins: Float[Array, "*batch 2 3"]
+    directions: Float[Array, "*batch 2 3"]
+    known_at: Int[Array, "*batch 2"]
+
+
 class UpdateInputs(eqx.Module):
     """The inputs of one update step ii: u(ii) = (ii, ii-1, ii-n_scans, ii-1-n_scans).
 
@@ -302,6 +323,8 @@ class UpdateInputs(eqx.Module):
         in_view: (4,) whether each index exists and is in the field of view.
         window: the recent target rays (`Window`) when `ObserverConfig.window_size` > 0, set by
             `with_window` inside the observer's scan; None otherwise.
+        edges: the silhouette mid-rays next to ray ii (`EdgeRays`, `edge_rays`) for variants
+            whose module sets `USES_EDGES` (`uses_edges`); None otherwise.
     """
 
     step: Int[Array, ""]
@@ -311,6 +334,7 @@ class UpdateInputs(eqx.Module):
     measured: Float[Array, "4"]
     in_view: Bool[Array, "4"]
     window: Window | None = None
+    edges: EdgeRays | None = None
 
 
 def init_state(estimate: RigidState, size, config: ObserverConfig, step=0) -> ObserverState:
@@ -333,7 +357,23 @@ def init_state(estimate: RigidState, size, config: ObserverConfig, step=0) -> Ob
             if config.variant == "ekf"
             else jnp.zeros((0, 0), estimate.S.dtype)
         ),
+        variant_state=_initial_variant_state(config, estimate.S.dtype),
     )
+
+
+def _initial_variant_state(config: ObserverConfig, dtype):
+    """The variant module's `initial_variant_state(config, dtype)`, or None without one."""
+    if config.variant == "thesis":
+        return None
+    make = getattr(_variant_module(config.variant), "initial_variant_state", None)
+    return None if make is None else make(config, dtype)
+
+
+def uses_edges(config: ObserverConfig) -> bool:
+    """Whether the variant reads `UpdateInputs.edges` (its module sets `USES_EDGES`)."""
+    if config.variant == "thesis":
+        return False
+    return bool(getattr(_variant_module(config.variant), "USES_EDGES", False))
 
 
 def propagate(state: RigidState, n_steps, dt: float) -> RigidState:
@@ -456,6 +496,39 @@ def gather_inputs(
     )
 
 
+def edge_rays(
+    update_steps: Int[Array, " K"],
+    active: Bool[Array, " K"],
+    origins: Float[Array, "n 3"],
+    directions: Float[Array, "n 3"],
+    is_target: Bool[Array, " n"],
+    in_view: Bool[Array, " n"],
+) -> EdgeRays:
+    """The *edge rays* of each update ray ii (axis K): the mid-rays between ii and its
+    neighbours ii-1 and ii+1 where that neighbour is in view and not the target (the scan
+    line crosses the target's silhouette between them). The edge after ii becomes known at
+    step ii+1 (`EdgeRays.known_at`)."""
+    n = origins.shape[0]
+    index = jnp.clip(update_steps, 0, n - 1)
+
+    def edge(offset):
+        neighbour = update_steps + offset
+        exists = (neighbour >= 0) & (neighbour < n)
+        safe = jnp.clip(neighbour, 0, n - 1)
+        present = active & exists & in_view[safe] & ~is_target[safe]
+        mid_direction = directions[index] + directions[safe]
+        mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
+        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
+
+    before, after = edge(-1), edge(1)
+    return EdgeRays(
+        present=jnp.stack([before[0], after[0]], axis=1),
+        origins=jnp.stack([before[1], after[1]], axis=1),
+        directions=jnp.stack([before[2], after[2]], axis=1),
+        known_at=jnp.stack([before[3], after[3]], axis=1).astype(jnp.int32),
+    )
+
+
 def window_source(
     update_steps: Int[Array, " K"],
     active: Bool[Array, " K"],
@@ -469,25 +542,13 @@ def window_source(
     """The rays of every update step of a run (axis K), with `window_size` absent entries in
     front so that `with_window` can slice the window of any update.
 
-    Each entry also carries its two *edge rays*: the mid-rays between the update ray ii and
-    its neighbours ii-1 and ii+1 where that neighbour is in view and not the target (the
-    scan line crosses the target's silhouette between them). The edge after ii becomes
+    Each entry also carries its two edge rays (`edge_rays`): the edge after ii becomes
     known at step ii+1 (`Window.edge_known_at`).
     """
     n = origins.shape[0]
     dtype = origins.dtype
     index = jnp.clip(update_steps, 0, n - 1)
-
-    def edge(offset):
-        neighbour = update_steps + offset
-        exists = (neighbour >= 0) & (neighbour < n)
-        safe = jnp.clip(neighbour, 0, n - 1)
-        present = active & exists & in_view[safe] & ~is_target[safe]
-        mid_direction = directions[index] + directions[safe]
-        mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
-        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
-
-    before, after = edge(-1), edge(1)
+    edges = edge_rays(update_steps, active, origins, directions, is_target, in_view)
     pad = window_size
 
     def padded(values, fill):
@@ -499,10 +560,10 @@ def window_source(
         origins=padded(origins[index], 0.0),
         directions=padded(directions[index], 0.0),
         measured=padded(jnp.where(active, measured[index], jnp.nan).astype(dtype), jnp.nan),
-        edge_present=padded(jnp.stack([before[0], after[0]], axis=1), False),
-        edge_origins=padded(jnp.stack([before[1], after[1]], axis=1), 0.0),
-        edge_directions=padded(jnp.stack([before[2], after[2]], axis=1), 0.0),
-        edge_known_at=padded(jnp.stack([before[3], after[3]], axis=1).astype(jnp.int32), -1),
+        edge_present=padded(edges.present, False),
+        edge_origins=padded(edges.origins, 0.0),
+        edge_directions=padded(edges.directions, 0.0),
+        edge_known_at=padded(edges.known_at, -1),
     )
 
 

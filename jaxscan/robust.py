@@ -131,7 +131,8 @@ class RobustOptions(eqx.Module):
     def __check_init__(self):
         if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
             raise ValueError(
-                f"RobustOptions.min_face_points = {self.min_face_points!r}: must be an int >= 3"
+                f"{type(self).__name__}.min_face_points = {self.min_face_points!r}: must be an "
+                "int >= 3"
             )
         _options.check_positive(
             self,
@@ -148,7 +149,7 @@ class RobustOptions(eqx.Module):
         )
         if not self.outlier_scale >= 0:
             raise ValueError(
-                f"RobustOptions.outlier_scale = {self.outlier_scale!r}: must be >= 0 m"
+                f"{type(self).__name__}.outlier_scale = {self.outlier_scale!r}: must be >= 0 m"
             )
 
 
@@ -164,12 +165,15 @@ def default_gains() -> obs.Gains:
 
 def options_from_dict(values: dict) -> RobustOptions:
     """RobustOptions from an `[observer_options]` table (unknown keys are errors)."""
-    allowed = {"min_face_points": int, "flat_length": float, "outlier_scale": float}
-    allowed |= {"damping": float, "min_size": float, "edges": bool}
-    allowed |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
-    allowed |= {"twist_gate_angle": float, "twist_gate_length": float}
-    allowed |= {"silhouette_orientation": bool}
-    return _options.build(RobustOptions, _options.parse_table(values, allowed, "robust"))
+    return _options.build(RobustOptions, _options.parse_table(values, OPTION_TYPES, "robust"))
+
+
+OPTION_TYPES = {"min_face_points": int, "flat_length": float, "outlier_scale": float}
+OPTION_TYPES |= {"damping": float, "min_size": float, "edges": bool}
+OPTION_TYPES |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
+OPTION_TYPES |= {"twist_gate_angle": float, "twist_gate_length": float}
+OPTION_TYPES |= {"silhouette_orientation": bool}
+"""The `[observer_options]` keys of RobustOptions and their types."""
 
 
 def check_config(config: obs.ObserverConfig) -> None:
@@ -431,6 +435,23 @@ def _silhouette_rows(
     origins = origins.reshape(-1, 3)
     directions = directions.reshape(-1, 3)
     times = jnp.repeat(window.steps - at_step.step, 2).astype(origins.dtype) * dt
+    jacobian, error, weight = silhouette_chords(
+        origins, directions, present, faces, at_step.size, options
+    )
+    return jacobian, error, weight, times
+
+
+def silhouette_chords(
+    origins: Float[Array, "E 3"],
+    directions: Float[Array, "E 3"],
+    present: Bool[Array, " E"],
+    faces: Faces,
+    size: Float[Array, ""],
+    options: RobustOptions,
+) -> tuple[Float[Array, "E 7"], Float[Array, " E"], Float[Array, " E"]]:
+    """Silhouette rows of mid-rays in {B} (m, unit): Jacobian (E,7) of their chords through
+    the estimate of `size` with respect to (theta, dp, ds), residual -chord (m), and weight
+    (Cauchy of scale 3 edge sigmas over edge_sigma^2, 1/m^2); all 0 where not `present`."""
 
     def chords(x):
         # Rotating the target by theta and moving it by dp is turning and moving the rays the
@@ -438,7 +459,7 @@ def _silhouette_rows(
         moved = origins - x[3:6]
         turned = moved - jnp.cross(x[:3], moved)
         turned_directions = directions - jnp.cross(x[:3], directions)
-        return chord(turned, turned_directions, faces, at_step.size + x[6])
+        return chord(turned, turned_directions, faces, size + x[6])
 
     zero = jnp.zeros(7, origins.dtype)
     values = chords(zero)
@@ -446,7 +467,7 @@ def _silhouette_rows(
     error = jnp.where(present, -values, 0.0)
     cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
     weight = jnp.where(present, jax.lax.stop_gradient(cauchy), 0.0) / options.edge_sigma**2
-    return jnp.where(present[:, None], jacobian, 0.0), error, weight, times
+    return jnp.where(present[:, None], jacobian, 0.0), error, weight
 
 
 def _twist_error(
@@ -466,15 +487,41 @@ def _twist_error(
     A face's normal turns at omega x n and its offset from the {B} origin changes at n . v
     when the estimated twist is off by (omega, v) (first order): rows (I - n n^T) omega =
     n x n_dot and n . v = offset_dot, weighted by their information (points x time variance
-    (x tangent spread for the normal) / sigma^2). A silhouette row's residual after the
-    update's correction `solution` grows like tau J_p v with its time tau from the rows'
-    mean time (J_p: its position columns). Damped with a floor of `min_face_points` points.
+    (x tangent spread for the normal) / sigma^2) (`plane_rate_rows`). A silhouette row's
+    residual after the update's correction `solution` grows like tau J_p v with its time tau
+    from the rows' mean time (J_p: its position columns). Damped with a floor of
+    `min_face_points` points (`solve_twist`).
     """
     dtype = seen.points.dtype
     times = (window.steps - at_step.step).astype(dtype) * config.dt
     rates = fit_rates(
         seen.points, times, planes, faces.normal, options.flat_length, options.rate_time
     )
+    system, rhs = plane_rate_rows(rates, planes, faces, weight, options)
+    if edges is not None:
+        jacobian, error, edge_weight, edge_times = edges
+        residual = error - jacobian @ solution
+        mean_time = jnp.sum(edge_weight * edge_times) / jnp.maximum(jnp.sum(edge_weight), 1e-12)
+        tau = edge_times - mean_time
+        # Silhouettes inform v only: their rotation rates were measured to make the
+        # orientation noisier (1 face translating at 5 mm/s: 1.9 deg against 1.2 deg).
+        rate_jacobian = tau[:, None] * jacobian[:, :6]
+        rate_jacobian = rate_jacobian.at[:, :3].set(0.0)
+        system = system + jnp.einsum("e,ei,ej->ij", edge_weight, rate_jacobian, rate_jacobian)
+        rhs = rhs + jnp.einsum("e,ei,e->i", edge_weight, rate_jacobian, residual)
+    return solve_twist(system, rhs, planes, weight, options)
+
+
+def plane_rate_rows(
+    rates: FaceRates,
+    planes: FacePlanes,
+    faces: Faces,
+    weight: Float[Array, " T"],
+    options: RobustOptions,
+) -> tuple[Float[Array, "6 6"], Float[Array, "6"]]:
+    """The normal equations (6,6), (6,) in the twist error (omega, v) (body frame, rad/s,
+    m/s) of the faces' plane rates (`_twist_error`), face weights `weight` (T,)."""
+    dtype = rates.normal_rate.dtype
     sigma2 = options.range_sigma**2
     eye3 = jnp.eye(3, dtype=dtype)
     outer = faces.normal[:, :, None] * faces.normal[:, None, :]
@@ -489,23 +536,28 @@ def _twist_error(
             jnp.einsum("t,tk,t->k", offset_weight, faces.normal, rates.offset_rate),
         ]
     )
-    if edges is not None:
-        jacobian, error, edge_weight, edge_times = edges
-        residual = error - jacobian @ solution
-        mean_time = jnp.sum(edge_weight * edge_times) / jnp.maximum(jnp.sum(edge_weight), 1e-12)
-        tau = edge_times - mean_time
-        # Silhouettes inform v only: their rotation rates were measured to make the
-        # orientation noisier (1 face translating at 5 mm/s: 1.9 deg against 1.2 deg).
-        rate_jacobian = tau[:, None] * jacobian[:, :6]
-        rate_jacobian = rate_jacobian.at[:, :3].set(0.0)
-        system = system + jnp.einsum("e,ei,ej->ij", edge_weight, rate_jacobian, rate_jacobian)
-        rhs = rhs + jnp.einsum("e,ei,e->i", edge_weight, rate_jacobian, residual)
+    return system, rhs
+
+
+def solve_twist(
+    system: Float[Array, "6 6"],
+    rhs: Float[Array, "6"],
+    planes: FacePlanes,
+    weight: Float[Array, " T"],
+    options: RobustOptions,
+    solve=jnp.linalg.solve,
+) -> Float[Array, "6"]:
+    """The twist error (omega, v) of the normal equations, damped with a floor of
+    `min_face_points` points (rotation in units of the faces' mean spread); `solve(A, b)`
+    solves the (symmetric positive definite) system."""
+    dtype = system.dtype
+    sigma2 = options.range_sigma**2
     total = jnp.sum(weight)
     mean_spread = jnp.sum(weight * planes.spread) / jnp.maximum(total, 1e-12)
     mean_spread = jnp.maximum(mean_spread, options.flat_length**2)
     damping = options.damping * (total + options.min_face_points) * options.rate_time**2 / sigma2
     scales = jnp.concatenate([jnp.full(3, mean_spread, dtype), jnp.ones(3, dtype)])
-    return jnp.linalg.solve(system + jnp.diag(damping * scales), rhs)
+    return solve(system + jnp.diag(damping * scales), rhs)
 
 
 def _gains_like(gains: obs.Gains, dtype) -> obs.Gains:
@@ -538,47 +590,8 @@ def update(
     count = jnp.sum(membership, axis=0)
     used = count >= options.min_face_points
     weight = jnp.where(used, planes.weight, 0.0)
-    total = jnp.sum(weight)
-    eye3 = jnp.eye(3, dtype=dtype)
-
-    # Orientation rows: sum_f a_f (I - n n^T) theta = sum_f a_f n x m, a_f the information of
-    # face f's normal (points x tangent spread / sigma^2).
-    correction = jnp.cross(faces.normal, planes.normal)
-    if config.quarter_pi_rule:
-        correction = jnp.where((planes.tilt_angle <= jnp.pi / 4)[:, None], correction, -correction)
-    projector = eye3 - faces.normal[:, :, None] * faces.normal[:, None, :]
-    sigma2 = options.range_sigma**2
-    normal_weight = weight * planes.spread / sigma2
-    # Damping with a floor of `min_face_points` points, so an update without (enough) points
-    # is a small step, not a division by a vanishing matrix; for the rotation in units of
-    # the faces' mean spread (at least `flat_length`^2).
-    floor_weight = total + options.min_face_points
-    mean_spread = jnp.sum(weight * planes.spread) / jnp.maximum(total, 1e-12)
-    mean_spread = jnp.maximum(mean_spread, options.flat_length**2)
-
-    # Position and size rows: e_f = n_f . dp + h_f ds.
-    offset_error = jnp.einsum("tk,tk->t", faces.normal, planes.centroid)
-    offset_error = offset_error - at_step.size * faces.offset
-    offset_jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
-    offset_weight = weight / sigma2
-
-    # One least squares in (theta, dp, ds) (7 unknowns), with the silhouette rows, which
-    # also see the rotation about a lone face's normal.
-    turns = (gains.R != 0) | (gains.alpha != 0) | (gains.omega != 0)
-    moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
-    grows = gains.s != 0
-    active = jnp.stack([turns] * 3 + [moves] * 3 + [grows]).astype(dtype)
-    system = jnp.zeros((7, 7), dtype)
-    system = system.at[:3, :3].set(jnp.einsum("t,tij->ij", normal_weight, projector))
-    system = system.at[3:, 3:].set(
-        jnp.einsum("t,ti,tj->ij", offset_weight, offset_jacobian, offset_jacobian)
-    )
-    rhs = jnp.concatenate(
-        [
-            jnp.einsum("t,tk->k", normal_weight, correction),
-            jnp.einsum("t,ti,t->i", offset_weight, offset_jacobian, offset_error),
-        ]
-    )
+    system, rhs = pose_rows(at_step, planes, faces, weight, config, options)
+    active = active_unknowns(gains, dtype)
     edges = None
     if options.edges:
         edge_jacobian, edge_error, edge_weight, edge_times = _silhouette_rows(
@@ -590,28 +603,123 @@ def update(
         system = system + jnp.einsum("e,ei,ej->ij", edge_weight, edge_jacobian, edge_jacobian)
         rhs = rhs + jnp.einsum("e,ei,e->i", edge_weight, edge_jacobian, edge_error)
         edges = (edge_jacobian, edge_error, edge_weight, edge_times)
-    system = system * active[:, None] * active[None, :]
-    rhs = rhs * active
-    damping = options.damping * floor_weight / sigma2
-    scales = jnp.concatenate([jnp.full(3, mean_spread, dtype), jnp.ones(4, dtype)])
-    system = system + jnp.diag(damping * scales * active + (1.0 - active) + 1e-12)
-    solution = jnp.linalg.solve(system, rhs)
-    # A non-finite correction (degenerate geometry) leaves the estimate to its prediction.
-    finite = jnp.all(jnp.isfinite(solution))
-    solution = jnp.where(finite, solution, 0.0)
-    theta = solution[:3]
-    position_body = solution[3:6]
-    size_step = solution[6]
+    solution = solve_pose(system, rhs, active, planes, weight, options)
 
     # Twist: the rate at which the fitted planes (and silhouettes) still move across the
     # window, whose rays were put into {B} with the estimated motion, is the twist's error.
     twist_error = _twist_error(
         at_step, inputs.window, seen, planes, faces, weight, config, options, edges, solution
     )
-    twist_error = jnp.where(jnp.all(jnp.isfinite(twist_error)), twist_error, 0.0)
-    misfit = jnp.sum(theta * theta) / options.twist_gate_angle**2
+    return correct(at_step, inputs.step, solution, twist_error, config, options, gains)[0]
+
+
+def pose_rows(
+    at_step: obs.ObserverState,
+    planes: FacePlanes,
+    faces: Faces,
+    weight: Float[Array, " T"],
+    config: obs.ObserverConfig,
+    options: RobustOptions,
+) -> tuple[Float[Array, "7 7"], Float[Array, "7"]]:
+    """The normal equations (7,7), (7,) in the correction (theta, dp, ds) (rad, m in {B},
+    m) of the faces' fitted planes (normals and offsets, module docstring), face weights
+    `weight` (T,) (0 for a face not used)."""
+    dtype = at_step.estimate.S.dtype
+    eye3 = jnp.eye(3, dtype=dtype)
+    # Orientation rows: sum_f a_f (I - n n^T) theta = sum_f a_f n x m, a_f the information of
+    # face f's normal (points x tangent spread / sigma^2).
+    correction = jnp.cross(faces.normal, planes.normal)
+    if config.quarter_pi_rule:
+        correction = jnp.where((planes.tilt_angle <= jnp.pi / 4)[:, None], correction, -correction)
+    projector = eye3 - faces.normal[:, :, None] * faces.normal[:, None, :]
+    sigma2 = options.range_sigma**2
+    normal_weight = weight * planes.spread / sigma2
+
+    # Position and size rows: e_f = n_f . dp + h_f ds.
+    offset_error = jnp.einsum("tk,tk->t", faces.normal, planes.centroid)
+    offset_error = offset_error - at_step.size * faces.offset
+    offset_jacobian = jnp.concatenate([faces.normal, faces.offset[:, None]], axis=1)  # (T, 4)
+    offset_weight = weight / sigma2
+    system = jnp.zeros((7, 7), dtype)
+    system = system.at[:3, :3].set(jnp.einsum("t,tij->ij", normal_weight, projector))
+    system = system.at[3:, 3:].set(
+        jnp.einsum("t,ti,tj->ij", offset_weight, offset_jacobian, offset_jacobian)
+    )
+    rhs = jnp.concatenate(
+        [
+            jnp.einsum("t,tk->k", normal_weight, correction),
+            jnp.einsum("t,ti,t->i", offset_weight, offset_jacobian, offset_error),
+        ]
+    )
+    return system, rhs
+
+
+def active_unknowns(gains: obs.Gains, dtype) -> Float[Array, "7"]:
+    """1 for each of (theta, dp, ds) some nonzero gain applies, 0 for the frozen ones."""
+    turns = (gains.R != 0) | (gains.alpha != 0) | (gains.omega != 0)
+    moves = (gains.p != 0) | (gains.v != 0) | (gains.a != 0)
+    grows = gains.s != 0
+    return jnp.stack([turns] * 3 + [moves] * 3 + [grows]).astype(dtype)
+
+
+def solve_pose(
+    system: Float[Array, "7 7"],
+    rhs: Float[Array, "7"],
+    active: Float[Array, "7"],
+    planes: FacePlanes,
+    weight: Float[Array, " T"],
+    options: RobustOptions,
+    solve=jnp.linalg.solve,
+) -> Float[Array, "7"]:
+    """The correction (theta, dp, ds) of the normal equations, frozen unknowns (`active` 0)
+    left out, damped with a floor of `min_face_points` points so that an update without
+    (enough) points is a small step, not a division by a vanishing matrix; for the rotation
+    in units of the faces' mean spread (at least `flat_length`^2). 0 where not finite.
+    `solve(A, b)` solves the (symmetric positive definite) system."""
+    dtype = system.dtype
+    total = jnp.sum(weight)
+    floor_weight = total + options.min_face_points
+    mean_spread = jnp.sum(weight * planes.spread) / jnp.maximum(total, 1e-12)
+    mean_spread = jnp.maximum(mean_spread, options.flat_length**2)
+    system = system * active[:, None] * active[None, :]
+    rhs = rhs * active
+    damping = options.damping * floor_weight / options.range_sigma**2
+    scales = jnp.concatenate([jnp.full(3, mean_spread, dtype), jnp.ones(4, dtype)])
+    system = system + jnp.diag(damping * scales * active + (1.0 - active) + 1e-12)
+    solution = solve(system, rhs)
+    # A non-finite correction (degenerate geometry) leaves the estimate to its prediction.
+    finite = jnp.all(jnp.isfinite(solution))
+    return jnp.where(finite, solution, 0.0)
+
+
+def fit_gate(solution: Float[Array, "7"], options: RobustOptions) -> Float[Array, ""]:
+    """exp(-(|theta| / angle)^2 - (|dp|^2 + ds^2) / length^2) of the full correction
+    (`twist_gate_angle`, `twist_gate_length`): 1 when the estimate fits its data, -> 0 while
+    it is far off."""
+    misfit = jnp.sum(solution[:3] ** 2) / options.twist_gate_angle**2
     misfit = misfit + jnp.sum(solution[3:] ** 2) / options.twist_gate_length**2
-    twist_error = jnp.exp(-misfit) * twist_error
+    return jnp.exp(-misfit)
+
+
+def correct(
+    at_step: obs.ObserverState,
+    step: Int[Array, ""],
+    solution: Float[Array, "7"],
+    twist_error: Float[Array, "6"],
+    config: obs.ObserverConfig,
+    options: RobustOptions,
+    gains: obs.Gains,
+) -> tuple[obs.ObserverState, Float[Array, "7"], Float[Array, "6"]]:
+    """X[step+1]: `at_step` propagated one step, corrected by the gains' fractions of the
+    pose/size correction `solution` (theta, dp, ds) and of the twist error (omega, v), the
+    latter gated by the update's misfit (`twist_gate_angle`, `twist_gate_length`); the size
+    floored. Also returns what was applied: (R theta, p dp, s ds after the floor) (7,) and
+    (omega omega_e, v v_e) (6,), in {B}."""
+    theta = solution[:3]
+    position_body = solution[3:6]
+    size_step = solution[6]
+    twist_error = jnp.where(jnp.all(jnp.isfinite(twist_error)), twist_error, 0.0)
+    twist_error = fit_gate(solution, options) * twist_error
 
     propagated = obs.propagate(at_step.estimate, 1, config.dt)
     rotation = propagated.S[:3, :3]
@@ -619,14 +727,17 @@ def update(
     new_rotation = rotation @ so3_exp(gains.R * theta)
     new_position = position + gains.p * (rotation @ position_body)
     pose = propagated.S.at[:3, :3].set(new_rotation).at[:3, 3].set(new_position)
-    twist = propagated.T + jnp.concatenate(
-        [gains.omega * twist_error[:3], gains.v * twist_error[3:]]
-    )
+    twist_step = jnp.concatenate([gains.omega * twist_error[:3], gains.v * twist_error[3:]])
+    twist = propagated.T + twist_step
     wrench = propagated.W + jnp.concatenate([gains.alpha * theta, gains.a * position_body])
     floor = config.min_size if config.min_size is not None else options.min_size
     new_size = jnp.maximum(at_step.size + gains.s * size_step, floor)
-    return eqx.tree_at(
+    applied = jnp.concatenate(
+        [gains.R * theta, gains.p * position_body, (new_size - at_step.size)[None]]
+    )
+    new_state = eqx.tree_at(
         lambda s: (s.estimate, s.size, s.step),
         at_step,
-        (RigidState(S=pose, T=twist, W=wrench), new_size, inputs.step + 1),
+        (RigidState(S=pose, T=twist, W=wrench), new_size, step + 1),
     )
+    return new_state, applied, twist_step

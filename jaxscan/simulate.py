@@ -25,6 +25,7 @@ computed once (`_cached_rays`).
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import math
 import os
@@ -132,7 +133,8 @@ def default_scenario(
 
     `variant` picks the observer: "robust" (the default of `jaxscan simulate`, with its
     default window and the noise model's bias subtracted) or "thesis" (section 4.1.5.3, no
-    window, no compensation); "gauss_newton" and "ekf" likewise with their defaults."""
+    window, no compensation); "gauss_newton", "ekf" and "recursive" (no window: it keeps
+    per-face statistics, `jaxscan.recursive`) likewise with their defaults."""
     from jaxscan.mesh import thesis_scene
 
     scanner = scanner_lib.hokuyo_ubg04lx()
@@ -473,6 +475,16 @@ def _observe(
         truth.in_view,
         config.n_scans,
     )
+    if obs.uses_edges(config):
+        edges = obs.edge_rays(
+            update_steps.astype(jnp.int32),
+            active,
+            truth.origins,
+            truth.directions,
+            is_target,
+            truth.in_view,
+        )
+        inputs = dataclasses.replace(inputs, edges=edges)
     estimate0, size0 = initial_estimate(scenario)
     state0 = obs.init_state(estimate0, size0, config)
     dtype = estimate0.S.dtype

@@ -1,0 +1,147 @@
+"""Variant "recursive" against issue 17's goals (a benchmark, not a test).
+
+    .venv/bin/python benchmarks/bench_recursive.py [--quick]
+
+Measures, float64, batch 1, `simulate.simulate(..., save="summary")`:
+- speed: seconds per simulated second of the default scene (noise on), first call and the
+  best/median of 5 warm calls, the thesis observer timed in the same process, interleaved
+  (the 2-core machine is shared: compare the ratio);
+- the default scene (`default_scenario(variant="recursive")`: walk on, from 20 deg and
+  +30 %), 8 noise seeds, 5 s: final orientation and size errors, and the largest orientation
+  error after 2 s;
+- moving targets (issue 9's comparison cases: 1-3 faces, noise, from 20 deg, 2 cm, +30 %,
+  rotating 10 deg/s or translating 5 mm/s, the observer not told the motion), 3 s, default
+  gains and options.
+
+Writes benchmarks/results/recursive.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+
+def _timed_calls(scenarios: dict, repeats: int) -> dict:
+    import jax
+
+    from jaxscan import simulate as sim
+
+    times = {name: [] for name in scenarios}
+    for name, scenario in scenarios.items():
+        started = time.perf_counter()
+        jax.block_until_ready(sim.simulate(scenario, save="summary"))
+        times[name].append(time.perf_counter() - started)
+    for _ in range(repeats):
+        for name, scenario in scenarios.items():
+            started = time.perf_counter()
+            jax.block_until_ready(sim.simulate(scenario, save="summary"))
+            times[name].append(time.perf_counter() - started)
+    return times
+
+
+def speed(duration: float = 1.0, repeats: int = 5) -> dict:
+    from jaxscan import simulate as sim
+
+    scenarios = {
+        variant: sim.default_scenario(duration=duration, variant=variant)
+        for variant in ("thesis", "recursive")
+    }
+    rows = {}
+    for name, calls in _timed_calls(scenarios, repeats).items():
+        warm = sorted(calls[1:])
+        rows[name] = {
+            "first_call_s": calls[0],
+            "best_s_per_simulated_s": warm[0] / duration,
+            "median_s_per_simulated_s": warm[len(warm) // 2] / duration,
+        }
+    return rows
+
+
+def default_scene(seeds: int = 8, duration: float = 5.0) -> list[dict]:
+    import numpy as np
+
+    from jaxscan import simulate as sim
+
+    rows = []
+    for seed in range(seeds):
+        scenario = sim.default_scenario(duration=duration, variant="recursive", key=seed)
+        result = sim.simulate(scenario, save="decimated", save_every=64)
+        history = result.history
+        late = np.asarray(history.times) >= 2.0
+        errors = np.asarray(history.orientation_error)[late]
+        rows.append(
+            {
+                "seed": seed,
+                "final_orientation_deg": float(np.rad2deg(result.summary.final_orientation_error)),
+                "final_size_pct": 100 * float(result.summary.final_size_error),
+                "max_orientation_after_2s_deg": float(np.rad2deg(errors.max())),
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def moving(duration: float = 3.0, faces_list=(1, 2, 3)) -> list[dict]:
+    from experiments import goals
+    from jaxscan import config as config_lib
+    from jaxscan import simulate as sim
+
+    rows = []
+    for faces in faces_list:
+        for motion in ("stationary", "rotating", "translating"):
+            data = goals._base(
+                faces=faces,
+                motion=goals.COMPARISON_MOTIONS[motion],
+                rotation_deg=20.0,
+                position=goals.POSITION_2CM,
+                size=0.3,
+            )
+            data["observer"] = {"variant": "recursive"}
+            data["run"] = {"duration": duration}
+            scenario, gains = config_lib.build(config_lib.config_from_dict(data))
+            summary = sim.simulate(scenario, gains, save="summary").summary
+            rows.append(
+                {
+                    "faces": faces,
+                    "motion": motion,
+                    "final_orientation_deg": float(
+                        sim.jnp.rad2deg(summary.final_orientation_error)
+                    ),
+                    "final_position_mm": 1e3 * float(summary.final_position_error),
+                    "final_size_pct": 100 * float(summary.final_size_error),
+                }
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="2 seeds, 3 faces only")
+    parser.add_argument("--only", choices=("speed", "default", "moving"), action="append")
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxscan import _files
+
+    parts = args.only or ["speed", "default", "moving"]
+    results = {"machine": "2-core shared CPU, float64, batch 1"}
+    if "speed" in parts:
+        results["speed"] = speed()
+        print(results["speed"], flush=True)
+    if "default" in parts:
+        results["default_scene_walk"] = default_scene(seeds=2 if args.quick else 8)
+    if "moving" in parts:
+        results["moving"] = moving(faces_list=(3,) if args.quick else (1, 2, 3))
+    _files.write_json(HERE / "results" / "recursive.json", results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,588 @@
+"""Variant "recursive": the robust observer's least squares from per-face statistics.
+
+MEASUREMENTS
+
+The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
+update costs O(window). Everything its least squares reads from the window is a weighted sum
+over points: per face, the weight, the sum of the body-frame points and their scatter for the
+plane fit, and the same three sums times the points' age tau and tau^2 for the plane-rate fit
+of the twist paths; per silhouette row, J^T W J and J^T W r. This variant keeps those sums in
+the observer's carry (`RecursiveState`, `ObserverState.variant_state`) and adds each new ray
+once, so an update costs O(new rays):
+
+- **The new ray.** Update ii adds ray ii only (`UpdateInputs.origins[0]`, `directions[0]`,
+  `measured[0]`; no window, `window_size` 0). It is put into {B} of the estimate X[ii],
+  bias-compensated at its predicted incidence when `ObserverConfig.bias_model` is set
+  (`observer.compensate_bias`), and assigned to the face (`faces.mesh_faces`) the estimate's
+  ray cast hits (one ray, 12 triangles); a miss adds nothing.
+- **Gated once, on arrival.** Instead of the robust fit's Cauchy reweighting of the window, a
+  point farther than `gate_distance` from its face's currently fitted plane is left out,
+  once that face holds `min_face_points` of weight.
+- **Forgetting.** Every sum decays as exp(-age / `time_constant`) (infinite: plain sums).
+  Ages are kept relative to the latest update: when the time moves on by dt, the moments of
+  tau, tau^2 shift binomially (`shift_moments`) before the decay.
+- **Corrections move the statistics, not the points.** A correction T <- T C, C = (Rc, tc)
+  (rotation Rc = exp(R theta), translation tc = p dp, in {B}) moves every stored body-frame
+  point by the same rigid map q -> Rc^T (q - tc), so the sums transform in closed form
+  (`rigid_transform`: sum -> Rc^T (sum - N tc), scatter -> Rc^T (S - sum tc^T - tc sum^T +
+  N tc tc^T) Rc), exactly. A silhouette pair moves as b -> b - H delta (first order: its
+  Jacobians are the ones of each row's arrival).
+- **The estimate's own motion.** A point is put into {B} at its own step, with the estimate
+  then current. Between updates the estimate moves with its twist, so a stored body-frame
+  point stays where it is if the target moves as estimated: propagation needs no transform.
+  The robust variant instead re-maps each window point with the *current* twist; a twist
+  correction (omega_e, v_e) applied now moves a point of age tau (< 0) by
+  -tau (omega_e x q + v_e) (first order), which is what the plane rates measure. The sums
+  follow in closed form to first order (`twist_transform`): the age-0 and age-1 moments
+  take the next moment's share; the age^2 moments, which would need age^3 ones, are left as
+  they are (they only scale the rate fit; a second-order effect). Without this transform
+  the plane rates would report a twist error already corrected until it is forgotten, and
+  the twist paths would overshoot. A wrench correction's effect on past points (order
+  tau^2) is neglected likewise.
+- **The same least squares as robust**, from the sums: plane normals and offsets
+  (`face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
+  rates (`face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
+  gains and size floor (`robust.correct`), with the same gains R, omega, alpha, p, v, a, s.
+- **Silhouettes.** Each update adds the silhouette mid-ray before ray ii (known now) and the
+  one after the previous update ray (known since the step after it; carried as pending), in
+  {B} at their own steps (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by
+  `robust.silhouette_chords`, weight gated by a Cauchy weight of 3 edge sigmas on arrival.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxscan import _options, robust
+from jaxscan import observer as obs
+from jaxscan.faces import Faces, mesh_faces, tangent_basis
+from jaxscan.lie import hat, small_matmul, so3_exp
+from jaxscan.raycast import raycast
+
+USES_EDGES = True
+"""`observer.uses_edges`: the simulation passes each update's silhouette mid-rays."""
+
+
+class RecursiveOptions(robust.RobustOptions):
+    """Options of variant "recursive" (see the module docstring): those of
+    `robust.RobustOptions` with the same meaning (weights are forgetting-weighted point
+    counts; `outlier_scale` is not used: points are gated on arrival instead), and:
+
+    Arguments:
+        time_constant: s, in (0, inf]; the statistics forget as exp(-age / time_constant)
+            (inf: plain sums, nothing forgotten) once the estimate fits them.
+        settle_time: s, in (0, inf]; while it does not (the robust twist gate's misfit,
+            `robust.fit_gate`, below 1), they also forget at rate (1 - gate) / settle_time:
+            points assigned to faces by an estimate far off are dropped quickly.
+        gate_distance: m, in (0, inf]; a new point farther than this from its face's fitted
+            plane is left out (once the face holds `min_face_points` of weight).
+        silhouette_rates: let the silhouette rows' rate (their residuals' trend with age)
+            inform the velocity error, as in robust. Off by default: measured, without
+            noise, from the exact estimate with a fast pan, the velocity then drifts (2.6 mm
+            position error after 0.6 s against 0.07 mm without; the mid-rays' half-step
+            bias changes along the sweep and reads as a rate).
+    """
+
+    time_constant: float = eqx.field(default=2.0, static=True)
+    settle_time: float = eqx.field(default=0.05, static=True)
+    gate_distance: float = eqx.field(default=0.01, static=True)
+    silhouette_rates: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self):
+        for name, unit in (("time_constant", "s"), ("settle_time", "s"), ("gate_distance", "m")):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
+
+
+def default_gains() -> obs.Gains:
+    """Orientation, position and size through the screw, twist through the plane rates."""
+    return obs.Gains(R=0.02, omega=0.02, alpha=0.0, p=0.02, v=0.02, a=0.0, s=0.02)
+
+
+def options_from_dict(values: dict) -> RecursiveOptions:
+    """RecursiveOptions from an `[observer_options]` table (unknown keys are errors)."""
+    allowed = robust.OPTION_TYPES | {"time_constant": float, "settle_time": float}
+    allowed |= {"gate_distance": float, "silhouette_rates": bool}
+    return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
+
+
+def check_config(config: obs.ObserverConfig) -> None:
+    """Raise ValueError unless `config` can run this variant."""
+    if config.options is not None and not isinstance(config.options, RecursiveOptions):
+        raise ValueError(
+            f"ObserverConfig.options = {type(config.options).__name__}: variant 'recursive' "
+            "takes RecursiveOptions or None"
+        )
+    if config.window_size != 0:
+        raise ValueError(
+            f"ObserverConfig.window_size = {config.window_size}: variant 'recursive' keeps "
+            "per-face statistics instead of a window; must be 0"
+        )
+    if config.predictions != "current":
+        raise ValueError(
+            f"ObserverConfig.predictions = {config.predictions!r}: variant 'recursive' "
+            "predicts against the current estimate only ('current')"
+        )
+
+
+def _options_of(config: obs.ObserverConfig) -> RecursiveOptions:
+    return config.options if config.options is not None else RecursiveOptions()
+
+
+def solve_spd(
+    matrix: Float[Array, "*batch n n"], vector: Float[Array, "*batch n"]
+) -> Float[Array, "*batch n"]:
+    """matrix^-1 vector for small symmetric positive definite matrices: a Cholesky
+    factorisation unrolled into elementwise operations on the batch.
+
+    XLA:CPU runs `jnp.linalg.solve` as LAPACK calls with copies around them, each a
+    separate step of the observer's loop; these operations fuse with their neighbours.
+    """
+    n = matrix.shape[-1]
+    a = [[matrix[..., i, j] for j in range(n)] for i in range(n)]
+    lower = [[None] * n for _ in range(n)]
+    inverse = [None] * n
+    for j in range(n):
+        diagonal = a[j][j] - sum((lower[j][k] ** 2 for k in range(j)), 0.0)
+        inverse[j] = jax.lax.rsqrt(diagonal)
+        lower[j][j] = diagonal * inverse[j]
+        for i in range(j + 1, n):
+            off = a[i][j] - sum((lower[i][k] * lower[j][k] for k in range(j)), 0.0)
+            lower[i][j] = off * inverse[j]
+    forward = [None] * n
+    for i in range(n):
+        forward[i] = vector[..., i] - sum((lower[i][k] * forward[k] for k in range(i)), 0.0)
+        forward[i] = forward[i] * inverse[i]
+    solution = [None] * n
+    for i in reversed(range(n)):
+        rest = sum((lower[k][i] * solution[k] for k in range(i + 1, n)), 0.0)
+        solution[i] = (forward[i] - rest) * inverse[i]
+    return jnp.stack(solution, axis=-1)
+
+
+def _quadratic(basis_a, matrix, basis_b):
+    """basis_a matrix basis_b^T per batch element (small matrices, fusible)."""
+    return small_matmul(small_matmul(basis_a, matrix), jnp.swapaxes(basis_b, -1, -2))
+
+
+def _apply(matrix, vector):
+    """matrix @ vector over the batch axes (small, fusible)."""
+    return jnp.sum(matrix * vector[..., None, :], axis=-1)
+
+
+class FaceMoments(eqx.Module):
+    """Forgetting-weighted sums over each face's body-frame points, by power k = 0, 1, 2 of
+    the points' age tau (s, <= 0, relative to the latest update).
+
+    Attributes:
+        weight: (3,T) sum w tau^k.
+        point: (3,T,3) sum w tau^k q, m.
+        scatter: (3,T,3,3) sum w tau^k q q^T, m^2.
+    """
+
+    weight: Float[Array, "3 T"]
+    point: Float[Array, "3 T 3"]
+    scatter: Float[Array, "3 T 3 3"]
+
+
+class EdgeMoments(eqx.Module):
+    """Forgetting-weighted sums over the silhouette rows (J (7,), residual r, weight w), by
+    power k = 0, 1, 2 of their age tau (s).
+
+    Attributes:
+        weight: (3,) sum w tau^k.
+        information: (3,7,7) sum w tau^k J J^T.
+        vector: (3,7) sum w tau^k J r.
+    """
+
+    weight: Float[Array, " 3"]
+    information: Float[Array, "3 7 7"]
+    vector: Float[Array, "3 7"]
+
+
+class RecursiveState(eqx.Module):
+    """The variant's carry (`ObserverState.variant_state`).
+
+    Attributes:
+        step: the update step the ages refer to (int32; -1 before the first update).
+        mismatch: 1 - `robust.fit_gate` of the latest update's correction (1 at first).
+        faces: FaceMoments of the face points.
+        edges: EdgeMoments of the silhouette rows.
+        pending_present: the silhouette after the latest update ray was seen (bool).
+        pending_origin, pending_direction: (3,) its mid-ray in {F} (m, unit).
+        pending_step: the step of that update ray (int32).
+    """
+
+    step: Int[Array, ""]
+    mismatch: Float[Array, ""]
+    faces: FaceMoments
+    edges: EdgeMoments
+    pending_present: Bool[Array, ""]
+    pending_origin: Float[Array, "3"]
+    pending_direction: Float[Array, "3"]
+    pending_step: Int[Array, ""]
+
+
+def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
+    """Empty statistics (`observer.init_state` calls this)."""
+    n_slots = config.target.triangles.shape[0]
+    zeros = jnp.zeros
+    return RecursiveState(
+        step=jnp.asarray(-1, jnp.int32),
+        mismatch=jnp.ones((), dtype),
+        faces=FaceMoments(
+            weight=zeros((3, n_slots), dtype),
+            point=zeros((3, n_slots, 3), dtype),
+            scatter=zeros((3, n_slots, 3, 3), dtype),
+        ),
+        edges=EdgeMoments(
+            weight=zeros((3,), dtype),
+            information=zeros((3, 7, 7), dtype),
+            vector=zeros((3, 7), dtype),
+        ),
+        pending_present=jnp.asarray(False),
+        pending_origin=zeros((3,), dtype),
+        pending_direction=zeros((3,), dtype),
+        pending_step=jnp.asarray(-1, jnp.int32),
+    )
+
+
+def shift_moments(moments, elapsed: Float[Array, ""]):
+    """Age moments (leading axis 3: k = 0, 1, 2) re-referenced `elapsed` seconds later:
+    tau -> tau - elapsed, so sum tau'^k x = binomial sums of the old moments."""
+
+    def one(x):
+        e = jnp.asarray(elapsed, x.dtype)
+        return jnp.stack([x[0], x[1] - e * x[0], x[2] - 2.0 * e * x[1] + e * e * x[0]])
+
+    return jax.tree.map(one, moments)
+
+
+def decay(moments, factor: Float[Array, ""]):
+    """Every sum times `factor` (the forgetting over the elapsed time)."""
+    return jax.tree.map(lambda x: x * jnp.asarray(factor, x.dtype), moments)
+
+
+def rigid_transform(
+    moments: FaceMoments, rotation: Float[Array, "3 3"], translation: Float[Array, "3"]
+) -> FaceMoments:
+    """The sums of the points q' = rotation^T (q - translation) (a correction T <- T C with
+    C = (rotation, translation) seen from the corrected frame), exactly."""
+    weight, point, scatter = moments.weight, moments.point, moments.scatter
+    moved = point - weight[..., None] * translation  # sum w tau^k (q - t)
+    outer = point[..., :, None] * translation[None, None, None, :]
+    centred = (
+        scatter
+        - outer
+        - jnp.swapaxes(outer, -1, -2)
+        + weight[..., None, None] * jnp.outer(translation, translation)
+    )
+    return FaceMoments(
+        weight=weight,
+        point=_apply(rotation.T, moved),
+        scatter=_quadratic(rotation.T, centred, rotation.T),
+    )
+
+
+def twist_transform(
+    moments: FaceMoments, omega: Float[Array, "3"], velocity: Float[Array, "3"]
+) -> FaceMoments:
+    """The sums after a twist correction (omega, velocity) (body frame, rad/s, m/s): a point
+    of age tau moves to q - tau (omega x q + velocity), to first order in the correction; the
+    age^2 moments are left unchanged (they would need age^3 ones; module docstring)."""
+    weight, point, scatter = moments.weight, moments.point, moments.scatter
+    a = -omega
+    b = -velocity
+    cross = hat(a)
+    later_point = point[1:]  # k + 1 for k = 0, 1
+    new_point = point[:2] + _apply(cross, later_point) + weight[1:, :, None] * b
+    turned = small_matmul(cross, scatter[1:])
+    moved = later_point[..., :, None] * b[None, None, None, :]
+    new_scatter = (
+        scatter[:2] + turned + jnp.swapaxes(turned, -1, -2) + moved + jnp.swapaxes(moved, -1, -2)
+    )
+    return FaceMoments(
+        weight=weight,
+        point=jnp.concatenate([new_point, point[2:]]),
+        scatter=jnp.concatenate([new_scatter, scatter[2:]]),
+    )
+
+
+def _centred(moments: FaceMoments, about_time: Float[Array, " T"], centroid):
+    """Moments of tau - about_time (per face) of the deviations q - centroid: (3,T) weights,
+    (3,T,3) deviation sums, (3,T,3,3) deviation scatters."""
+
+    def shift(x):
+        e = about_time.reshape(about_time.shape + (1,) * (x.ndim - 2))
+        return jnp.stack([x[0], x[1] - e * x[0], x[2] - 2.0 * e * x[1] + e * e * x[0]])
+
+    weight, point, scatter = shift(moments.weight), shift(moments.point), shift(moments.scatter)
+    deviation = point - weight[..., None] * centroid
+    outer = point[..., :, None] * centroid[None, :, None, :]
+    deviation_scatter = (
+        scatter
+        - outer
+        - jnp.swapaxes(outer, -1, -2)
+        + weight[..., None, None] * (centroid[:, :, None] * centroid[:, None, :])
+    )
+    return weight, deviation, deviation_scatter
+
+
+def face_planes(
+    moments: FaceMoments, face_normals: Float[Array, "T 3"], flat_length: float
+) -> robust.FacePlanes:
+    """`robust.fit_planes` (one unweighted pass) from the sums: each face's plane through
+    its centroid, the predicted normal tilted in its tangent plane (damped by
+    `flat_length`^2). `point_weight` is (0,T): there are no points."""
+    dtype = moments.weight.dtype
+    total = moments.weight[0]
+    safe_total = jnp.maximum(total, 1e-12)
+    centroid = moments.point[0] / safe_total[:, None]
+    covariance = moments.scatter[0] / safe_total[:, None, None]
+    covariance = covariance - centroid[:, :, None] * centroid[:, None, :]
+    basis = tangent_basis(face_normals)  # (T, 2, 3)
+    spread = _quadratic(basis, covariance, basis)
+    coupling = _apply(basis, _apply(covariance, face_normals))
+    tangent_variance = 0.5 * (spread[:, 0, 0] + spread[:, 1, 1])
+    spread = spread + flat_length**2 * jnp.eye(2, dtype=dtype)
+    delta = -solve_spd(spread, coupling)  # (T, 2)
+    tilted = face_normals + jnp.sum(delta[:, :, None] * basis, axis=1)
+    normal = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
+    tilt = jnp.arctan(jnp.sqrt(jnp.sum(delta * delta, axis=-1)))
+    return robust.FacePlanes(
+        weight=total,
+        centroid=centroid,
+        normal=normal,
+        tilt_angle=tilt,
+        point_weight=jnp.zeros((0, total.shape[0]), dtype),
+        spread=tangent_variance,
+    )
+
+
+def face_rates(
+    moments: FaceMoments,
+    planes: robust.FacePlanes,
+    face_normals: Float[Array, "T 3"],
+    flat_length: float,
+    rate_time: float,
+) -> robust.FaceRates:
+    """`robust.fit_rates` from the sums: per face, the plane (n + delta + tau rho) . q' =
+    d0 + tau d1 about the centroid and the points' mean age, the same six unknowns and
+    damping."""
+    dtype = moments.weight.dtype
+    total = jnp.maximum(moments.weight[0], 1e-12)
+    mean_time = moments.weight[1] / total
+    weight, deviation, scatter = _centred(moments, mean_time, planes.centroid)
+    basis = tangent_basis(face_normals)  # (T, 2, 3)
+    # Features (B d, tau B d, -1, -tau), target -n . d (robust.fit_rates).
+    tangent_scatter = _quadratic(basis, scatter, basis)  # (3,T,2,2)
+    tangent_sum = _apply(basis, deviation)  # (3,T,2)
+    normal_scatter = _apply(basis, _apply(scatter, face_normals))  # (3,T,2)
+    normal_sum = jnp.sum(deviation * face_normals, axis=-1)  # (3,T)
+    top = jnp.concatenate(
+        [
+            jnp.concatenate([tangent_scatter[0], tangent_scatter[1]], axis=-1),
+            jnp.concatenate([tangent_scatter[1], tangent_scatter[2]], axis=-1),
+        ],
+        axis=-2,
+    )  # (T,4,4)
+    cross = -jnp.stack(
+        [
+            jnp.concatenate([tangent_sum[0], tangent_sum[1]], axis=-1),
+            jnp.concatenate([tangent_sum[1], tangent_sum[2]], axis=-1),
+        ],
+        axis=-1,
+    )  # (T,4,2)
+    corner = jnp.stack(
+        [jnp.stack([weight[0], weight[1]], -1), jnp.stack([weight[1], weight[2]], -1)], -2
+    )  # (T,2,2)
+    system = jnp.concatenate(
+        [
+            jnp.concatenate([top, cross], axis=-1),
+            jnp.concatenate([jnp.swapaxes(cross, -1, -2), corner], axis=-1),
+        ],
+        axis=-2,
+    )  # (T,6,6)
+    rhs = jnp.concatenate(
+        [-normal_scatter[0], -normal_scatter[1], normal_sum[0][:, None], normal_sum[1][:, None]],
+        axis=-1,
+    )  # (T,6)
+    system = system / total[:, None, None]
+    rhs = rhs / total[:, None]
+    tilt_damping = flat_length**2
+    damping = jnp.asarray(
+        [
+            tilt_damping,
+            tilt_damping,
+            tilt_damping * rate_time**2,
+            tilt_damping * rate_time**2,
+            1e-9,
+            rate_time**2,
+        ],
+        dtype,
+    )
+    solution = solve_spd(system + jnp.diag(damping), rhs)
+    normal_rate = jnp.sum(solution[:, 2:4, None] * basis, axis=1)
+    offset_rate = solution[:, 5] + jnp.sum(normal_rate * planes.centroid, axis=-1)
+    return robust.FaceRates(
+        normal_rate=normal_rate, offset_rate=offset_rate, time_variance=weight[2] / total
+    )
+
+
+def _new_point(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
+    """Ray ii in {B} of X[ii]: its body-frame point (3,), whether it counts, its face."""
+    rotation = at_step.estimate.S[:3, :3]
+    position = at_step.estimate.S[:3, 3]
+    origin = (inputs.origins[0] - position) @ rotation
+    direction = inputs.directions[0] @ rotation
+    hits = raycast(
+        origin, direction, at_step.size * config.target.vertices, config.target.triangles
+    )
+    measured = inputs.measured[0]
+    if config.bias_model is not None:
+        measured = obs.compensate_bias(measured, hits.incidence, config.bias_model)
+    present = jnp.isfinite(measured) & hits.hit & inputs.active
+    safe = jnp.where(present, measured, 0.0)
+    face = faces.label[jnp.maximum(hits.triangle, 0)]
+    return origin + safe * direction, present, face
+
+
+def _gate(moments: FaceMoments, point, face, faces: Faces, options: RecursiveOptions):
+    """Whether `point` lies within `gate_distance` of its face's fitted plane (true while the
+    face holds less than `min_face_points` of weight)."""
+    one = jax.tree.map(lambda x: x[:, face][:, None], moments)
+    plane = face_planes(one, faces.normal[face][None], options.flat_length)
+    residual = jnp.dot(plane.normal[0], point - plane.centroid[0])
+    young = one.weight[0, 0] < options.min_face_points
+    return young | (jnp.abs(residual) <= options.gate_distance)
+
+
+def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
+    """The silhouette rows that become known at update ii: the mid-ray before ray ii and the
+    pending one after the previous update ray, each in {B} at its own step. Returns
+    (jacobian (2,7), error (2,), weight (2,), age (2,) s)."""
+    edges = inputs.edges
+    origins = jnp.stack([edges.origins[0], state.pending_origin])
+    directions = jnp.stack([edges.directions[0], state.pending_direction])
+    present = jnp.stack([edges.present[0] & inputs.active, state.pending_present])
+    steps = jnp.stack([inputs.step, state.pending_step])
+    poses = robust.window_poses(at_step.estimate, at_step.step, steps, config.dt)
+    rotation = poses[:, :3, :3]
+    transposed = jnp.swapaxes(rotation, -1, -2)
+    body_origins = _apply(transposed, origins - poses[:, :3, 3])
+    body_directions = _apply(transposed, directions)
+    jacobian, error, weight = robust.silhouette_chords(
+        body_origins, body_directions, present, faces, at_step.size, options
+    )
+    if not options.silhouette_orientation:
+        jacobian = jacobian.at[:, :3].set(0.0)
+    age = (steps - at_step.step).astype(error.dtype) * config.dt
+    return jacobian, error, weight, jnp.where(present, age, 0.0)
+
+
+def update(
+    previous: obs.ObserverState,
+    at_step: obs.ObserverState,
+    inputs: obs.UpdateInputs,
+    config: obs.ObserverConfig,
+    gains: obs.Gains,
+) -> obs.ObserverState:
+    """X[ii+1] from X[ii] (`at_step`) and ray ii, with the statistics updated (module doc)."""
+    del previous
+    options = _options_of(config)
+    dtype = at_step.estimate.S.dtype
+    gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
+    faces = mesh_faces(config.target)
+    state = at_step.variant_state
+
+    # The statistics, re-referenced to this update and forgotten over the elapsed time.
+    elapsed = jnp.where(state.step >= 0, inputs.step - state.step, 0).astype(dtype) * config.dt
+    rate = 1.0 / options.time_constant + state.mismatch / options.settle_time
+    factor = jnp.exp(-elapsed * rate)
+    face_moments = decay(shift_moments(state.faces, elapsed), factor)
+    edge_moments = decay(shift_moments(state.edges, elapsed), factor)
+
+    # The new ray, gated against its face's plane, enters with age 0.
+    point, present, face = _new_point(at_step, inputs, config, faces)
+    accept = present & _gate(face_moments, point, face, faces, options)
+    onehot = (jnp.arange(faces.label.shape[0]) == face) & accept
+    onehot = onehot.astype(dtype)
+    face_moments = FaceMoments(
+        weight=face_moments.weight.at[0].add(onehot),
+        point=face_moments.point.at[0].add(onehot[:, None] * point),
+        scatter=face_moments.scatter.at[0].add(onehot[:, None, None] * jnp.outer(point, point)),
+    )
+    use_edges = options.edges and inputs.edges is not None
+    if use_edges:
+        jacobian, error, weight, age = _edge_rows(at_step, inputs, state, faces, config, options)
+        powers = jnp.stack([jnp.ones_like(age), age, age * age])  # (3, 2)
+        weighted = powers * weight[None, :]
+        rows = weighted[:, :, None] * jacobian[None]  # (3, 2, 7)
+        edge_moments = EdgeMoments(
+            weight=edge_moments.weight + jnp.sum(weighted, axis=1),
+            information=edge_moments.information
+            + jnp.sum(rows[..., :, None] * jacobian[None, :, None, :], axis=1),
+            vector=edge_moments.vector + jnp.sum(rows * error[None, :, None], axis=1),
+        )
+
+    # The robust variant's least squares, from the sums.
+    planes = face_planes(face_moments, faces.normal, options.flat_length)
+    used = planes.weight >= options.min_face_points
+    weight = jnp.where(used, planes.weight, 0.0)
+    system, rhs = robust.pose_rows(at_step, planes, faces, weight, config, options)
+    active = robust.active_unknowns(gains, dtype)
+    if use_edges:
+        system = system + edge_moments.information[0] * active[:, None] * active[None, :]
+        rhs = rhs + edge_moments.vector[0] * active
+    solution = robust.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
+    rates = face_rates(face_moments, planes, faces.normal, options.flat_length, options.rate_time)
+    twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
+    if use_edges and options.silhouette_rates:
+        # Silhouettes inform v only (robust._twist_error): rows tau J_p about their mean age,
+        # residuals after this update's correction.
+        total = jnp.maximum(edge_moments.weight[0], 1e-12)
+        mean_age = edge_moments.weight[1] / total
+        information = edge_moments.information * active[:, None] * active[None, :]
+        vector = edge_moments.vector * active
+        centred = information[2] - 2.0 * mean_age * information[1]
+        centred = centred + mean_age**2 * information[0]
+        first = information[1] - mean_age * information[0]
+        rate_rhs = vector[1] - mean_age * vector[0] - _apply(first, solution)
+        twist_system = twist_system.at[3:, 3:].add(centred[3:6, 3:6])
+        twist_rhs = twist_rhs.at[3:].add(rate_rhs[3:6])
+    twist_error = robust.solve_twist(twist_system, twist_rhs, planes, weight, options, solve_spd)
+    new_state, applied, twist_step = robust.correct(
+        at_step, inputs.step, solution, twist_error, config, options, gains
+    )
+
+    # The correction moves every stored point (and silhouette row) by the same map.
+    face_moments = rigid_transform(face_moments, so3_exp(applied[:3]), applied[3:6])
+    face_moments = twist_transform(face_moments, twist_step[:3], twist_step[3:])
+    if use_edges:
+        twist_delta = jnp.concatenate([twist_step, jnp.zeros((1,), dtype)])
+        vector = edge_moments.vector - _apply(edge_moments.information, applied)
+        later = _apply(edge_moments.information[1:], twist_delta)  # (2, 7)
+        vector = vector - jnp.concatenate([later, jnp.zeros((1, 7), dtype)])
+        edge_moments = eqx.tree_at(lambda m: m.vector, edge_moments, vector)
+        pending = (
+            inputs.edges.present[1] & inputs.active,
+            inputs.edges.origins[1],
+            inputs.edges.directions[1],
+        )
+    else:
+        pending = (state.pending_present, state.pending_origin, state.pending_direction)
+    variant_state = RecursiveState(
+        step=jnp.asarray(inputs.step, jnp.int32),
+        mismatch=1.0 - robust.fit_gate(solution, options),
+        faces=face_moments,
+        edges=edge_moments,
+        pending_present=pending[0],
+        pending_origin=pending[1].astype(dtype),
+        pending_direction=pending[2].astype(dtype),
+        pending_step=jnp.asarray(inputs.step, jnp.int32),
+    )
+    return eqx.tree_at(lambda s: s.variant_state, new_state, variant_state)
