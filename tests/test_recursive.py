@@ -1,0 +1,244 @@
+"""Variant "recursive" (`jaxscan.recursive`): per-face statistics instead of a window."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxscan import config as config_lib
+from jaxscan import observer as obs
+from jaxscan import recursive, robust
+from jaxscan import simulate as sim
+from jaxscan.faces import mesh_faces
+from jaxscan.lie import so3_exp
+from jaxscan.mesh import cube
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", previous)
+
+
+DURATION = 0.6
+"""Simulated seconds of the runs below (one duration: one compiled observer for all)."""
+
+
+def _scenario(duration=DURATION, noise=False, sweep_time=0.25, twist=None, **error):
+    """The default scene with the recursive observer, a fast pan and the given initial error
+    (exact when none is given); `twist` moves the target (the observer is not told)."""
+    scenario = sim.default_scenario(noise=noise, duration=duration, variant="recursive")
+    scanner = dataclasses.replace(scenario.scanner, sweep_time=sweep_time)
+    scenario = dataclasses.replace(scenario, scanner=scanner)
+    scenario = eqx.tree_at(lambda s: s.initial_error, scenario, sim.InitialError(**error))
+    if twist is not None:
+        twist = jnp.asarray(twist, scenario.motion.T.dtype)
+        scenario = eqx.tree_at(lambda s: s.motion.T, scenario, twist)
+    return scenario
+
+
+def _points(seed, count=200):
+    """Random body-frame points with ages (s, <= 0), face slots and weights."""
+    faces = mesh_faces(cube(0.1))
+    keys = jax.random.split(jax.random.key(seed), 4)
+    points = 0.05 * jax.random.normal(keys[0], (count, 3))
+    ages = -jax.random.uniform(keys[1], (count,))
+    slot = faces.label[jax.random.randint(keys[2], (count,), 0, 12)]
+    weights = jax.random.uniform(keys[3], (count,))
+    membership = (slot[:, None] == jnp.arange(12)[None, :]) * weights[:, None]
+    return points, ages, membership, faces
+
+
+def _moments(points, ages, membership):
+    """FaceMoments recomputed from the points (the reference)."""
+    powers = jnp.stack([jnp.ones_like(ages), ages, ages**2])
+    return recursive.FaceMoments(
+        weight=jnp.einsum("kw,wt->kt", powers, membership),
+        point=jnp.einsum("kw,wt,wi->kti", powers, membership, points),
+        scatter=jnp.einsum("kw,wt,wi,wj->ktij", powers, membership, points, points),
+    )
+
+
+def _assert_tree_close(a, b, atol):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=0, atol=atol)
+
+
+def test_rigid_transform_of_the_statistics_equals_recomputing_them():
+    points, ages, membership, _ = _points(0)
+    rotation = so3_exp(jnp.array([0.4, -0.3, 0.7]))
+    translation = jnp.array([0.01, -0.02, 0.03])
+    moved = recursive.rigid_transform(_moments(points, ages, membership), rotation, translation)
+    expected = _moments((points - translation) @ rotation, ages, membership)
+    _assert_tree_close(moved, expected, 1e-10)
+
+
+def test_time_shift_forgetting_and_twist_transform():
+    points, ages, membership, _ = _points(1)
+    moments = _moments(points, ages, membership)
+    # 0.3 s later, every age is 0.3 s older.
+    shifted = recursive.shift_moments(moments, 0.3)
+    _assert_tree_close(shifted, _moments(points, ages - 0.3, membership), 1e-10)
+    # An infinite time constant forgets nothing: the plain sums.
+    factor = jnp.exp(-0.3 / float("inf"))
+    _assert_tree_close(recursive.decay(moments, factor), moments, 0.0)
+    # Forgetting is a weight exp(-age / tau) on every point.
+    forgotten = recursive.decay(shifted, jnp.exp(-0.3 / 2.0))
+    weighted = membership * jnp.exp(-0.3 / 2.0)
+    _assert_tree_close(forgotten, _moments(points, ages - 0.3, weighted), 1e-10)
+    # A twist correction moves a point of age tau by -tau (omega x q + v): the age^0 and
+    # age^1 sums follow to first order (second-order terms of ~1e-8 left).
+    omega, velocity = jnp.array([1e-4, 2e-4, -3e-4]), jnp.array([2e-5, -1e-5, 3e-5])
+    turned = recursive.twist_transform(moments, omega, velocity)
+    moved = points - ages[:, None] * (jnp.cross(omega, points) + velocity)
+    expected = _moments(moved, ages, membership)
+    np.testing.assert_allclose(turned.point[:2], expected.point[:2], atol=1e-12)
+    np.testing.assert_allclose(turned.scatter[:2], expected.scatter[:2], atol=1e-7)
+    assert float(jnp.max(jnp.abs(turned.scatter[:2] - moments.scatter[:2]))) > 1e-6
+
+
+def test_planes_and_rates_from_the_statistics_equal_robusts_fits():
+    points, ages, membership, faces = _points(2, count=300)
+    moments = _moments(points, ages, membership)
+    planes = recursive.face_planes(moments, faces.normal, 0.003)
+    reference = robust.fit_planes(points, membership, faces.normal, 0.003, 0.0)
+    for name in ("weight", "centroid", "normal", "spread"):
+        np.testing.assert_allclose(getattr(planes, name), getattr(reference, name), atol=1e-12)
+    rates = recursive.face_rates(moments, planes, faces.normal, 0.003, 0.1)
+    expected = robust.fit_rates(points, ages, reference, faces.normal, 0.003, 0.1)
+    for name in ("normal_rate", "offset_rate", "time_variance"):
+        np.testing.assert_allclose(getattr(rates, name), getattr(expected, name), atol=1e-12)
+
+
+def test_solve_spd_matches_numpy():
+    key = jax.random.key(4)
+    factor = jax.random.normal(key, (5, 7, 7))
+    matrix = factor @ jnp.swapaxes(factor, -1, -2) + 0.1 * jnp.eye(7)
+    vector = jnp.arange(35.0).reshape(5, 7)
+    expected = np.linalg.solve(np.asarray(matrix), np.asarray(vector)[..., None])[..., 0]
+    np.testing.assert_allclose(recursive.solve_spd(matrix, vector), expected, rtol=1e-9)
+
+
+def test_exact_initial_estimate_stays_close_without_noise():
+    result = sim.simulate(_scenario(), save="summary")
+    assert int(result.summary.n_updates) > 400
+    # Silhouette mid-rays are up to half a mirror step off the edge (as in robust); measured
+    # 0.016 deg, +0.087 %, 0.07 mm.
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.1
+    assert abs(float(result.summary.final_size_error)) < 2e-3
+    assert float(result.summary.final_position_error) < 5e-4
+    # Without them (planes only), the exact estimate is a fixed point to rounding.
+    planes_only = recursive.RecursiveOptions(edges=False)
+    scenario = _scenario()
+    scenario = dataclasses.replace(
+        scenario, observer=dataclasses.replace(scenario.observer, options=planes_only)
+    )
+    result = sim.simulate(scenario, save="summary")
+    assert float(result.summary.final_orientation_error) < 1e-8
+    assert abs(float(result.summary.final_size_error)) < 1e-9
+
+
+def test_converges_from_20_degrees_and_30_percent_without_noise():
+    rotation = jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / jnp.sqrt(14.0)
+    result = sim.simulate(_scenario(rotation=rotation, size=0.3), save="summary")
+    # Measured at 0.6 s with the default gains (position and twist paths on): 0.81 deg,
+    # -0.72 %, still falling.
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 1.5
+    assert abs(float(result.summary.final_size_error)) < 0.01
+
+
+@pytest.mark.parametrize(
+    "twist",
+    [
+        [0.0, 0.0, np.deg2rad(10.0), 0.0, 0.0, 0.0],  # 10 deg/s about body z: omega path
+        [0.0, 0.0, 0.0, 0.0, 0.005, 0.0],  # 5 mm/s along body y: v path
+    ],
+)
+def test_default_gains_track_a_moving_cube_without_noise(twist):
+    # The observer starts at rest: it is not told the motion. Measured at 0.6 s: rotating
+    # 0.28 deg, 0.78 mm, omega_z 4 % low; translating 0.57 deg, 1.26 mm, v_y 11 % low.
+    result = sim.simulate(_scenario(twist=twist), save="summary")
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 1.0
+    assert float(result.summary.final_position_error) < 2e-3
+    moving = int(np.argmax(np.abs(twist)))
+    np.testing.assert_allclose(result.final.estimate.T[moving], twist[moving], rtol=0.2)
+
+
+def test_zero_gains_is_pure_prediction():
+    scenario = _scenario(rotation=jnp.array([0.1, 0.2, 0.0]), size=0.2)
+    result = sim.simulate(scenario, obs.Gains.zeros(), save="summary")
+    estimate, size = sim.initial_estimate(scenario)
+    expected = obs.propagate(estimate, result.final.step, scenario.scanner.dt)
+    np.testing.assert_allclose(result.final.estimate.S, expected.S, atol=1e-12)
+    np.testing.assert_allclose(result.final.size, size, atol=1e-15)
+
+
+def test_vmap_over_a_batch_equals_single_runs():
+    scenario = _scenario(duration=0.2, noise=True, rotation=jnp.array([0.0, 0.0, 0.1]))
+    keys = jax.random.split(jax.random.key(7), 3)
+    batch = sim.simulate_batch(scenario, keys=keys, save="summary")
+    for index in range(3):
+        single = sim.simulate(dataclasses.replace(scenario, key=keys[index]), save="summary")
+        np.testing.assert_allclose(
+            batch.final.estimate.S[index], single.final.estimate.S, rtol=0, atol=1e-12
+        )
+        np.testing.assert_allclose(batch.final.size[index], single.final.size, atol=1e-12)
+
+
+def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
+    scenario = _scenario(duration=0.15, rotation=jnp.deg2rad(5.0) * jnp.eye(3)[2], size=0.1)
+    result = sim.simulate(scenario, save="summary")
+    max_updates = int(result.summary.n_updates)
+
+    def loss(gains):
+        summary = sim.simulate(scenario, gains, save="summary", max_updates=max_updates).summary
+        return summary.final_orientation_error + summary.final_size_error**2
+
+    gains = recursive.default_gains()
+    gradient = jax.grad(loss)(gains)
+    values = np.array(list(gradient.to_dict().values()))
+    assert np.all(np.isfinite(values))
+    step = 1e-5
+    for name in ("R", "s"):
+        up = loss(dataclasses.replace(gains, **{name: getattr(gains, name) + step}))
+        down = loss(dataclasses.replace(gains, **{name: getattr(gains, name) - step}))
+        difference = float(up - down) / (2 * step)
+        assert float(getattr(gradient, name)) != 0
+        # The gate and the face assignment are piecewise constant: measured agreement 0.24 %
+        # at 0.15 s (4.3 % at 0.6 s, over more switching events).
+        np.testing.assert_allclose(float(getattr(gradient, name)), difference, rtol=1e-2)
+
+
+def test_options_and_config_are_validated():
+    with pytest.raises(ValueError, match="colour: unknown for variant 'recursive'"):
+        recursive.options_from_dict({"colour": 1})
+    with pytest.raises(ValueError, match=r"time_constant = 0.0: must be in \(0, inf\] s"):
+        recursive.options_from_dict({"time_constant": 0.0})
+    with pytest.raises(ValueError, match=r"gate_distance = -1.0: must be in \(0, inf\] m"):
+        recursive.RecursiveOptions(gate_distance=-1.0)
+    with pytest.raises(ValueError, match="min_face_points = 2: must be an int >= 3"):
+        recursive.options_from_dict({"min_face_points": 2})
+    options = recursive.options_from_dict({"time_constant": float("inf"), "edges": False})
+    assert options.time_constant == float("inf") and not options.edges
+    scenario = sim.default_scenario(noise=True, duration=0.1, variant="recursive")
+    assert scenario.observer.window_size == 0 and scenario.observer.bias_model is not None
+    with pytest.raises(ValueError, match="window_size = 256: variant 'recursive' keeps"):
+        dataclasses.replace(scenario.observer, window_size=256)
+    with pytest.raises(ValueError, match="takes RecursiveOptions or None"):
+        dataclasses.replace(scenario.observer, options=robust.RobustOptions())
+    # A config file selects the variant and its options.
+    config = config_lib.config_from_dict(
+        {
+            "observer": {"variant": "recursive"},
+            "observer_options": {"time_constant": 5.0},
+            "run": {"duration": 0.1},
+        }
+    )
+    built, gains = config_lib.build(config)
+    assert built.observer.options.time_constant == 5.0
+    assert gains.to_dict() == recursive.default_gains().to_dict()
