@@ -1,6 +1,13 @@
 """Variant "recursive": the robust observer's least squares from per-face statistics.
 
-MEASUREMENTS
+Status (measured on the shared 2-core machine, float64, batch 1; work in progress): an
+update costs about 76 us in a bare scan of updates; `simulate(default_scenario(variant=
+"recursive"), save="summary")` runs at 0.116 s per simulated second at best (median 0.20)
+against 0.041 for the thesis observer in the same process, so issue 17's 0.05 goal is not met
+yet. Without noise (fast pan) it converges from 20 deg / +30 % and tracks a cube rotating at
+10 deg/s or translating at 5 mm/s (tests/test_recursive.py). With the default scene's noise
+and surface walk (1-s pan) it does NOT settle yet: 1.2-6.5 deg and -3.7..+0.4 % after 5 s over
+8 seeds, up to 18.6 deg after 2 s (`benchmarks/bench_recursive.py`).
 
 The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
 update costs O(window). Everything its least squares reads from the window is a weighted sum
@@ -21,6 +28,13 @@ once, so an update costs O(new rays):
 - **Forgetting.** Every sum decays as exp(-age / `time_constant`) (infinite: plain sums).
   Ages are kept relative to the latest update: when the time moves on by dt, the moments of
   tau, tau^2 shift binomially (`shift_moments`) before the decay.
+- **Settling.** A face is assigned once, by the estimate of the ray's arrival; the robust
+  variant re-assigns its whole window every update. Points assigned while the estimate was
+  far off would stay for `time_constant`, so the sums also forget at (1 - fit) /
+  `settle_time` (`robust.fit_gate` of the update's full correction). Measured without
+  noise, fast pan, 1 s from 20 deg / +30 %, gains R = s = 0.02: no extra forgetting 47 deg
+  (7.1 deg without silhouettes); settle_time 0.02 / 0.05 / 0.2 s: 0.029 / 0.023 / 45 deg
+  (0.002 / 0.014 / 0.32 deg without silhouettes). Default 0.05 s.
 - **Corrections move the statistics, not the points.** A correction T <- T C, C = (Rc, tc)
   (rotation Rc = exp(R theta), translation tc = p dp, in {B}) moves every stored body-frame
   point by the same rigid map q -> Rc^T (q - tc), so the sums transform in closed form
