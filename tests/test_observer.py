@@ -126,7 +126,7 @@ def test_observer_matches_numpy_reference(predictions):
     )
     gains = obs.Gains(**GAINS)
     result = sim.simulate(scenario, gains, save="full", save_every=1)
-    truth = sim.ground_truth(scenario)
+    truth, _, _ = sim.prepare(scenario)  # simulate's own (jitted) ground truth
     estimate0, size0 = sim.initial_estimate(scenario)
     poses, sizes, flags = reference.run(
         np.asarray(truth.origins),
@@ -154,9 +154,10 @@ def test_observer_matches_numpy_reference(predictions):
 
 
 def test_zero_gains_is_pure_prediction():
+    # The reference test's static structure (its "current" program): every step saved.
     twist = jnp.array([0.1, -0.2, 0.3, 0.01, 0.0, -0.02])
     scenario = _short_scenario(rotation=jnp.array([0.1, 0.0, 0.0]), size=0.1, twist=twist)
-    result = sim.simulate(scenario, obs.Gains.zeros(), save="decimated", save_every=97)
+    result = sim.simulate(scenario, obs.Gains.zeros(), save="full", save_every=1)
     estimate0, size0 = sim.initial_estimate(scenario)
     expected = obs.propagate(estimate0, result.history.steps, scenario.scanner.dt).S
     np.testing.assert_allclose(result.history.pose, expected, atol=1e-12)
@@ -164,15 +165,21 @@ def test_zero_gains_is_pure_prediction():
     assert int(result.summary.n_updates) > 0
 
 
+# The scan's static length for the 0.1 s gradient run (no overflow is checked below).
+GRADIENT_MAX_UPDATES = 128  # measured 85 updates
+
+
 def test_gradient_with_respect_to_gains_is_finite():
     scenario = _short_scenario(duration=0.1, noise=True, rotation=jnp.array([0.2, 0.1, 0.0]))
-    max_updates = int(sim.simulate(scenario, save="summary").summary.n_updates) + 64
 
     def loss(gains):
-        summary = sim.simulate(scenario, gains, save="summary", max_updates=max_updates).summary
-        return summary.mean_orientation_error + summary.mean_size_error
+        summary = sim.simulate(
+            scenario, gains, save="summary", max_updates=GRADIENT_MAX_UPDATES
+        ).summary
+        return summary.mean_orientation_error + summary.mean_size_error, summary
 
-    grads = jax.grad(loss)(obs.Gains(**GAINS))
+    grads, summary = jax.grad(loss, has_aux=True)(obs.Gains(**GAINS))
+    assert not bool(summary.update_overflow) and int(summary.n_updates) > 0
     values = np.array([getattr(grads, name) for name in obs.Gains.names()])
     assert np.all(np.isfinite(values))
     assert np.abs(values[[0, 6]]).min() > 0  # R and s do change the loss
