@@ -7,8 +7,8 @@ default scene, DURATION s (one pan loop), the Hokuyo noise model (noise-free run
 with zero coefficients, no walk and no drop-outs: the same program, measured = true ranges
 exactly), every observer scan MAX_UPDATES long and batches of BATCH with batched gains.
 Only traced values (gains, initial errors, keys, the target's pose) differ between tests,
-so each program is compiled once (tests/test_lanes.py and tests/test_segmented.py use the
-scene too).
+so each program is compiled once. (The chunk-split test runs tests/test_segmented.py's
+0.3 s one-piece batch instead, see there.)
 """
 
 import dataclasses
