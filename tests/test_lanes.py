@@ -7,7 +7,8 @@ casts its arrays), and one observer program for the three float64 cases of the b
 configuration, where `lanes` runs under `eqx.filter_jit` with the scenario traced (its
 traced-mesh path); the float32 case and the observer-options case close over their
 scenario (the mesh baked in as constants, the path `observe_summary` takes when jitted
-with a concrete scenario).
+with a concrete scenario). The gradient with respect to the gains is tested through
+`simulate._observe_lanes`, on a tetrahedron target, in tests/test_simulate.py.
 """
 
 import dataclasses
@@ -303,27 +304,6 @@ def test_observer_options():
     run = jax.jit(functools.partial(lanes.observe_summary, scenario))
     out = run(gains, prepared[0], inputs, count, errors)
     _check(_reference(scenario, gains, prepared, errors, False), out, rtol=1e-9, atol=EXACT)
-
-
-def test_gradient_with_respect_to_the_gains_is_finite():
-    # A small program (the gradient's compilation grows with it): a tetrahedron with no
-    # symmetry as the observer's target, on the cube's measurements.
-    scenario, _ = _scenario()
-    observer = dataclasses.replace(scenario.observer, target=mesh.tetrahedron(1.0))
-    scenario = dataclasses.replace(scenario, observer=observer, symmetry=jnp.eye(3)[None])
-    truth, measured, is_target, _ = _prepared("noisy")
-    inputs, count = _gather(scenario, truth, measured, is_target)
-    errors = _initial_errors(jnp.float64, seed=6)
-
-    @jax.jit
-    @jax.grad
-    def loss(gains):
-        summary = lanes.observe_summary(scenario, gains, truth, inputs, count, errors)
-        return jnp.sum(summary.mean_orientation_error + summary.mean_size_error)
-
-    grad = loss(obs.Gains(R=0.005, p=0.001, s=0.003, omega=0.001, v=0.001))
-    values = np.array([float(getattr(grad, name)) for name in obs.Gains.names()])
-    assert np.all(np.isfinite(values)) and np.all(values[[0, 3, 6]] != 0), values
 
 
 def test_box_slab_cast_equals_the_triangle_tests():
