@@ -728,7 +728,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quick", action="store_true", help="short runs, small sweep (CI)")
     parser.add_argument("--out", default="out/reproduce", metavar="DIR", help="output folder")
+    from jaxscan import _cache
+
+    _cache.add_option(parser)
     args = parser.parse_args(argv)
+    # JAX's persistent compilation cache, as for `jaxscan` (`jaxscan._cache`).
+    _cache.setup(args)
     try:
         reproduce(args.out, quick=args.quick)
     except ValueError as error:

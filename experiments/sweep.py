@@ -475,8 +475,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.sweep")
     commands = parser.add_subparsers(dest="command")
     add_sweep_parser(commands)
+    from jaxscan import _cache, _interrupt
+
+    for command in commands.choices.values():
+        _cache.add_option(command)
     args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    from jaxscan import _interrupt
+    # JAX's persistent compilation cache, as for `jaxscan sweep` (`jaxscan._cache`).
+    _cache.setup(args)
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan sweep`).
     return _interrupt.run(args.func, args)

@@ -1,8 +1,23 @@
-"""The `jaxscan` command line: parses arguments, calls down, and is never imported from below."""
+"""The `jaxscan` command line: parses arguments, calls down, and is never imported from below.
+
+Every subcommand turns on JAX's persistent compilation cache first (`jaxscan._cache`: the
+folder `$XDG_CACHE_HOME/jaxscan/jax` or `~/.cache/jaxscan/jax`; `JAXSCAN_COMPILATION_CACHE=DIR`
+moves it, `=off` or `--no-compilation-cache` turns it off, `JAX_COMPILATION_CACHE_DIR` is
+respected; programs compiling for 0.5 s or more are kept). Measured on a shared 2-core
+machine under load 4.5-7 (so times are inflated and noisy): the second run of a 0.2-s default
+simulation took 13.6-25.8 s of wall time (10.8-22.9 s before the observer starts) against
+58 s without the cache, which had compiled the observer for 13-29 s and the ground truth for
+12-20 s; the cache held 0.7 MB, and a first run writing it cost nothing measurable beside
+that noise. What is left is importing, tracing and lowering (about 3 s of tracing and
+lowering, 3 s of small uncached programs) and running. `simulate`'s step bar is a host
+callback inside the observer's program, which JAX never writes to the cache, so with the
+cache on the bar counts seconds instead.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from collections.abc import Sequence
@@ -41,14 +56,19 @@ def _simulate(args: argparse.Namespace) -> int:
         f"save={config.run.save}",
         file=sys.stderr,
     )
-    result = simulate.simulate(
-        scenario,
-        gains,
-        save=config.run.save,
-        save_every=config.run.save_every,
-        progress=not args.no_progress,
-    )
-    result.summary.final_size_error.block_until_ready()
+    # The step-by-step bar is a host callback inside the observer's program, and JAX does
+    # not write programs with host callbacks to its persistent cache; with the cache on
+    # (the default) the bar counts seconds instead, so that the next run loads the program.
+    cached = getattr(args, "compilation_cache", None) is not None
+    with _elapsed_bar("simulate", enabled=cached and not args.no_progress):
+        result = simulate.simulate(
+            scenario,
+            gains,
+            save=config.run.save,
+            save_every=config.run.save_every,
+            progress=not (cached or args.no_progress),
+        )
+        result.summary.final_size_error.block_until_ready()
     wall = time.perf_counter() - start
     summary = simulate.summary_to_dict(result.summary)
     summary["steps"] = scenario.n_steps
@@ -76,6 +96,33 @@ def _simulate(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+@contextlib.contextmanager
+def _elapsed_bar(label: str, enabled: bool, interval_s: float = 0.5):
+    """A progress bar of elapsed seconds while the block runs (no step count: nothing in the
+    compiled program reports to the host); nothing when not `enabled`."""
+    if not enabled:
+        yield
+        return
+    import threading
+
+    from tqdm.auto import tqdm
+
+    done = threading.Event()
+    with tqdm(desc=label, bar_format="{desc}: {elapsed}", leave=False) as bar:
+
+        def tick():
+            while not done.wait(interval_s):
+                bar.refresh()
+
+        thread = threading.Thread(target=tick, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            done.set()
+            thread.join()
 
 
 def _write_run(out: Path, result, summary: dict, title: str) -> None:
@@ -237,10 +284,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit_noise.set_defaults(func=_fit_noise)
 
     from experiments.sweep import add_sweep_parser
+    from jaxscan import _cache
     from tuning.cli import add_tune_parser
 
     add_sweep_parser(commands)
     add_tune_parser(commands)
+    for command in commands.choices.values():
+        _cache.add_option(command)
     return parser
 
 
@@ -251,7 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from jaxscan import _interrupt
+    from jaxscan import _cache, _interrupt
+
+    # JAX's persistent compilation cache, before anything compiles (`jaxscan._cache`).
+    args.compilation_cache = _cache.setup(args).folder
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (`jaxscan._interrupt`).
     return _interrupt.run(args.func, args)

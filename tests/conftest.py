@@ -33,6 +33,9 @@ if _CACHE_DIR != "off":
     # Subprocesses (the CLI tests) read JAX's configuration from the environment.
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+else:
+    # The `jaxscan` commands' own cache (`jaxscan._cache`) off too: no user folder written.
+    os.environ["JAXSCAN_COMPILATION_CACHE"] = "off"
 
 jax.config.update("jax_enable_x64", True)
 

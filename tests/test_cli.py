@@ -162,11 +162,44 @@ def test_ctrl_c_of_every_subcommand_returns_130(tmp_path, capsys, monkeypatch):
         signal.signal(signal.SIGINT, before)
 
 
+def _assert_same_tree(a, b):
+    """`a` and `b` are the same pytree (static fields included) with bit-identical leaves."""
+    import jax
+    import numpy as np
+
+    leaves_a, tree_a = jax.tree.flatten(a)
+    leaves_b, tree_b = jax.tree.flatten(b)
+    assert tree_a == tree_b
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        if hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.array_equal(x, y, equal_nan=True)
+
+
 def test_print_config_prints_what_runs_and_runs_the_same(tmp_path, capsys):
+    # Printing needs no run. "Runs the same thing" is checked twice: the printed file builds
+    # the same scenario and gains, leaf for leaf (what `jaxscan simulate` runs, with [run]
+    # save and save_every), for a preset config and for the robust default, without
+    # compiling an observer; and one tiny thesis run of `_short_config` (the program of
+    # test_simulate_writes_summary_histories_and_figure, compiled once per process) gives a
+    # bit-identical summary.
+    import dataclasses
     import json
     import tomllib
 
     from jaxscan import config as config_lib
+
+    def printed(*argv):
+        assert cli.main(["simulate", *argv, "--print-config"]) == 0
+        return capsys.readouterr().out
+
+    def reload(text, name):
+        path = tmp_path / name
+        path.write_text(text)
+        assert printed("--config", str(path)) == text  # a fixed point
+        return path
 
     base = tmp_path / "base.toml"
     base.write_text(
@@ -176,34 +209,154 @@ def test_print_config_prints_what_runs_and_runs_the_same(tmp_path, capsys):
     gains = tmp_path / "gains.toml"
     gains.write_text("[gains]\nR = 0.05\ns = 0.004\n")
     given = ["--config", str(base), "--gains", str(gains)]
-    assert cli.main(["simulate", *given, "--print-config"]) == 0
-    printed = capsys.readouterr().out
-    data = tomllib.loads(printed)
+    text = printed(*given)
+    data = tomllib.loads(text)
     # The file's values, the preset's and the gains file's; every defaulted option stated.
     assert data["scanner"]["n_scans"] == 128 and data["scanner"]["rev_per_s"] == 10.0
     assert data["scanner"]["r_max"] == 4.095 and data["noise"]["model"] == "hokuyo_urg04lx"
     assert data["gains"]["R"] == 0.05 and data["gains"]["s"] == 0.004
     assert data["gains"]["omega"] == 0.0 and data["observer"]["window_size"] == 0
-    again = tmp_path / "printed.toml"
-    again.write_text(printed)
-    assert cli.main(["simulate", "--config", str(again), "--print-config"]) == 0
-    assert capsys.readouterr().out == printed  # a fixed point
+    again = config_lib.load_config(reload(text, "printed.toml"))
+    merged = config_lib.load_config(base)
+    merged = dataclasses.replace(merged, gains=config_lib.gains_from_toml(gains))
+    _assert_same_tree(config_lib.build(again), config_lib.build(merged))
+    assert (again.run.save, again.run.save_every) == (merged.run.save, merged.run.save_every)
 
+    # The robust default: window 1024 and the float32-rounded gains written as 0.02.
+    default = printed()
+    assert default == config_lib.default_config_toml()
+    assert "window_size = 1024" in default and "R = 0.02\n" in default
+    assert "0.0199999" not in default
+    again = config_lib.load_config(reload(default, "default.toml"))
+    _assert_same_tree(config_lib.build(again), config_lib.build(config_lib.SimulationConfig()))
+
+    # One run each way, bit for bit (JSON floats are the float64 reprs).
+    given = ["--config", str(_short_config(tmp_path)), "--gains", str(gains)]
     runs = []
-    for argv, out in ((given, "given"), (["--config", str(again)], "printed")):
+    for argv, out in (
+        (given, "given"),
+        (["--config", str(reload(printed(*given), "p.toml"))], "printed"),
+    ):
         argv = ["simulate", *argv, "--out", str(tmp_path / out), "--no-progress"]
         assert cli.main(argv) == 0
         summary = json.loads((tmp_path / out / "summary.json").read_text())
         summary.pop("wall_time_s")
         runs.append(summary)
-    assert runs[0] == runs[1]  # bit for bit: JSON floats are the float64 reprs
+    assert runs[0] == runs[1]
 
-    # The robust default: window 1024 and the float32-rounded gains written as 0.02.
-    default = config_lib.default_config_toml()
-    assert "window_size = 1024" in default and "R = 0.02\n" in default
-    assert "0.0199999" not in default
-    reloaded = config_lib.config_from_dict(tomllib.loads(default))
-    built = config_lib.build(reloaded)[0].observer
-    assert (
-        built.window_size == config_lib.build(config_lib.SimulationConfig())[0].observer.window_size
+
+def test_compilation_cache_folder_choice():
+    from jaxscan import _cache
+
+    folder = _cache.default_folder
+    assert folder({"XDG_CACHE_HOME": "/x"}) == folder({"XDG_CACHE_HOME": "/x", "HOME": "/h"})
+    assert str(folder({"XDG_CACHE_HOME": "/x"})) == "/x/jaxscan/jax"
+    assert str(folder({"HOME": "/h"})) == "/h/.cache/jaxscan/jax"
+    resolve = _cache.resolve
+    assert resolve({"HOME": "/h"}) == _cache.CacheChoice("/h/.cache/jaxscan/jax", "default")
+    assert resolve({"HOME": "/h"}, disabled=True).folder is None
+    jax_dir = {"JAX_COMPILATION_CACHE_DIR": "/j"}
+    for off in ("off", "OFF", "0", "false", "no"):
+        assert resolve({**jax_dir, "JAXSCAN_COMPILATION_CACHE": off}).folder is None
+    # JAX's own variable wins over ours (the test suite sets it for its subprocesses).
+    assert resolve({**jax_dir, "JAXSCAN_COMPILATION_CACHE": "/mine"}).folder == "/j"
+    assert resolve({"JAXSCAN_COMPILATION_CACHE": "/mine"}).folder == "/mine"
+    assert resolve({"JAXSCAN_COMPILATION_CACHE": "rel"}).folder == os.path.abspath("rel")
+
+
+def test_compilation_cache_is_made_and_filled(tmp_path):
+    # A tiny thesis run of `jaxscan simulate` in a subprocess with JAX's cache variables
+    # cleared (the test suite sets them) and JAXSCAN_COMPILATION_CACHE pointing at a folder.
+    path = tmp_path / "tiny.toml"
+    path.write_text(
+        "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.1\nsave = 'summary'\n"
+        "[noise]\nmodel = 'none'\n[observer]\nvariant = 'thesis'\n"
     )
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "JAXSCAN_"))}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), HOME=str(tmp_path / "home"))
+    env["JAXSCAN_COMPILATION_CACHE"] = str(tmp_path / "cache")
+    jaxscan = os.path.join(os.path.dirname(sys.executable), "jaxscan")
+    command = [jaxscan, "simulate", "--config", str(path), "--out", str(tmp_path / "out")]
+    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "out" / "summary.json").exists()
+    names = os.listdir(tmp_path / "cache")
+    # The observer's program too: the command's progress bar (on here) puts no host
+    # callback in it, and it compiles for longer than the 0.5 s minimum.
+    assert any(name.startswith("jit__observe-") for name in names), names
+    assert not (tmp_path / "xdg").exists() and not (tmp_path / "home").exists()
+
+
+_JAX_CACHE_SETTINGS = (
+    "jax_enable_compilation_cache",
+    "jax_compilation_cache_dir",
+    "jax_persistent_cache_min_compile_time_secs",
+)
+
+
+def _cache_setup_in_process(monkeypatch, environ, disabled=False):
+    """`_cache.setup` in this process with only `environ`'s cache variables set; returns
+    its choice and the JAX settings it made, and puts JAX's settings back (the session's
+    cache object is made at its first compile, so nothing is redirected in between)."""
+    import argparse
+
+    import jax
+
+    from jaxscan import _cache
+
+    for name in (_cache.ENV, _cache.JAX_ENV, _cache.MIN_TIME_ENV):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in environ.items():
+        monkeypatch.setenv(name, value)
+    saved = {name: getattr(jax.config, name) for name in _JAX_CACHE_SETTINGS}
+    try:
+        # As JAX reads them at import: its own variables, or nothing.
+        jax.config.update("jax_enable_compilation_cache", True)
+        jax.config.update("jax_compilation_cache_dir", environ.get(_cache.JAX_ENV))
+        minimum = float(environ.get(_cache.MIN_TIME_ENV, 1.0))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", minimum)
+        choice = _cache.setup(argparse.Namespace(no_compilation_cache=disabled))
+        return choice, {name: getattr(jax.config, name) for name in _JAX_CACHE_SETTINGS}
+    finally:
+        for name, value in saved.items():
+            jax.config.update(name, value)
+
+
+def test_compilation_cache_off_leaves_no_folder(tmp_path, monkeypatch):
+    from jaxscan import _cache
+
+    xdg = {"XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    for environ, disabled in ((xdg, True), ({**xdg, "JAXSCAN_COMPILATION_CACHE": "off"}, False)):
+        choice, jax_settings = _cache_setup_in_process(monkeypatch, environ, disabled)
+        assert choice.folder is None
+        assert jax_settings["jax_enable_compilation_cache"] is False
+        assert jax_settings["jax_compilation_cache_dir"] is None
+        assert not (tmp_path / "xdg").exists()
+    # The default: the folder is made, JAX pointed at it, programs of 0.5 s and more kept.
+    choice, jax_settings = _cache_setup_in_process(monkeypatch, xdg)
+    folder = tmp_path / "xdg" / "jaxscan" / "jax"
+    assert choice == _cache.CacheChoice(str(folder), "default") and folder.is_dir()
+    assert jax_settings == {
+        "jax_enable_compilation_cache": True,
+        "jax_compilation_cache_dir": str(folder),
+        "jax_persistent_cache_min_compile_time_secs": 0.5,
+    }
+
+
+def test_compilation_cache_respects_jax_compilation_cache_dir(tmp_path, monkeypatch):
+    from jaxscan import _cache
+
+    environ = {
+        "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax"),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2.0",
+        "JAXSCAN_COMPILATION_CACHE": str(tmp_path / "mine"),
+    }
+    choice, jax_settings = _cache_setup_in_process(monkeypatch, environ)
+    assert choice == _cache.CacheChoice(str(tmp_path / "jax"), "JAX_COMPILATION_CACHE_DIR")
+    # What JAX read from its variables stays; ours is not made.
+    assert jax_settings == {
+        "jax_enable_compilation_cache": True,
+        "jax_compilation_cache_dir": str(tmp_path / "jax"),
+        "jax_persistent_cache_min_compile_time_secs": 2.0,
+    }
+    assert not (tmp_path / "mine").exists()

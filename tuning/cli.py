@@ -346,8 +346,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tuning.cli")
     commands = parser.add_subparsers(dest="command")
     add_tune_parser(commands)
+    from jaxscan import _cache, _interrupt
+
+    for command in commands.choices.values():
+        _cache.add_option(command)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
-    from jaxscan import _interrupt
+    # JAX's persistent compilation cache, as for `jaxscan tune` (`jaxscan._cache`).
+    _cache.setup(args)
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan tune`).
     return _interrupt.run(args.func, args)
