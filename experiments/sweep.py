@@ -25,6 +25,10 @@ finish and `--resume` skips them. The grid is then assembled into
 - `DIR/sweep.png`: settling-time heatmaps, non-converged cells grey with a cross.
 - `DIR/sweep.json`: the fractions of converged cells and settling-time statistics.
 
+`--print-config` prints the sweep configuration that would run (`sweep_toml`: every key at
+its value, the grid as ranges where they give it exactly) and exits; that file passed back
+with `--config` runs the same sweep, and `--resume` accepts either's chunks.
+
 Settling time is `simulate.Summary`'s: the first time after which |error| stays within 5% of
 its initial value to the end of the run (the thesis's "time to within 5%").
 """
@@ -32,6 +36,7 @@ its initial value to the end of the run (the thesis's "time to within 5%").
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -136,6 +141,49 @@ def load_sweep(path: str | Path):
         return sweep_from_dict(data)
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from None
+
+
+def _values_written(values: tuple[float, ...]) -> Any:
+    """`values` as a [sweep] axis: {start, stop, num} when that range gives exactly these
+    values (3 or more), else the array."""
+    if len(values) >= 3:
+        spaced = tuple(float(v) for v in np.linspace(values[0], values[-1], len(values)))
+        if spaced == values:
+            return {"start": values[0], "stop": values[-1], "num": len(values)}
+    return list(values)
+
+
+def sweep_to_dict(
+    spec: SweepSpec, config: config_lib.SimulationConfig, meta: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Nested plain dict of a sweep configuration, every key at the value it runs with
+    (TOML-writable): [experiment] (name, figure, claims, description), [sweep] (both axes,
+    as a range where one gives them exactly, and the chunk size) and the simulation sections
+    as `jaxscan.config.config_to_dict` writes them. `sweep_from_dict` of the result gives the
+    same grid, metadata, and a configuration with the same `effective_config` and
+    `fingerprint` (so `--resume` accepts the chunks of either)."""
+    meta = cases_lib.parse_experiment({}, "sweep") if meta is None else meta
+    return {
+        "experiment": {
+            "name": meta["name"],
+            "figure": meta["figure"],
+            "claims": list(meta["claims"]),
+            "description": meta["description"],
+        },
+        "sweep": {
+            "angles_deg": _values_written(spec.angles_deg),
+            "size_errors": _values_written(spec.size_errors),
+            "chunk_size": spec.chunk_size,
+        },
+        **config_lib.config_to_dict(config),
+    }
+
+
+def sweep_toml(
+    spec: SweepSpec, config: config_lib.SimulationConfig, meta: dict[str, Any] | None = None
+) -> str:
+    """`sweep_to_dict` as TOML (what `jaxscan sweep --print-config` prints)."""
+    return tomli_w.dumps(sweep_to_dict(spec, config, meta))
 
 
 def initial_errors(spec: SweepSpec, config: config_lib.SimulationConfig):
@@ -397,13 +445,19 @@ def reduced(spec: SweepSpec, n: int = 4, chunk_size: int = 8) -> SweepSpec:
 
 def _command(args: argparse.Namespace) -> int:
     try:
-        spec, config, _ = load_sweep(args.config)
+        spec, config, meta = load_sweep(args.config)
         config_text = Path(args.config).read_text()
-        if args.chunk_size is not None and args.chunk_size < 1:
-            raise ValueError(f"--chunk-size {args.chunk_size}: must be >= 1")
+        if args.chunk_size is not None:
+            if args.chunk_size < 1:
+                raise ValueError(f"--chunk-size {args.chunk_size}: must be >= 1")
+            spec = dataclasses.replace(spec, chunk_size=args.chunk_size)
     except ValueError as error:
         print(f"jaxscan sweep: {error}", file=sys.stderr)
         return 2
+    if args.print_config:
+        # What runs: the file with every key left out at its value, --chunk-size applied.
+        print(sweep_toml(spec, config, meta), end="")
+        return 0
     import jax
 
     if args.distributed:
@@ -424,7 +478,6 @@ def _command(args: argparse.Namespace) -> int:
             spec,
             args.out,
             resume=args.resume,
-            chunk_size=args.chunk_size,
             progress=not args.no_progress,
             config_text=config_text,
         )
@@ -460,6 +513,12 @@ def add_sweep_parser(commands) -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="skip finished chunks in DIR")
     parser.add_argument("--chunk-size", type=int, metavar="N", help="cells a chunk")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the effective sweep configuration (--config with every key left out at "
+        "its value, --chunk-size applied) as TOML, and exit",
+    )
     parser.add_argument(
         "--distributed",
         action="store_true",

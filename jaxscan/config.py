@@ -664,10 +664,13 @@ def build(config: SimulationConfig):
 
 
 def resolved_gains(config: SimulationConfig) -> dict[str, float]:
-    """The [gains] of `config` with the ones left out taken from the variant's defaults."""
+    """The [gains] of `config` with the ones left out taken from the variant's defaults, as
+    written (a default read while float64 is off, 0.004999999888241291, is 0.005: the value
+    it has with float64 on and the one `effective_config` prints)."""
     from jaxscan import observer
 
     defaults = observer.default_gains(config.observer.variant).to_dict()
+    defaults = {name: _written(value) for name, value in defaults.items()}
     given = {name: getattr(config.gains, name) for name in observer.Gains.names()}
     return {name: defaults[name] if value is None else value for name, value in given.items()}
 

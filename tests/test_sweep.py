@@ -169,3 +169,48 @@ def test_command_line(reference, tmp_path, capsys):
     assert sweep.main(["--config", str(tmp_path / "missing.toml")]) == 2
     saved = np.load(tmp_path / "o" / "sweep.npz")
     np.testing.assert_array_equal(saved["settling_time_s"], reference[2]["settling_time_s"])
+
+
+def test_print_config_prints_what_runs_and_runs_the_same(reference, tmp_path, capsys):
+    import tomllib
+
+    import tomli_w
+
+    spec, config, grid, _ = reference
+    path = tmp_path / "sweep.toml"
+    path.write_text(tomli_w.dumps(DATA))
+    assert sweep.main(["--config", str(path), "--print-config", "--chunk-size", "3"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["sweep"]["chunk_size"] == 3
+    assert sweep.main(["--config", str(path), "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    values = tomllib.loads(printed)
+    # The grid (a range where one gives it exactly), the file's values, every default stated.
+    assert values["sweep"] == {
+        "angles_deg": {"start": 10.0, "stop": 40.0, "num": 3},
+        "size_errors": [-0.2, 0.3],
+        "chunk_size": 2,
+    }
+    assert values["experiment"] == {"name": "sweep", "figure": "", "claims": [], "description": ""}
+    assert values["scanner"]["sweep_time"] == 0.25 and values["scanner"]["n_scans"] == 1024
+    assert values["observer"]["variant"] == "thesis" and values["observer"]["window_size"] == 0
+    zero = dict.fromkeys(("omega", "alpha", "p", "v", "a"), 0.0)
+    assert values["gains"] == {"R": 0.005, "s": 0.003, **zero}  # the thesis defaults
+    assert values["run"]["duration"] == 0.3 and values["run"]["dtype"] == "float64"
+
+    again = tmp_path / "printed.toml"
+    again.write_text(printed)
+    assert sweep.main(["--config", str(again), "--print-config"]) == 0
+    assert capsys.readouterr().out == printed  # a fixed point
+    spec_again, config_again, meta_again = sweep.load_sweep(again)
+    assert spec_again == spec and meta_again == sweep.sweep_from_dict(DATA)[2]
+    assert config_again == config_lib.effective_config(config)
+    # --resume accepts either file's chunks.
+    assert sweep.fingerprint(spec_again, config_again) == sweep.fingerprint(spec, config)
+
+    # The printed file runs the same sweep, bit for bit (the reference's compiled program).
+    out = tmp_path / "printed"
+    assert sweep.main(["--config", str(again), "--out", str(out), "--no-progress"]) == 0
+    saved = np.load(out / "sweep.npz")
+    for name, value in grid.items():
+        if isinstance(value, np.ndarray) and name != "config_toml":
+            np.testing.assert_array_equal(saved[name], value, err_msg=name)

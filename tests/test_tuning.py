@@ -348,3 +348,55 @@ def test_default_tuning_config_is_valid():
     assert config.training.per_motion * len(config.motions) == 64
     assert config.heldout.seed != config.training.seed
     assert config.simulation.observer.variant == "thesis"
+
+
+def test_print_config_prints_what_runs_and_reloads_the_same(tmp_path, capsys):
+    import tomllib
+
+    from jaxscan.cli import main
+    from tuning.config import tuning_config_toml
+
+    # A [simulation] config file (relative to the tuning file), the gains left out (the
+    # thesis defaults), held-out ranges left out (copied from [scenarios]), --method given.
+    (tmp_path / "base.toml").write_text(
+        "[observer]\nvariant = 'thesis'\nbias_compensation = false\n[run]\nduration = 0.2\n"
+    )
+    data = copy.deepcopy(TINY)
+    data["simulation"] = {"config": "base.toml", "noise": {"model": "none"}}
+    path = tmp_path / "tune.toml"
+    path.write_text(tomli_w.dumps(data))
+    given = ["tune", "--config", str(path), "--method", "cmaes"]
+    assert main([*given, "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    values = tomllib.loads(printed)
+    assert "config" not in values["simulation"]
+    assert values["simulation"]["run"]["duration"] == 0.2
+    assert values["simulation"]["observer"]["bias_compensation"] is False
+    assert values["simulation"]["noise"]["model"] == "none"
+    assert values["simulation"]["scanner"]["n_scans"] == 1024  # the preset's, stated
+    assert values["simulation"]["gains"] == {**TINY["simulation"]["gains"]}
+    assert values["method"]["name"] == "cmaes" and values["method"]["learning_rate"] == 0.1
+    assert values["heldout"]["rotation_deg"] == [5.0, 10.0] and values["heldout"]["seed"] == 1
+    assert values["gains"]["frozen"] == ["R", "omega", "alpha", "p", "v", "a"]
+    assert values["gains"]["initial"] == {"s": 0.003}
+    assert values["loss"]["floor_size"] == 0.01
+
+    again = tmp_path / "elsewhere" / "printed.toml"
+    again.parent.mkdir()
+    again.write_text(printed)
+    assert main(["tune", "--config", str(again), "--print-config"]) == 0
+    assert capsys.readouterr().out == printed  # a fixed point
+    original = load_tuning_config(path).with_method("cmaes")
+    reloaded = load_tuning_config(again)
+    effective = config_lib.effective_config(original.simulation)
+    assert dataclasses.replace(reloaded, source=None) == dataclasses.replace(
+        original, simulation=effective, source=None
+    )
+
+    # Read with float64 off (as `jaxscan tune` parses), the defaulted gains and initial
+    # values are the written ones, not their float32 roundings (0.0030000000260770321).
+    with jax.enable_x64(False):
+        parsed = load_tuning_config(path)
+        base = parsed.base_gains()
+    assert parsed.initial == {"s": 0.003} and base["R"] == 0.005 and base["s"] == 0.003
+    assert tuning_config_toml(parsed.with_method("cmaes")) == printed

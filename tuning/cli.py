@@ -12,6 +12,9 @@ the held-out batch with the *exact* simulation, and writes, each atomically:
   times on the held-out batch (`settling_time_s`), the gains, `simulations_used`,
   `best_method` with a sentence saying who won, `wall_time_s`, peak memory;
 - `DIR/loss.png`: loss against simulations used, for every tuner.
+
+`--print-config` prints the configuration that would run (`tuning.config.tuning_config_toml`)
+and exits; that file passed back with `--config` runs the same tuning.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tuning.config import GAIN_NAMES, TuningConfig, load_tuning_config
+from tuning.config import GAIN_NAMES, TuningConfig, load_tuning_config, tuning_config_toml
 
 REPORT_KEYS = (
     "heldout_loss_default",
@@ -305,6 +308,11 @@ def _command(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"jaxscan tune: {error}", file=sys.stderr)
         return 2
+    if args.print_config:
+        # What runs: the file (or the default) with its [simulation] config file merged and
+        # --method applied, every key at its value.
+        print(tuning_config_toml(config), end="")
+        return 0
     report = run_tune(config, args.out, log=lambda m: print(f"jaxscan tune: {m}", file=sys.stderr))
     print(
         f"held-out loss: default {report['heldout_loss_default']:.4f}, tuned "
@@ -337,12 +345,18 @@ def add_tune_parser(commands) -> argparse.ArgumentParser:
         choices=("gradient", "cmaes", "random"),
         help="the tuner whose gains are written (default: [method] name of the config)",
     )
+    parser.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the effective tuning configuration (the default or --config, with "
+        "--method, every key at its value) as TOML, and exit",
+    )
     parser.set_defaults(func=_command)
     return parser
 
 
 def main(argv=None) -> int:
-    """`python -m tuning.cli --config FILE --out DIR [--method M]`."""
+    """`python -m tuning.cli --config FILE --out DIR [--method M] [--print-config]`."""
     parser = argparse.ArgumentParser(prog="python -m tuning.cli")
     commands = parser.add_subparsers(dest="command")
     add_tune_parser(commands)

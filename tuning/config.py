@@ -47,7 +47,9 @@ seed = 0                # random search and CMA-ES draws
 ```
 
 Errors are `ValueError`s that name the section and key (`[gains] bounds.R = [0.1, 0.01]:
-must be two numbers 0 < low < high`), raised before any simulation.
+must be two numbers 0 < low < high`), raised before any simulation. `tuning_config_toml`
+writes a configuration with every key at the value it runs with (`jaxscan tune
+--print-config`); loading that file gives the same configuration.
 """
 
 from __future__ import annotations
@@ -58,6 +60,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from jaxscan import config as config_lib
 
@@ -467,6 +471,50 @@ def tuning_config_from_dict(data: dict[str, Any], source: Path | None = None) ->
     )
     _validate_method(config)
     return config
+
+
+def _plain(value: Any) -> Any:
+    """A TOML-writable value: tuples as arrays."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _section_dict(section: Any) -> dict[str, Any]:
+    """Every field of a section dataclass, TOML-writable."""
+    return {f.name: _plain(getattr(section, f.name)) for f in dataclasses.fields(section)}
+
+
+def tuning_config_to_dict(config: TuningConfig) -> dict[str, Any]:
+    """Nested plain dict of what `config` runs, every key at its value (TOML-writable).
+
+    [simulation] is the base simulation merged (`[simulation] config` file and inline
+    sections) and written out as `jaxscan.config.config_to_dict` writes it, every option at
+    the value it runs with; the motions, both batches' draws (held-out ranges copied from
+    [scenarios] where they were left out), tuned and frozen gains, bounds, initial values
+    (defaulted ones at the [simulation] gain, clipped into the bounds), loss and method
+    (`--method` applied) are all stated. `tuning_config_from_dict` of the result gives the
+    same configuration (the simulation as `jaxscan.config.effective_config` of it).
+    """
+    return {
+        "simulation": config_lib.config_to_dict(config.simulation),
+        "scenarios": {
+            "motions": [_section_dict(motion) for motion in config.motions],
+            **_section_dict(config.training),
+        },
+        "heldout": _section_dict(config.heldout),
+        "gains": {
+            "tune": list(config.tuned),
+            "frozen": list(config.frozen),
+            "bounds": {name: list(config.bounds[name]) for name in config.tuned},
+            "initial": {name: config.initial[name] for name in config.tuned},
+        },
+        "loss": _section_dict(config.loss),
+        "method": _section_dict(config.method),
+    }
+
+
+def tuning_config_toml(config: TuningConfig) -> str:
+    """`tuning_config_to_dict(config)` as TOML (what `jaxscan tune --print-config` prints)."""
+    return tomli_w.dumps(tuning_config_to_dict(config))
 
 
 def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
