@@ -634,6 +634,7 @@ def reproduce(
     sweep_config_paths: list[Path] | None = None,
     mesh=None,
     comparison: bool = True,
+    counterparts: bool = True,
 ) -> dict[str, Any]:
     """Run the cases and sweeps, decide the claims, write everything under `out`.
 
@@ -645,6 +646,10 @@ def reproduce(
         mesh: device mesh (default: all devices).
         comparison: also run issue 9's comparison of every observer (`experiments.goals`;
             3 faces with `quick`) and add it to REPORT.md.
+        counterparts: also run every case and sweep with the robust observer
+            (`robust_counterpart`) for REPORT.md's thesis-vs-robust table. False skips them
+            (a test hook: the robust programs cost most of a small run's compile time; the
+            table's layout is tested on its own).
     Returns:
         dict with "claims" (the claims.json list), "runs" ({name: CaseRun}), "sweeps".
     """
@@ -662,11 +667,13 @@ def reproduce(
         write_case(out, case, runs[case.name], quick)
     overlays = overlay_figures(out, cases, runs)
     sweeps = run_sweeps(out, sweep_paths, quick=quick, mesh=mesh)
-    _log("the same cases and sweeps with the robust observer")
-    robust_runs = run_cases(cases, quick=quick, mesh=mesh, transform=robust_counterpart)
-    robust_sweeps = run_sweeps(
-        out, sweep_paths, quick=quick, mesh=mesh, transform=robust_counterpart, folder="robust"
-    )
+    robust_runs, robust_sweeps = None, None
+    if counterparts:
+        _log("the same cases and sweeps with the robust observer")
+        robust_runs = run_cases(cases, quick=quick, mesh=mesh, transform=robust_counterpart)
+        robust_sweeps = run_sweeps(
+            out, sweep_paths, quick=quick, mesh=mesh, transform=robust_counterpart, folder="robust"
+        )
     records = None
     if comparison:
         _log("issue 9's comparison: every observer (and ICP where Open3D is installed)")

@@ -170,6 +170,9 @@ def test_reproduce_end_to_end_on_small_cases(tmp_path):
         config_paths=sorted(config.glob("*.toml")),
         sweep_config_paths=[],
         comparison=False,
+        # The robust counterparts (two more programs, ~80 s of this test's compile time) run
+        # in CI's `reproduce --quick` step; their table's layout is checked below.
+        counterparts=False,
     )
     report = (out / "REPORT.md").read_text()
     assert "| claim | holds |" in report and "orientation_stationary_current" in report
@@ -188,3 +191,13 @@ def test_reproduce_end_to_end_on_small_cases(tmp_path):
         assert (out / "cases" / name / "errors.png").stat().st_size > 10_000
         assert set(np.load(out / "cases" / name / "history.npz").files) >= {"times"}
     assert result["runs"]["size_stationary_noise"].summary["final_size_error_rel"] != 0.0
+    assert result["robust_runs"] is None and "Thesis vs robust" not in report
+    # The thesis-vs-robust table: one row per case, both observers' columns.
+    cases = cases_lib.load_cases(sorted(config.glob("*.toml")), claims_lib.CLAIM_IDS)
+    table = reproduce._robust_table(cases, result["runs"], result["runs"], quick=True)
+    rows = [line for line in table if line.startswith("| ") and "case |" not in line]
+    assert len(rows) == len(cases) and all(line.count("|") == 8 for line in rows), rows
+    for case in cases:
+        robust_config = reproduce.robust_counterpart(case.config)
+        assert robust_config.observer.variant == "robust"
+        assert robust_config.observer.bias_compensation
