@@ -15,7 +15,9 @@ its rotation axis, position, twist and wrench apply to every cell). Every cell s
 scenario's noise key, so cells differ only in their initial estimate, and the ground truth is
 cast once (`simulate.simulate_batch`). The batch is split across all JAX devices
 (`jaxscan.batch`) and computed in chunks: `DIR/chunks/chunk_0000.npz`, ... are saved as they
-finish and `--resume` skips them. The grid is then assembled into
+finish and `--resume` skips them. With `--distributed` the same command runs in one process
+a host (`jaxscan.batch.initialize_distributed`; the README gives the SLURM and SSH commands):
+the processes compute every chunk together, process 0 writes. The grid is then assembled into
 
 - `DIR/sweep.npz`: `angles_deg` (A,), `size_errors` (S,), per quantity q in orientation, size,
   position: `settling_<q>_s` (A,S) (inf: never settles), `final_<q>_error` (deg, relative, m),
@@ -444,6 +446,22 @@ def reduced(spec: SweepSpec, n: int = 4, chunk_size: int = 8) -> SweepSpec:
 
 
 def _command(args: argparse.Namespace) -> int:
+    import jax
+
+    if args.distributed and not args.print_config:
+        from jaxscan import batch
+
+        # Before any other JAX call (reading a configuration may build arrays). Every host
+        # runs this same command; see `jaxscan.batch.initialize_distributed`.
+        try:
+            batch.initialize_distributed()
+        except (ValueError, RuntimeError) as error:
+            print(
+                f"jaxscan sweep: --distributed: {error} (run it under SLURM or Open MPI, or "
+                "set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID)",
+                file=sys.stderr,
+            )
+            return 2
     try:
         spec, config, meta = load_sweep(args.config)
         config_text = Path(args.config).read_text()
@@ -458,18 +476,13 @@ def _command(args: argparse.Namespace) -> int:
         # What runs: the file with every key left out at its value, --chunk-size applied.
         print(sweep_toml(spec, config, meta), end="")
         return 0
-    import jax
-
-    if args.distributed:
-        # Before any other JAX call; the coordinator comes from the cluster environment
-        # (SLURM, Open MPI, ...) or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
-        # JAX_PROCESS_ID. Every host then runs this same command.
-        jax.distributed.initialize()
     start = time.perf_counter()
     a, s = spec.shape
+    where = f"{jax.device_count()} device(s)"
+    if jax.process_count() > 1:
+        where += f", process {jax.process_index()} of {jax.process_count()}"
     print(
-        f"jaxscan sweep: {a} x {s} cells, {config.run.duration:g} s each, on "
-        f"{jax.device_count()} device(s)",
+        f"jaxscan sweep: {a} x {s} cells, {config.run.duration:g} s each, on {where}",
         file=sys.stderr,
     )
     try:
@@ -522,8 +535,10 @@ def add_sweep_parser(commands) -> argparse.ArgumentParser:
     parser.add_argument(
         "--distributed",
         action="store_true",
-        help="several hosts: call jax.distributed.initialize() first (run the same command "
-        "on every host; DIR on a filesystem all hosts share)",
+        help="several processes or hosts: join them first (jax.distributed.initialize(); "
+        "the coordinator from SLURM/Open MPI or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        "JAX_PROCESS_ID); run the same command in every process; with --resume DIR must be "
+        "on a filesystem all hosts share",
     )
     parser.set_defaults(func=_command)
     return parser

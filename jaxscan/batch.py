@@ -15,7 +15,9 @@ Three pieces, each usable alone:
 - `run_chunks(compute, n_items, chunk_size, directory)` computes a long batch chunk by chunk,
   saves each finished chunk atomically as `directory/chunk_0003.npz` and, with `resume=True`,
   skips the chunks already there: an interrupted run loses no finished chunk and recomputes
-  none. A tqdm bar shows the items done and the ETA.
+  none. A tqdm bar shows the items done and the ETA. With several processes
+  (`initialize_distributed`, tests/test_sweep_distributed.py: two local CPU processes) only
+  process 0 writes and all of them return the whole result.
 
 Sharding changes where a member runs, not what it computes: with 2 devices each runs a batch
 of another shape, which XLA:CPU vectorises differently, so a member's floats agree with the
@@ -27,9 +29,11 @@ devices).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
-from collections.abc import Callable, Sequence
+import os
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,14 +58,46 @@ UPDATES_PER_SECOND_GUESS = 1280
 def device_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     """A 1-D device mesh with the axis "batch" over `devices` (default: `jax.devices()`).
 
-    Several hosts: call `jax.distributed.initialize()` in every process before any other JAX
-    call; `jax.devices()` then lists the devices of all processes, the mesh spans them, and
-    every process runs the same program on the same inputs (results are gathered on each).
+    Several hosts: call `initialize_distributed()` (`jax.distributed.initialize()`) in every
+    process before any other JAX call; `jax.devices()` then lists the devices of all
+    processes, the mesh spans them, and every process runs the same program on the same
+    inputs (results are gathered on each).
     """
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("device_mesh: no devices")
     return Mesh(np.array(devices), (AXIS,))
+
+
+def initialize_distributed(environ: Mapping[str, str] | None = None) -> None:
+    """Join a multi-process run: `jax.distributed.initialize()`, before any other JAX call.
+
+    The coordinator comes from `JAX_COORDINATOR_ADDRESS` (host:port of process 0) or from the
+    cluster (SLURM, Open MPI, ...); the process count and this process's index from
+    `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID` where set (JAX itself reads only the address
+    from the environment), else from the cluster. On CPUs the processes exchange data through
+    gloo (`jax_cpu_collectives_implementation`, JAX's default).
+
+    Arguments:
+        environ: the environment to read (default `os.environ`).
+    Raises:
+        ValueError: a variable that is not an integer (the message names it), or a
+            coordinator, count or index that JAX cannot find.
+    """
+    environ = os.environ if environ is None else environ
+    given = {}
+    for variable, argument in (
+        ("JAX_NUM_PROCESSES", "num_processes"),
+        ("JAX_PROCESS_ID", "process_id"),
+    ):
+        text = environ.get(variable)
+        if text is None:
+            continue
+        try:
+            given[argument] = int(text)
+        except ValueError:
+            raise ValueError(f"{variable} = {text!r}: must be an integer") from None
+    jax.distributed.initialize(**given)
 
 
 def batch_size(tree) -> int:
@@ -117,12 +153,53 @@ def _pad(x: np.ndarray, pad: int) -> np.ndarray:
     return x if pad == 0 else np.concatenate([x, np.repeat(x[-1:], pad, axis=0)], axis=0)
 
 
-def _to_host(x: jax.Array) -> np.ndarray:
-    if not x.is_fully_addressable:  # several hosts: every process gets the whole batch
-        from jax.experimental import multihost_utils
+def _to_host(tree):
+    """The arrays of `tree` as NumPy arrays, whole on every process (gathered from every
+    process's devices when the mesh spans several)."""
+    leaves = jax.tree.leaves(tree)
+    if all(leaf.is_fully_addressable for leaf in leaves):
+        return jax.tree.map(np.asarray, tree)
+    from jax.experimental import multihost_utils
 
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
+    # The gather is a collective (gloo on CPUs), which fails unless every process enters it
+    # within 30 s: first wait for the slowest at the coordination service (see _rendezvous).
+    _rendezvous("gather")
+    return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+
+
+# How long a process waits for the others at a rendezvous: a process that compiles a program
+# the others loaded from the persistent cache (on CPUs JAX 0.10.1 keys a cache entry by the
+# process's own devices and only process 0 writes, so every other process compiles every
+# time), or a slower host. A dead process ends the wait: JAX's coordination service reports
+# it to the others (at once when it is process 0, the service's host: measured).
+_RENDEZVOUS_TIMEOUT_MS = 3600 * 1000
+_rendezvous_count = itertools.count()
+
+
+def _rendezvous(name: str) -> None:
+    """Wait until every process has reached the same call (a barrier of the coordination
+    service of `jax.distributed`, not an XLA collective: no time limit of its own beyond
+    `_RENDEZVOUS_TIMEOUT_MS`). Every process must make the same calls in the same order."""
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None or jax.process_count() == 1:
+        return
+    client.wait_at_barrier(f"jaxscan/{next(_rendezvous_count)}/{name}", _RENDEZVOUS_TIMEOUT_MS)
+
+
+def _from_process_zero(name: str, text: str) -> str:
+    """Process 0's `text` on every process (through the coordination service's key-value
+    store); `text` itself with one process. The same call order rule as `_rendezvous`."""
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None or jax.process_count() == 1:
+        return text
+    key = f"jaxscan/{next(_rendezvous_count)}/{name}"
+    if jax.process_index() == 0:
+        client.key_value_set(key, text)
+    return client.blocking_key_value_get(key, _RENDEZVOUS_TIMEOUT_MS)
 
 
 @eqx.filter_jit
@@ -169,7 +246,7 @@ def sharded_map(fn: Callable[[Any, Any], Any], batched, shared=None, *, mesh: Me
     ]
     shared_data = [_place(x, mesh, whole) if _is_array(x) else x for x in shared_data]
     out = _sharded_call(fn, mesh, batched_data, batched_encoding, shared_data, shared_encoding)
-    return jax.tree.map(lambda x: _to_host(x)[:n], out)
+    return jax.tree.map(lambda x: x[:n], _to_host(out))
 
 
 def stack(trees: Sequence[Any]):
@@ -340,6 +417,11 @@ def run_chunks(
             rather than overwritten.
         progress: show a tqdm bar (items done, rate, ETA).
         on_chunk: called with each chunk index after it is saved (a test hook).
+
+    Several processes (`initialize_distributed`): every process calls it with the same
+    arguments and `compute` returns each chunk whole on every process (`sharded_map`); only
+    process 0 writes, every process skips the chunks process 0 found (so with `resume` the
+    folder must be one all hosts see), and each returns once every chunk is saved.
     Returns:
         (dict of the concatenated arrays, leading axis n_items; ChunkStats).
     Raises:
@@ -357,19 +439,23 @@ def run_chunks(
     if writer:
         _files.write_json(directory / "chunks.json", manifest)
     done = [i for i in range(n_chunks) if chunk_path(directory, i).exists()] if resume else []
+    # The writer's listing on every process: each must skip the same chunks, or they would
+    # run different programs and wait on each other.
+    done = json.loads(_from_process_zero("run_chunks/done", json.dumps(done)))
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         finished = sum(min(chunk_size, n_items - i * chunk_size) for i in done)
         bar = tqdm(total=n_items, initial=finished, unit="item", desc=description)
-    computed = []
+    computed, parts = [], {}
     try:
         for index in range(n_chunks):
             if index in done:
                 continue
             start, stop = index * chunk_size, min(n_items, (index + 1) * chunk_size)
             arrays = {k: np.asarray(v) for k, v in compute(start, stop).items()}
+            parts[index] = arrays
             for name, value in arrays.items():
                 if value.shape[:1] != (stop - start,):
                     raise ValueError(
@@ -386,7 +472,15 @@ def run_chunks(
     finally:
         if bar is not None:
             bar.close()
-    return assemble_chunks(directory, n_chunks), ChunkStats(tuple(computed), tuple(done))
+    # Every process returns once the writer has saved every chunk.
+    _rendezvous("run_chunks/saved")
+    # The chunks computed now from memory (every process holds them whole; only the writer
+    # saved them), the resumed ones from the folder.
+    for index in done:
+        parts[index] = _load_chunk(directory, index)
+    return _concatenate([parts[i] for i in range(n_chunks)]), ChunkStats(
+        tuple(computed), tuple(done)
+    )
 
 
 def _check_manifest(directory: Path, manifest: dict, resume: bool) -> None:
@@ -413,13 +507,19 @@ def _check_manifest(directory: Path, manifest: dict, resume: bool) -> None:
             )
 
 
+def _load_chunk(directory: str | Path, index: int) -> dict[str, np.ndarray]:
+    """The arrays of a saved chunk (without start/stop)."""
+    with np.load(chunk_path(directory, index)) as data:
+        return {k: data[k] for k in data.files if k not in ("start", "stop")}
+
+
+def _concatenate(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+
+
 def assemble_chunks(directory: str | Path, n_chunks: int) -> dict[str, np.ndarray]:
     """Concatenate `chunk_0000.npz` ... `chunk_{n_chunks-1}.npz` (without start/stop)."""
-    parts = []
-    for index in range(n_chunks):
-        with np.load(chunk_path(directory, index)) as data:
-            parts.append({k: data[k] for k in data.files if k not in ("start", "stop")})
-    return {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+    return _concatenate([_load_chunk(directory, index) for index in range(n_chunks)])
 
 
 def with_noise_model(scenario: sim.Scenario) -> sim.Scenario:
