@@ -369,9 +369,9 @@ def _validate(config: SimulationConfig) -> None:
 
 def _variant_options(config: SimulationConfig):
     """The variant's options object from [observer_options] (errors name the key)."""
-    from jaxscan.observer import _variant_module
+    from jaxscan.observer import variant_module
 
-    module = _variant_module(config.observer.variant)
+    module = variant_module(config.observer.variant)
     try:
         return module.options_from_dict(config.observer_options.as_dict())
     except ValueError as error:
@@ -487,9 +487,9 @@ def _effective_options(config: SimulationConfig) -> ObserverOptionsSection:
     given ones and the defaults of the variant's options (those its table accepts)."""
     if config.observer.variant == "thesis":
         return config.observer_options
-    from jaxscan.observer import _variant_module
+    from jaxscan.observer import variant_module
 
-    module = _variant_module(config.observer.variant)
+    module = variant_module(config.observer.variant)
     options = _variant_options(config)
     values = dict(config.observer_options.values)
     for f in dataclasses.fields(options):
@@ -564,7 +564,7 @@ def build(config: SimulationConfig):
     from jaxscan import mesh, metrics, noise, observer, scanner
     from jaxscan.kinematics import RigidState
     from jaxscan.lie import make_pose, so3_exp
-    from jaxscan.simulate import (
+    from jaxscan.scenario import (
         InitialError,
         Scenario,
         three_faces_rotation,

@@ -71,7 +71,7 @@ otherwise all be near, and is exact only up to that probability.) A step is
 
 * *certainly missing* (never valid, a no-op of Algorithm 3): NaN true range or incidence,
   the drop-out rule (theta > dropout_incidence and r > dropout_range, evaluated in the
-  dtype exactly as `noise._valid` does), or hi below / lo above the measurable interval
+  dtype exactly as `noise.valid` does), or hi below / lo above the measurable interval
   [max(noise.r_min, scanner.r_min), min(noise.r_max, scanner.r_max)];
 * *certainly far* (always valid and a reset of Algorithm 3 whatever its value): lo >
   r_max + delta_max (the observer's) and [lo, hi] inside the measurable interval. Its
@@ -112,6 +112,7 @@ from jax._src import prng as _prng
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from jaxscan import noise as noise_lib
+from jaxscan import observer as obs
 
 __all__ = [
     "PAD_MULTIPLE",
@@ -128,6 +129,9 @@ __all__ = [
     "rademacher_at",
     "random_bits_at",
     "uniform_at",
+    "update_inputs",
+    "update_inputs_at",
+    "update_positions",
 ]
 
 # Bound on |z| of `jax.random.normal` (deterministic, see the module docstring).
@@ -376,7 +380,7 @@ def gate_steps(
     ranges = np.asarray(truth.ranges)
     if ranges.shape != (n,):
         raise ValueError(f"gate_steps: truth.ranges has shape {ranges.shape}, expected ({n},)")
-    dtype = np.dtype(noise_lib._float_dtype(truth.ranges, truth.incidence))
+    dtype = np.dtype(noise_lib.float_dtype(truth.ranges, truth.incidence))
     r_dt = ranges.astype(dtype)
     theta_dt = np.asarray(truth.incidence).astype(dtype)
     r = r_dt.astype(np.float64)
@@ -423,7 +427,7 @@ def gate_steps(
         spread = Z_BOUND * sigma + walk + slack
         lo = r_safe + mu - spread
         hi = r_safe + mu + spread
-        # The drop-out rule exactly as noise._valid evaluates it (in the dtype).
+        # The drop-out rule exactly as noise.valid evaluates it (in the dtype).
         dropout = (theta_dt > np.asarray(model.dropout_incidence).astype(dtype)) & (
             r_dt > np.asarray(model.dropout_range).astype(dtype)
         )
@@ -533,7 +537,7 @@ def measure_gated(
     # differently in a rank-1 loop (the last Horner step of the mean polynomial was left
     # unfused there, 1 ulp off at ~5% of the steps), see the module docstring.
     shape = (size // PAD_MULTIPLE, PAD_MULTIPLE)
-    dtype = noise_lib._float_dtype(truth.ranges, truth.incidence)
+    dtype = noise_lib.float_dtype(truth.ranges, truth.incidence)
     r, theta = jnp.broadcast_arrays(
         jnp.asarray(gather(truth.ranges), dtype).reshape(shape),
         jnp.asarray(gather(truth.incidence), dtype).reshape(shape),
@@ -548,7 +552,7 @@ def measure_gated(
         + noise_lib.std(model, r_safe, theta_safe) * z
     )
     measured = measured + counts.reshape(shape).astype(dtype) * jnp.asarray(model.walk_step, dtype)
-    valid = noise_lib._valid(model, finite, r_safe, theta_safe, measured)
+    valid = noise_lib.valid(model, finite, r_safe, theta_safe, measured)
     measured = jnp.where(valid, measured, jnp.nan)
     # simulate.measure's gate.
     config = scenario.scanner
@@ -632,3 +636,51 @@ def identify_gated_from(config, reset_before: Bool[Array, " K"], measured, state
     inputs = (jnp.moveaxis(measured, -1, 0), reset_before.reshape((-1,) + (1,) * len(batch)))
     state, flags = jax.lax.scan(step, state, inputs)
     return jnp.moveaxis(flags, 0, -1), state
+
+
+# --------------------------------------------------------------------------- update inputs
+# The observer's inputs at the gated update steps, for the batch-last engines (`simulate`'s
+# batch-last path, `jaxscan.segmented`): what `observer.gather_inputs` gathers from the dense
+# (n,) arrays, read from the gated ones.
+
+
+def update_inputs(scenario, truth, gated, measured, is_target, max_updates: int):
+    """`observer.gather_inputs` of one member from its gated measured ranges and flags (K,)
+    (`measure_gated`, `identify_gated`), without the (n,) arrays: a step off the gated
+    set is never the target. Returns (UpdateInputs with leading axis max_updates, count)."""
+    positions, count = update_positions(is_target, max_updates)
+    active = jnp.arange(max_updates) < count
+    return update_inputs_at(scenario, truth, gated, measured, is_target, positions, active), count
+
+
+def update_positions(is_update, max_updates: int):
+    """The gated positions (max_updates,) int of the update entries, in order (padding 0),
+    and their number, of one member's update flags `is_update` (K,) on the gated entries."""
+    (positions,) = jnp.nonzero(is_update, size=max_updates, fill_value=0)
+    return positions, jnp.sum(is_update)
+
+
+def update_inputs_at(scenario, truth, gated, measured, is_target, positions, active, first_step=0):
+    """The UpdateInputs (m,) of one member's updates at gated `positions` (m,), `active`
+    (m,) marking the real ones (`update_inputs`); `truth` the `scenario.GroundTruth`
+    and `gated` the `GatedSteps` of the run, `measured` and `is_target` (K,) its gated values.
+
+    For a window of the run (`jaxscan.segmented`): `truth` and `gated` are the window's,
+    whose local step 0 is the global step `first_step`; `UpdateInputs.step` holds global
+    steps."""
+    update_steps = jnp.where(active, gated.steps[positions], 0).astype(jnp.int32)
+    n_scans = scenario.observer.n_scans
+    index = update_steps[:, None] - jnp.array([0, 1, n_scans, n_scans + 1], jnp.int32)
+    safe_index = jnp.maximum(index, 0)
+    view = (index >= 0) & truth.in_view[safe_index]
+    position = gated.position[safe_index]
+    safe_position = jnp.maximum(position, 0)
+    target = view & (position >= 0) & is_target[safe_position]
+    return obs.UpdateInputs(
+        step=jnp.where(active, update_steps + first_step, 0).astype(jnp.int32),
+        active=active,
+        origins=truth.origins[safe_index],
+        directions=truth.directions[safe_index],
+        measured=jnp.where(target, measured[safe_position], jnp.nan),
+        in_view=view,
+    )

@@ -7,20 +7,20 @@ observer on the same gathered inputs with the batch axis last: every small axis 
 3x3 entries, the 12 triangles of the target, the 24 cube symmetries, the 4 rays of u(ii)
 outside the ray cast) is unrolled in Python into separate (B,) arrays, and the ray cast runs
 on (4, B) arrays, so each op is an elementwise op over the lanes that XLA fuses and
-vectorises. It returns the `simulate.Summary` that `simulate._observe_batch(...,
-save="summary")` returns: the same formulas, evaluated in the same order (see
+vectorises. It returns the `Summary` that the vmap path (`engine.run_member` vmapped,
+save="summary") returns: the same formulas, evaluated in the same order (see
 `observe_summary` for what can still differ).
 
 Layout of the scan over the K update slots:
 
 - carry: the estimate as (B,) rows (9 rotation entries row-major, 3 position, 6 twist, 6
-  wrench), size (B,), step (B,) int32; the accumulator `simulate._Accumulator` with (B,)
-  leaves (the vmap path's own `_accumulate` updates it);
+  wrench), size (B,), step (B,) int32; the accumulator `summary.Accumulator` with (B,)
+  leaves (the vmap path's own `summary.accumulate` updates it);
 - xs: the (B, K) `UpdateInputs` transposed once to (K, ..., B); the true pose is read in the
   body from a (12, n) table at each lane's step.
 
-What XLA:CPU needs to make this fast (measured; see `_store`): a value read by several
-outputs is stored once (`_store`: XLA:CPU has no multi-output fusion and otherwise
+What XLA:CPU needs to make this fast (measured; see `store`): a value read by several
+outputs is stored once (`store`: XLA:CPU has no multi-output fusion and otherwise
 recomputes it in every consumer), the stored arrays stay separate (a fusion whose root
 stacks rows, or packs a complex number, is not vectorised), and the scan's input slices
 are stored before use (a dynamic slice fused into the ray cast stopped its vectorisation).
@@ -48,19 +48,50 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from jaxscan import lie, metrics, simulate
+from jaxscan import atan, lie
 from jaxscan import observer as obs
 from jaxscan import raycast as raycast_lib
+from jaxscan.engine import gather_updates
 from jaxscan.kinematics import RigidState
+from jaxscan.lanes_metric import Metric
+from jaxscan.lanes_terms import (
+    ZERO,
+    cross,
+    dense,
+    dot3,
+    is_zero,
+    matmul3,
+    mul,
+    propagate,
+    rotate_transposed,
+    so3_exp,
+    split,
+    store,
+    store_state,
+    sub,
+)
+from jaxscan.scenario import GroundTruth, InitialError, Scenario, initial_estimate
+from jaxscan.summary import (
+    Errors,
+    Summary,
+    accumulate,
+    errors_at,
+    start_accumulator,
+    summarize,
+)
 
 __all__ = [
+    "Constant",
     "batch_inputs",
+    "constants",
     "finish",
     "initial_carry",
     "observe",
     "observe_summary",
+    "pose_table",
     "run_updates",
     "supports",
+    "with_constants",
 ]
 
 
@@ -72,224 +103,6 @@ def supports(config: obs.ObserverConfig) -> bool:
         and config.window_size == 0
         and config.relaxation_temperature is None
     )
-
-
-# --------------------------------------------------------------------------- zero-aware terms
-# A term is a JAX array (any shape broadcasting with the lanes), a NumPy scalar constant, or
-# the Python float 0.0, which stands for an exact zero known at trace time. x * 0 and x + 0
-# equal x * 0 = 0 and x for the finite values used here, so dropping such terms changes no
-# result (at most the sign of a zero, which no test below reads).
-_Z = 0.0
-
-
-def _zero(x) -> bool:
-    return type(x) is float and x == 0.0
-
-
-def _add(a, b):
-    if _zero(a):
-        return b
-    if _zero(b):
-        return a
-    return a + b
-
-
-def _sub(a, b):
-    if _zero(b):
-        return a
-    if _zero(a):
-        return -b
-    return a - b
-
-
-def _mul(a, b):
-    if _zero(a) or _zero(b):
-        return _Z
-    return a * b
-
-
-def _dot3(a, b):
-    """a . b in the order (a0 b0 + a1 b1) + a2 b2."""
-    return _add(_add(_mul(a[0], b[0]), _mul(a[1], b[1])), _mul(a[2], b[2]))
-
-
-def _cross(a, b):
-    """jnp.cross's formula: (a1 b2 - a2 b1, a2 b0 - a0 b2, a0 b1 - a1 b0)."""
-    return (
-        _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-        _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-        _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
-    )
-
-
-def _dense(x, like):
-    """A term as an array of `like`'s shape and dtype."""
-    return jnp.broadcast_to(jnp.asarray(x, like.dtype), like.shape)
-
-
-def _loop_store(arrays):
-    """`arrays` passed through a `while_loop` that never runs (see `_store`)."""
-    probe = arrays[0].reshape(-1)[0]
-    never = probe > jnp.inf
-
-    def changed(x):
-        return ~x if x.dtype == jnp.bool_ else x + jnp.ones((), x.dtype)
-
-    def body(carry):
-        return (jnp.zeros_like(carry[0]), *(changed(x) for x in carry[1:]))
-
-    out = jax.lax.while_loop(lambda carry: carry[0], body, (never, *arrays))
-    return tuple(out[1:])
-
-
-@jax.custom_vjp
-def _store(*arrays):
-    """`arrays`, each computed by its own fusion and stored (identity, differentiable).
-
-    XLA:CPU has no multi-output fusion: it fuses a cheap producer into every consumer, so a
-    value read by many outputs (the corner selection of the update, the errors read by the
-    accumulator, ...) is computed once per output, and compiled as many times. Passed
-    through a loop that never runs (`raycast._materialised`: the condition x > inf is false
-    for every value but depends on the data), each array is computed once and stored.
-    Arrays are stored side by side rather than stacked: a fusion whose root concatenates
-    rows (or packs a complex number) is not vectorised by XLA:CPU. The cotangents are
-    stored the same way in the backward pass (without, its compilation took minutes).
-    """
-    return _loop_store(arrays)
-
-
-def _store_fwd(*arrays):
-    return _loop_store(arrays), None
-
-
-def _store_bwd(_, cotangents):
-    floats = [i for i, c in enumerate(cotangents) if jnp.issubdtype(c.dtype, jnp.inexact)]
-    if not floats:
-        return tuple(cotangents)
-    stored = _loop_store(tuple(cotangents[i] for i in floats))
-    out = list(cotangents)
-    for i, c in zip(floats, stored, strict=True):
-        out[i] = c
-    return tuple(out)
-
-
-_store.defvjp(_store_fwd, _store_bwd)
-
-
-@jax.custom_vjp
-def _store_cotangents(*arrays):
-    """Identity; in the backward pass the cotangents of `arrays` are stored (`_store`)."""
-    return arrays
-
-
-def _store_cotangents_fwd(*arrays):
-    return arrays, None
-
-
-_store_cotangents.defvjp(_store_cotangents_fwd, _store_bwd)
-
-
-def _split(flat, sizes):
-    out, start = [], 0
-    for size in sizes:
-        out.append(tuple(flat[start : start + size]))
-        start += size
-    return tuple(out)
-
-
-def _store_state(rotation, position, twist, wrench):
-    """A propagated estimate, stored: the ray cast, the update and the errors read it."""
-    return _split(_store(*rotation, *position, *twist, *wrench), (9, 3, 6, 6))
-
-
-# --------------------------------------------------------------------------- Lie groups
-
-
-def _so3_exp(w):
-    """`lie.so3_exp` (jaxlie's quaternion exp, normalise, `as_matrix`) for 3 components;
-    the 9 entries of the rotation, row-major."""
-    wx, wy, wz = w
-    dtype = wx.dtype
-    theta_sq = wx * wx + wy * wy + wz * wz
-    theta_pow_4 = theta_sq * theta_sq
-    use_taylor = theta_sq < (1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-5)  # jaxlie
-    safe_theta = jnp.sqrt(jnp.where(use_taylor, jnp.ones_like(theta_sq), theta_sq))
-    safe_half_theta = 0.5 * safe_theta
-    real = jnp.where(
-        use_taylor, 1.0 - theta_sq / 8.0 + theta_pow_4 / 384.0, jnp.cos(safe_half_theta)
-    )
-    imaginary = jnp.where(
-        use_taylor,
-        0.5 - theta_sq / 48.0 + theta_pow_4 / 3840.0,
-        jnp.sin(safe_half_theta) / safe_theta,
-    )
-    q = (real, imaginary * wx, imaginary * wy, imaginary * wz)
-    # lie.quat_normalize: q / |q|.
-    norm = jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    q = tuple(c / norm for c in q)
-    # jaxlie SO3.as_matrix.
-    norm_sq = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-    factor = jnp.sqrt(2.0 / norm_sq)
-    q = tuple(c * factor for c in q)
-
-    def o(i, j):
-        return q[i] * q[j]
-
-    return (
-        1.0 - o(2, 2) - o(3, 3),
-        o(1, 2) - o(3, 0),
-        o(1, 3) + o(2, 0),
-        o(1, 2) + o(3, 0),
-        1.0 - o(1, 1) - o(3, 3),
-        o(2, 3) - o(1, 0),
-        o(1, 3) - o(2, 0),
-        o(2, 3) + o(1, 0),
-        1.0 - o(1, 1) - o(2, 2),
-    )
-
-
-def _se3_exp(xi):
-    """`lie.se3_exp` of 6 components: (rotation entries (9), translation (3))."""
-    omega, v = xi[:3], xi[3:]
-    x, y, z = omega
-    hat = ((_Z, -z, y), (z, _Z, -x), (-y, x, _Z))
-    theta_sq = x * x + y * y + z * z
-    b, c, _ = lie._se3_coefficients(theta_sq)
-    wv = tuple(_dot3(row, v) for row in hat)
-    wwv = tuple(_dot3(row, wv) for row in hat)
-    p = tuple(_add(_add(v[i], b * wv[i]), c * wwv[i]) for i in range(3))
-    return _so3_exp(omega), p
-
-
-def _matmul3(a, b):
-    """Row-major 3x3 product a @ b (9 entries each)."""
-    return tuple(
-        _dot3((a[3 * i], a[3 * i + 1], a[3 * i + 2]), (b[j], b[3 + j], b[6 + j]))
-        for i in range(3)
-        for j in range(3)
-    )
-
-
-def _rotate(rotation, vector):
-    return tuple(
-        _dot3((rotation[3 * i], rotation[3 * i + 1], rotation[3 * i + 2]), vector) for i in range(3)
-    )
-
-
-def _rotate_transposed(rotation, vector):
-    return tuple(_dot3((rotation[i], rotation[3 + i], rotation[6 + i]), vector) for i in range(3))
-
-
-def _propagate(rotation, position, twist, wrench, n, dt):
-    """`observer.propagate` by n (float, broadcasting) steps: S exp(n dt (T + (n-1)/2 dt W))."""
-    mean_twist = tuple(t + 0.5 * (n - 1.0) * dt * w for t, w in zip(twist, wrench, strict=True))
-    step_rotation, step_position = _se3_exp(tuple(n * dt * m for m in mean_twist))
-    new_rotation = _matmul3(rotation, step_rotation)
-    new_position = tuple(
-        r + p for r, p in zip(_rotate(rotation, step_position), position, strict=True)
-    )
-    new_twist = tuple(t + n * dt * w for t, w in zip(twist, wrench, strict=True))
-    return new_rotation, new_position, new_twist, wrench
 
 
 # --------------------------------------------------------------------------- ray cast
@@ -313,7 +126,7 @@ class _Target:
             self.box_half = _box_half_extents(v, t)
 
             def term(x):
-                return _Z if x == 0 else np.asarray(x, v.dtype)[()]
+                return ZERO if x == 0 else np.asarray(x, v.dtype)[()]
 
             self.corners = [
                 [[term(corners[i, c, k]) for k in range(3)] for c in range(3)]
@@ -337,23 +150,23 @@ class _Target:
         `raycast._triangle_frames` computes them from `size * vertices`."""
         out = []
         for i in range(self.n_triangles):
-            scaled = [[_mul(size, c) for c in corner] for corner in self.corners[i]]
+            scaled = [[mul(size, c) for c in corner] for corner in self.corners[i]]
             v0 = tuple(scaled[0])
             e1 = tuple(
-                _Z if self.same[i][1][k] else _sub(scaled[1][k], scaled[0][k]) for k in range(3)
+                ZERO if self.same[i][1][k] else sub(scaled[1][k], scaled[0][k]) for k in range(3)
             )
             e2 = tuple(
-                _Z if self.same[i][2][k] else _sub(scaled[2][k], scaled[0][k]) for k in range(3)
+                ZERO if self.same[i][2][k] else sub(scaled[2][k], scaled[0][k]) for k in range(3)
             )
-            n = _cross(e1, e2)
-            n_sq = _dot3(n, n)
-            if _zero(n_sq):
-                n_len, n_hat = _Z, (_Z, _Z, _Z)
+            n = cross(e1, e2)
+            n_sq = dot3(n, n)
+            if is_zero(n_sq):
+                n_len, n_hat = ZERO, (ZERO, ZERO, ZERO)
             else:
                 nonzero = n_sq > 0
                 n_len = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, n_sq, 1)), 0)
                 denominator = jnp.where(nonzero, n_len, 1)
-                n_hat = tuple(_Z if _zero(c) else c / denominator for c in n)
+                n_hat = tuple(ZERO if is_zero(c) else c / denominator for c in n)
             out.append((v0, e1, e2, n_len, n_hat))
         return out
 
@@ -372,16 +185,16 @@ def _cast(ray, frames, eps, min_range, with_incidence: bool):
     best_idx = jnp.full(shape, -1, jnp.int32)
     min_range = jnp.asarray(min_range, dtype)
     for t, (v0, e1, e2, n_len, _) in enumerate(frames):
-        if _zero(n_len):  # a degenerate triangle: |delta| > 0 never holds
+        if is_zero(n_len):  # a degenerate triangle: |delta| > 0 never holds
             continue
         threshold = eps * n_len
-        a = (_sub(ox, v0[0]), _sub(oy, v0[1]), _sub(oz, v0[2]))
-        p = _cross(d, e2)
-        det = _dense(_dot3(e1, p), ox)
-        u_num = _dense(_dot3(a, p), ox)
-        q = _cross(a, e1)
-        v_num = _dense(_dot3(d, q), ox)
-        s_num = _dense(_dot3(e2, q), ox)
+        a = (sub(ox, v0[0]), sub(oy, v0[1]), sub(oz, v0[2]))
+        p = cross(d, e2)
+        det = dense(dot3(e1, p), ox)
+        u_num = dense(dot3(a, p), ox)
+        q = cross(a, e1)
+        v_num = dense(dot3(d, q), ox)
+        s_num = dense(dot3(e2, q), ox)
         neg = det < 0
         ad = jnp.abs(det)
         u_num = jnp.where(neg, -u_num, u_num)
@@ -405,11 +218,11 @@ def _cast(ray, frames, eps, min_range, with_incidence: bool):
     ranges = jnp.where(hit, s, nan)
     if not with_incidence:
         # Stored: the kernel runs once, not once per consumer.
-        return _store(ranges)[0], None
+        return store(ranges)[0], None
     # `raycast._finish`: the incidence at the selected triangle's normal.
     normal = []
     for k in range(3):
-        component = _dense(frames[0][4][k], ox)
+        component = dense(frames[0][4][k], ox)
         for t in range(1, len(frames)):
             component = jnp.where(best_idx == t, frames[t][4][k], component)
         normal.append(component)
@@ -418,8 +231,8 @@ def _cast(ray, frames, eps, min_range, with_incidence: bool):
     cx, cy, cz = dy * nz - dz * ny, dz * nx - dx * nz, dx * ny - dy * nx
     sin_sq = cx * cx + cy * cy + cz * cz
     sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
-    incidence = raycast_lib._angle(sin, jnp.abs(cos))
-    return _store(ranges, jnp.where(hit, incidence, nan))
+    incidence = atan.angle(sin, jnp.abs(cos))
+    return store(ranges, jnp.where(hit, incidence, nan))
 
 
 # The box's slab test instead of its 12 triangle tests (`_cast_box`); False for the
@@ -476,7 +289,7 @@ def _cast_box(ray, half, size, eps, min_range, with_incidence: bool):
     nan = jnp.asarray(jnp.nan, dtype)
     ranges = jnp.where(from_outside, enter, jnp.where(from_inside, leave, nan))
     if not with_incidence:
-        return _store(ranges)[0], None
+        return store(ranges)[0], None
     # The face's axis: the last slab entered (from outside) or the first one left.
     axis_enter = jnp.where(
         near[2] >= jnp.maximum(near[0], near[1]), 2, jnp.where(near[1] >= near[0], 1, 0)
@@ -493,8 +306,8 @@ def _cast_box(ray, half, size, eps, min_range, with_incidence: bool):
         jnp.where(axis == 1, squares[0] + squares[2], squares[0] + squares[1]),
     )
     sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
-    incidence = raycast_lib._angle(sin, jnp.abs(cos))
-    return _store(ranges, jnp.where(from_outside | from_inside, incidence, nan))
+    incidence = atan.angle(sin, jnp.abs(cos))
+    return store(ranges, jnp.where(from_outside | from_inside, incidence, nan))
 
 
 def _body_rays(rotation, position, origins, directions):
@@ -502,8 +315,8 @@ def _body_rays(rotation, position, origins, directions):
     directions normalised (`raycast._unit_rays`): (ox, oy, oz, dx, dy, dz), each (4, B).
     origins, directions: (4, 3, B)."""
     relative = tuple(origins[:, k] - position[k] for k in range(3))
-    origins_body = _rotate_transposed(rotation, relative)
-    directions_body = _rotate_transposed(rotation, tuple(directions[:, k] for k in range(3)))
+    origins_body = rotate_transposed(rotation, relative)
+    directions_body = rotate_transposed(rotation, tuple(directions[:, k] for k in range(3)))
     # raycast._unit_rays.
     dx, dy, dz = directions_body
     d_sq = dx * dx + dy * dy + dz * dz
@@ -516,8 +329,8 @@ def _body_rays(rotation, position, origins, directions):
 
 def _safe_norm3(x):
     """`observer._safe_norm` of a 3-vector of arrays."""
-    squared = _dot3(x, x)
-    positive = squared > obs._EPS**2
+    squared = dot3(x, x)
+    positive = squared > obs.EPS**2
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
 
 
@@ -562,20 +375,20 @@ def _plane_cross(points, present):
     normalisation), p1, p2, p3 the first three present points: the cross product of each
     triple, selected by the presence pattern (the selection is exact)."""
 
-    def cross(a, b, c):
-        return _cross(
+    def triple_cross(a, b, c):
+        return cross(
             tuple(x - y for x, y in zip(points[b], points[a], strict=True)),
             tuple(x - y for x, y in zip(points[c], points[a], strict=True)),
         )
 
     p0, p1, p2, p3 = present
-    chosen = cross(*_TRIPLES[0])
+    chosen = triple_cross(*_TRIPLES[0])
     for triple, selected in zip(
         _TRIPLES[1:],
         (p0 & p1 & ~p2 & p3, p0 & ~p1 & p2 & p3, ~p0 & p1 & p2 & p3),
         strict=True,
     ):
-        candidate = cross(*triple)
+        candidate = triple_cross(*triple)
         chosen = tuple(jnp.where(selected, x, y) for x, y in zip(candidate, chosen, strict=True))
     return chosen
 
@@ -606,16 +419,16 @@ def _update_vectors(size, origins, directions, measured_in, in_view, predicted, 
     n_predicted = count(predicted_present)
 
     # Orientation, eq. 4.25-4.28.
-    # The planes feed every update vector: stored once (`_store`).
-    crosses = _store(
+    # The planes feed every update vector: stored once (`store`).
+    crosses = store(
         *_plane_cross(predicted_points, predicted_present),
         *_plane_cross(measured_points, measured_present),
     )
     normal_predicted = _safe_normalize3(crosses[:3])
     normal_measured = _safe_normalize3(crosses[3:])
-    cosine = _dot3(normal_predicted, normal_measured)
+    cosine = dot3(normal_predicted, normal_measured)
     normal_measured = tuple(jnp.where(cosine < 0, -c, c) for c in normal_measured)
-    axis = _cross(normal_predicted, normal_measured)
+    axis = cross(normal_predicted, normal_measured)
     psi = jnp.arctan2(_safe_norm3(axis), jnp.abs(cosine))
     if config.quarter_pi_rule:
         sign = jnp.where(psi <= jnp.pi / 4, 1.0, -1.0).astype(dtype)
@@ -660,12 +473,12 @@ def _update_vectors(size, origins, directions, measured_in, in_view, predicted, 
     size_update = jnp.where(
         same_pattern,
         sign_38 * (mean_measured_range - mean_predicted_range),
-        sign_37 * _dot3(p_update, d[0]),
+        sign_37 * dot3(p_update, d[0]),
     )
     size_ok = (n_measured >= 1) & (n_predicted >= 1)
     size_update = jnp.where(size_ok, size_update, 0.0)
 
-    r_update, p_update, size_update = _split(_store(*r_update, *p_update, size_update), (3, 3, 1))
+    r_update, p_update, size_update = split(store(*r_update, *p_update, size_update), (3, 3, 1))
     return r_update, p_update, size_update[0]
 
 
@@ -673,10 +486,10 @@ def _correct(
     rotation, position, twist, wrench, size, r_update, p_update, size_update, config, gains
 ):
     """`observer._correct` for the lanes."""
-    new_rotation = _matmul3(_so3_exp(tuple(gains.R * c for c in r_update)), rotation)
+    new_rotation = matmul3(so3_exp(tuple(gains.R * c for c in r_update)), rotation)
     new_position = tuple(p + gains.p * u for p, u in zip(position, p_update, strict=True))
-    r_body = _rotate_transposed(rotation, r_update)
-    p_body = _rotate_transposed(rotation, p_update)
+    r_body = rotate_transposed(rotation, r_update)
+    p_body = rotate_transposed(rotation, p_update)
     new_twist = tuple(
         t + u
         for t, u in zip(
@@ -699,173 +512,60 @@ def _correct(
     return new_rotation, new_position, new_twist, new_wrench, new_size
 
 
-# --------------------------------------------------------------------------- errors
+# --------------------------------------------------------------------------- constants
 
 
-def _combine(coefficients, values):
-    """sum_k c_k values_k for concrete c, in order, exact zeros dropped, +-1 as signs."""
-    total = _Z
-    for c, value in zip(coefficients, values, strict=True):
-        if c == 0:
-            continue
-        if c == 1:
-            total = _add(total, value)
-        elif c == -1:
-            total = _sub(total, value)
-        else:
-            total = _add(total, np.asarray(c, coefficients.dtype)[()] * value)
-    return _dense(total, values[0])
+class Constant:
+    """A concrete array passed to `jit` as a static argument, hashed and compared by value,
+    so that the traced function sees a constant: this module bakes a concrete target mesh and
+    symmetry group into its code (zero terms dropped), which a traced one cannot be."""
+
+    def __init__(self, array):
+        self.array = np.asarray(array)
+        self._key = (self.array.dtype.str, self.array.shape, self.array.tobytes())
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, Constant) and self._key == other._key
 
 
-def _group_best(terms):
-    """cos and squared 2 sin of each group element g (from its trace and vee terms), the
-    largest cos and, among the elements that reach it, the smallest squared sine."""
-    G = len(terms) // 4
-    cos = [0.5 * (terms[g] - 1.0) for g in range(G)]
-    squared = [
-        terms[G + g] * terms[G + g]
-        + terms[2 * G + g] * terms[2 * G + g]
-        + terms[3 * G + g] * terms[3 * G + g]
-        for g in range(G)
-    ]
-    # Unrolled max / min over the group: a reduction whose operand holds another
-    # reduction (the max inside the min's mask) is re-evaluated per element by XLA:CPU.
-    best_cos = cos[0]
-    for value in cos[1:]:
-        best_cos = jnp.maximum(best_cos, value)
-    # min over g of 0.5 sqrt(sq_g) is 0.5 sqrt(min sq_g) (sqrt is monotonic).
-    best_sq = jnp.where(cos[0] == best_cos, squared[0], jnp.inf)
-    for value, sq in zip(cos[1:], squared[1:], strict=True):
-        best_sq = jnp.minimum(best_sq, jnp.where(value == best_cos, sq, jnp.inf))
-    return cos, squared, best_cos, best_sq
+def constants(scenario):
+    """The observer's target mesh (vertices (V, 3), triangles (T, 3)) and the symmetry group
+    (G, 3, 3) of `scenario`, concrete arrays, as `Constant`s: pass them to a jitted function
+    as a static argument and put them back with `with_constants` inside it."""
+    target = scenario.observer.target
+    return tuple(Constant(x) for x in (target.vertices, target.triangles, scenario.symmetry))
 
 
-def _half_sqrt(squared):
-    positive = squared > 0
-    return 0.5 * jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
-
-
-@jax.custom_jvp
-def _group_angle(*terms):
-    """`metrics.orientation_error` from the (trace, vee_x, vee_y, vee_z) terms of each group
-    element (4G arrays, in that order by kind): atan2 of the nearest element's sine and
-    cosine."""
-    _, _, best_cos, best_sq = _group_best(terms)
-    return jnp.arctan2(_half_sqrt(best_sq), best_cos)
-
-
-@_group_angle.defjvp
-def _group_angle_jvp(primals, tangents):
-    # The derivative of the nearest element's angle (the min / max chains pass the
-    # gradient to it), written without the chains: differentiating through them
-    # made the backward pass of the observer take minutes to compile.
-    terms, dterms = primals, tangents
-    G = len(terms) // 4
-    cos, squared, best_cos, best_sq = _group_best(terms)
-    best_cos, best_sq = _store(best_cos, best_sq)
-    angle = jnp.arctan2(_half_sqrt(best_sq), best_cos)
-    # The nearest element (the first to reach both) and the derivative of the angle with
-    # respect to its terms, stored: the tangent reads them for every term.
-    index = jnp.full(best_cos.shape, -1.0, best_cos.dtype)
-    for g in reversed(range(G)):
-        reached = (cos[g] == best_cos) & (squared[g] == best_sq)
-        index = jnp.where(reached, jnp.asarray(g, best_cos.dtype), index)
-    chosen = [index == g for g in range(G)]
-
-    def pick(values):
-        # A flat sum (exactly one term is nonzero), not a chain of selects: its transpose
-        # is one select per element.
-        total = jnp.where(chosen[0], values[0], 0.0)
-        for c, v in zip(chosen[1:], values[1:], strict=True):
-            total = total + jnp.where(c, v, 0.0)
-        return total
-
-    v = [pick(terms[k * G : (k + 1) * G]) for k in (1, 2, 3)]
-    # angle = atan2(sin, cos), cos = (trace - 1) / 2, sin = |v| / 2.
-    sin = _half_sqrt(best_sq)
-    radius = best_cos * best_cos + sin * sin
-    nonzero = radius > 0
-    inverse = jnp.where(nonzero, 1 / jnp.where(nonzero, radius, 1), 0)
-    positive = sin > 0
-    along = jnp.where(positive, best_cos * inverse / jnp.where(positive, 4 * sin, 1), 0)
-    index, *coefficients = _store(index, -0.5 * sin * inverse, *(along * c for c in v))
-    chosen = [index == g for g in range(G)]
-    dangle = coefficients[0] * pick(dterms[:G])
-    for k in (1, 2, 3):
-        dangle = dangle + coefficients[k] * pick(dterms[k * G : (k + 1) * G])
-    return angle, dangle
-
-
-class _Metric:
-    """`simulate._errors` for the lanes: orientation modulo the symmetry group (one
-    (4G, 9) @ (9, B) product, `metrics._symmetry_coefficients`), position, relative size."""
-
-    def __init__(self, scenario, dtype):
-        symmetry = scenario.symmetry
-        self.n_group = int(symmetry.shape[0])
-        self.concrete = not isinstance(symmetry, jax.core.Tracer)
-        if self.concrete:
-            with jax.ensure_compile_time_eval():
-                group = jnp.asarray(np.asarray(symmetry), dtype=dtype)
-                coefficients = np.asarray(metrics._symmetry_coefficients(group))
-        else:
-            coefficients = metrics._symmetry_coefficients(jnp.asarray(symmetry, dtype=dtype))
-        self.coefficients = coefficients.reshape(9, -1).T  # (4G, 9)
-        self.true_size = scenario.true_size
-
-    def __call__(self, rotation, position, size, truth):
-        """rotation (9), position (3): terms of (B,) arrays; truth (12, B): the true
-        rotation entries row-major, then the position."""
-        true_rotation = [truth[k] for k in range(9)]
-        rel = _matmul3(
-            tuple(true_rotation[3 * j + i] for i in range(3) for j in range(3)), rotation
-        )
-        # Its cotangent is stored in the backward pass (else recomputed into every
-        # consumer: minutes of compilation).
-        rel = _store_cotangents(*rel)
-        if self.concrete:
-            # Each term is a signed sum of a few entries of rel (a signed permutation
-            # group): unrolled, zero coefficients dropped. (XLA rewrites a product with a
-            # constant matrix into elementwise code that recomputes rel for every term.)
-            terms = [_combine(row, rel) for row in self.coefficients]
-        else:
-            matrix = jnp.matmul(self.coefficients, jnp.stack(rel))  # (4G, B)
-            terms = [matrix[k] for k in range(matrix.shape[0])]
-        orientation = _group_angle(*terms)
-        difference = [position[k] - truth[9 + k] for k in range(3)]
-        squared = difference[0] * difference[0] + difference[1] * difference[1]
-        squared = squared + difference[2] * difference[2]
-        positive = squared > 0
-        distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
-        return orientation, distance, metrics.size_error(size, self.true_size)
+def with_constants(scenario, constants):
+    """The scenario with the observer's target mesh and symmetry group replaced by the
+    concrete arrays of `constants` (`Constant`s: static arguments of the caller's jit)."""
+    return eqx.tree_at(
+        lambda s: (s.observer.target.vertices, s.observer.target.triangles, s.symmetry),
+        scenario,
+        tuple(constant.array for constant in constants),
+    )
 
 
 # --------------------------------------------------------------------------- the run
 
 
 def batch_inputs(
-    scenario: simulate.Scenario,
-    truth: simulate.GroundTruth,
+    scenario: Scenario,
+    truth: GroundTruth,
     measured,
     is_target,
     max_updates: int,
 ) -> tuple[obs.UpdateInputs, Int[Array, " B"]]:
     """The (B, K) `UpdateInputs` and the (B,) update counts of a batch of measured ranges
-    and target flags (B, n), exactly as `simulate._observe` gathers them per member."""
+    and target flags (B, n), as `engine.run_member` gathers them per member
+    (`engine.gather_updates`)."""
 
     def one(member_measured, member_is_target):
-        count = jnp.sum(member_is_target)
-        (update_steps,) = jnp.nonzero(member_is_target, size=max_updates, fill_value=0)
-        active = jnp.arange(max_updates) < count
-        inputs = obs.gather_inputs(
-            update_steps.astype(jnp.int32),
-            active,
-            truth.origins,
-            truth.directions,
-            member_measured,
-            member_is_target,
-            truth.in_view,
-            scenario.observer.n_scans,
+        _, _, count, inputs = gather_updates(
+            truth, member_measured, member_is_target, max_updates, scenario.observer.n_scans
         )
         return inputs, count
 
@@ -873,15 +573,15 @@ def batch_inputs(
 
 
 def observe_summary(
-    scenario: simulate.Scenario,
+    scenario: Scenario,
     gains: obs.Gains,
-    truth: simulate.GroundTruth,
+    truth: GroundTruth,
     inputs: obs.UpdateInputs,
     count,
-    initial_errors: simulate.InitialError,
+    initial_errors: InitialError,
     *,
     batched_gains: bool = False,
-) -> simulate.Summary:
+) -> Summary:
     """The summary of `observe` (the same arguments); see there."""
     summary, _ = observe(
         scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
@@ -890,29 +590,29 @@ def observe_summary(
 
 
 def observe(
-    scenario: simulate.Scenario,
+    scenario: Scenario,
     gains: obs.Gains,
-    truth: simulate.GroundTruth,
+    truth: GroundTruth,
     inputs: obs.UpdateInputs,
     count,
-    initial_errors: simulate.InitialError,
+    initial_errors: InitialError,
     *,
     batched_gains: bool = False,
-) -> tuple[simulate.Summary, obs.ObserverState]:
+) -> tuple[Summary, obs.ObserverState]:
     """The summary and final state of the thesis observer for a batch of B members,
     batch-last.
 
     Arguments:
         scenario: the common Scenario (its observer config must pass `supports`).
         gains: `observer.Gains` of scalars, or of (B,) leaves with `batched_gains`.
-        truth: the shared `simulate.GroundTruth`.
+        truth: the shared `GroundTruth`.
         inputs: `observer.UpdateInputs` with leading axes (B, K) (`batch_inputs`, or
             `jax.vmap` of `observer.gather_inputs`), window None.
         count: (B,) the number of active updates of each member.
-        initial_errors: `simulate.InitialError` with leading axis B.
+        initial_errors: `InitialError` with leading axis B.
     Returns:
-        (`simulate.Summary`, `observer.ObserverState`) with leading axis B: what
-        `simulate._observe_batch(..., save="summary")` returns for the same members as
+        (`Summary`, `observer.ObserverState`) with leading axis B: what
+        the vmap path (`engine.run_member`, save="summary") returns for the same members as
         `SimResult.summary` and `SimResult.final` (the state after the last update, at
         its own step). The formulas and their order of
         evaluation are those of the vmap path, but XLA rounds the two programs differently
@@ -929,7 +629,7 @@ def observe(
     # Checked first: an unsupported configuration is refused before any work.
     _check_supported(scenario.observer, inputs)
     carry = initial_carry(scenario, truth.target_pose[0], initial_errors)
-    table = _pose_table(truth.target_pose)
+    table = pose_table(truth.target_pose)
     carry = run_updates(scenario, gains, carry, inputs, table, 0, batched_gains=batched_gains)
     max_updates = inputs.step.shape[1]
     return finish(
@@ -954,9 +654,9 @@ def _check_supported(config: obs.ObserverConfig, inputs: obs.UpdateInputs) -> No
         raise ValueError("lanes.observe_summary: inputs.window must be None")
 
 
-def _pose_table(poses: Float[Array, "m 4 4"]) -> Float[Array, "12 m"]:
-    """True poses (m, 4, 4) as the (12, m) table the scan body reads: the rotation entries
-    row-major, then the position."""
+def pose_table(poses: Float[Array, "m 4 4"]) -> Float[Array, "12 m"]:
+    """True poses (m, 4, 4) as the (12, m) table `run_updates` reads: the rotation entries
+    row-major, then the position (m)."""
     m = poses.shape[0]
     return jnp.concatenate([poses[:, :3, :3].reshape(m, 9), poses[:, :3, 3]], axis=1).T
 
@@ -964,23 +664,23 @@ def _pose_table(poses: Float[Array, "m 4 4"]) -> Float[Array, "12 m"]:
 def _initial(scenario, error, true_pose0):
     """One member's initial estimate, size and errors (the vmap path's own functions)."""
     member = _with_initial_error(scenario, error)
-    estimate0, size0 = simulate.initial_estimate(member)
+    estimate0, size0 = initial_estimate(member)
     size0 = jnp.asarray(size0, dtype=estimate0.S.dtype)
-    errors0 = simulate._errors_at(scenario, true_pose0, estimate0.S, size0)
+    errors0 = errors_at(scenario, true_pose0, estimate0.S, size0)
     return estimate0, size0, errors0
 
 
-def initial_carry(scenario: simulate.Scenario, true_pose0: Float[Array, "4 4"], initial_errors):
+def initial_carry(scenario: Scenario, true_pose0: Float[Array, "4 4"], initial_errors):
     """The scan's carry before the first update, for a batch of B members.
 
     Arguments:
         scenario: the common Scenario.
         true_pose0: (4, 4) the target's true pose at step 0.
-        initial_errors: `simulate.InitialError` with leading axis B.
+        initial_errors: `InitialError` with leading axis B.
     Returns:
         (state, accumulator): the estimate as (B,) rows (9 rotation entries row-major, 3
         position, 6 twist, 6 wrench), size (B,) and step (B,) int32; the accumulator
-        `simulate._Accumulator` with (B,) leaves.
+        `summary.Accumulator` with (B,) leaves.
     """
     estimate0, size0, errors0 = jax.vmap(lambda e: _initial(scenario, e, true_pose0))(
         initial_errors
@@ -996,20 +696,12 @@ def initial_carry(scenario: simulate.Scenario, true_pose0: Float[Array, "4 4"], 
         size0,
         jnp.zeros((batch,), jnp.int32),
     )
-    zeros = jax.tree.map(jnp.zeros_like, errors0)
-    acc0 = simulate._Accumulator(
-        time=jnp.zeros((batch,), dtype),
-        errors=errors0,
-        band=jax.tree.map(lambda e: 0.05 * jnp.abs(e), errors0),
-        integral=zeros,
-        settled_since=zeros,
-        outside=jax.tree.map(lambda e: jnp.zeros(e.shape, bool), errors0),
-    )
+    acc0 = start_accumulator(errors0, jnp.zeros((batch,), dtype))
     return state0, acc0
 
 
 def run_updates(
-    scenario: simulate.Scenario,
+    scenario: Scenario,
     gains: obs.Gains,
     carry,
     inputs: obs.UpdateInputs,
@@ -1022,7 +714,7 @@ def run_updates(
     the carry a previous call returned: a run can be cut into time segments).
 
     Arguments:
-        pose_table: (12, m) the true poses (`_pose_table`) at global steps
+        pose_table: (12, m) the true poses (`pose_table`) at global steps
             table_first_step ... table_first_step + m - 1; an update at step ii reads the
             entries at min(ii, n - 1) and min(ii + 1, n - 1), which must lie in the table.
         table_first_step: int32 scalar (may be traced).
@@ -1056,8 +748,8 @@ def run_updates(
         return table[:, jnp.clip(jnp.clip(step, 0, n - 1) - table_first_step, 0, last_entry)]
 
     target = _Target(config.target)
-    eps, min_range = raycast_lib._resolve_tolerances(dtype, None, None)
-    metric = _Metric(scenario, dtype)
+    eps, min_range = raycast_lib.default_tolerances(dtype)
+    metric = Metric(scenario, dtype)
     bias_model = config.bias_model
 
     def body(carry, x):
@@ -1065,11 +757,11 @@ def run_updates(
         rotation, position, twist, wrench, size, step = state
         # Stored: a slice of the scan's inputs (a dynamic slice) fused into a computation
         # stops XLA:CPU from vectorising it (the ray cast ran 2x slower).
-        u_step, active, origins, directions, measured, in_view = _store(*x)
+        u_step, active, origins, directions, measured, in_view = store(*x)
         # obs.estimate: X[ii] from X[state.step].
         gap = (u_step - step).astype(dtype)
-        rotation1, position1, twist1, wrench1 = _store_state(
-            *_propagate(rotation, position, twist, wrench, gap, dt)
+        rotation1, position1, twist1, wrench1 = store_state(
+            *propagate(rotation, position, twist, wrench, gap, dt)
         )
         # obs.predict_hits against X[ii].
         ray = _body_rays(rotation1, position1, origins, directions)
@@ -1083,8 +775,8 @@ def run_updates(
             )
         if bias_model is not None:
             measured = obs.compensate_bias(measured, incidence, bias_model)
-        rotation2, position2, twist2, wrench2 = _store_state(
-            *_propagate(rotation1, position1, twist1, wrench1, jnp.asarray(1, dtype), dt)
+        rotation2, position2, twist2, wrench2 = store_state(
+            *propagate(rotation1, position1, twist1, wrench1, jnp.asarray(1, dtype), dt)
         )
         vectors = _update_vectors(size, origins, directions, measured, in_view, predicted, config)
         new = _correct(rotation2, position2, twist2, wrench2, size, *vectors, config, gains)
@@ -1092,9 +784,9 @@ def run_updates(
         before = metric(rotation1, position1, size, true_pose(u_step))
         after = metric(new_state[0], new_state[1], new_state[4], true_pose(new_state[5]))
         # Stored once: the accumulator reads each error several times.
-        samples = _store(*before, *after)
-        sampled = simulate._accumulate(acc, u_step * dt, _errors(samples[:3]))
-        sampled = simulate._accumulate(sampled, new_state[5] * dt, _errors(samples[3:]))
+        samples = store(*before, *after)
+        sampled = accumulate(acc, u_step * dt, _errors(samples[:3]))
+        sampled = accumulate(sampled, new_state[5] * dt, _errors(samples[3:]))
         acc = jax.tree.map(lambda a, b: jnp.where(active, a, b), sampled, acc)
         return (new_state, acc), None
 
@@ -1103,18 +795,18 @@ def run_updates(
 
 
 def finish(
-    scenario: simulate.Scenario,
+    scenario: Scenario,
     carry,
     initial_errors,
     final_true_pose: Float[Array, "4 4"],
     count,
     overflow,
-) -> tuple[simulate.Summary, obs.ObserverState]:
+) -> tuple[Summary, obs.ObserverState]:
     """The summary and final state of a run from the carry after its last update.
 
     Arguments:
         carry: `run_updates`' carry after the run's last update.
-        initial_errors: the `simulate.InitialError` (leading axis B) the run started from.
+        initial_errors: the `InitialError` (leading axis B) the run started from.
         final_true_pose: (4, 4) the target's true pose at the last step, n - 1.
         count: (B,) the number of updates; overflow: (B,) whether some were dropped.
     """
@@ -1133,43 +825,28 @@ def finish(
 
     def at_end(state, size, step):
         end = obs.propagate(state, jnp.maximum(step, n - 1) - step, dt)
-        return simulate._errors_at(scenario, final_true_pose, end.S, size)
+        return errors_at(scenario, final_true_pose, end.S, size)
 
     final_errors = jax.vmap(at_end)(final_state, size, step)
-    acc = simulate._accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
+    acc = accumulate(acc, jnp.asarray((n - 1) * dt, dtype), final_errors)
     duration = max(n - 1, 1) * dt
 
     # The final ObserverState as the vmap path's: with predictions "current" the history
     # slots keep the initial estimate (`observer.init_state`).
     def final_of(error, estimate, size, step):
         member = _with_initial_error(scenario, error)
-        estimate0, size0 = simulate.initial_estimate(member)
+        estimate0, size0 = initial_estimate(member)
         size0 = jnp.asarray(size0, dtype=dtype)
         state = obs.init_state(estimate0, size0, config)
         return eqx.tree_at(lambda s: (s.estimate, s.size, s.step), state, (estimate, size, step))
 
     final = jax.vmap(final_of)(initial_errors, final_state, size, step)
-    summary = simulate.Summary(
-        final_orientation_error=final_errors.orientation,
-        final_position_error=final_errors.position,
-        final_size_error=final_errors.size,
-        mean_orientation_error=acc.integral.orientation / duration,
-        mean_position_error=acc.integral.position / duration,
-        mean_size_error=acc.integral.size / duration,
-        settling_orientation=jnp.where(
-            acc.outside.orientation, jnp.inf, acc.settled_since.orientation
-        ),
-        settling_position=jnp.where(acc.outside.position, jnp.inf, acc.settled_since.position),
-        settling_size=jnp.where(acc.outside.size, jnp.inf, acc.settled_since.size),
-        n_updates=count,
-        update_overflow=overflow,
-    )
-    return summary, final
+    return summarize(acc, final_errors, duration, count, overflow), final
 
 
 def _errors(rows):
     orientation, position, size = rows
-    return simulate._Errors(orientation=orientation, position=position, size=size)
+    return Errors(orientation=orientation, position=position, size=size)
 
 
 def _with_initial_error(scenario, error):

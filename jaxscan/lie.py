@@ -38,6 +38,7 @@ __all__ = [
     "quat_to_matrix",
     "quat_to_rotvec",
     "rotvec_to_quat",
+    "se3_coefficients",
     "se3_exp",
     "se3_hat",
     "se3_log",
@@ -397,12 +398,13 @@ def so3_log(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
 # --------------------------------------------------------------------------- SE(3)
 
 
-def _se3_coefficients(theta_sq: Array) -> tuple[Array, Array, Array]:
+def se3_coefficients(theta_sq: Array) -> tuple[Array, Array, Array]:
     """(B, C, D) of V = I + B W + C W^2 and V^-1 = I - W/2 + D W^2, W = hat(omega).
 
     B = (1 - cos t)/t^2, C = (t - sin t)/t^3, D = (1 - (t/2) cot(t/2))/t^2 with t = |omega|;
     Taylor series below `_SE3_TAYLOR_THETA_SQ` with the double-`where`. D is used only for
-    t <= pi (the output of `so3_log`), where cot(t/2) is finite.
+    t <= pi (the output of `so3_log`), where cot(t/2) is finite. `theta_sq`: (...) squared
+    rotation angles, rad^2; each coefficient has its shape. Shared with `jaxscan.lanes`.
     """
     small = theta_sq < _SE3_TAYLOR_THETA_SQ
     ts = jnp.where(small, jnp.ones_like(theta_sq), theta_sq)
@@ -439,7 +441,7 @@ def se3_exp(xi: Float[ArrayLike, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
     xi = _as_float(xi, "xi", (6,))
     omega, v = xi[..., :3], xi[..., 3:]
     W = hat(omega)
-    b, c, _ = _se3_coefficients(jnp.sum(jnp.square(omega), axis=-1))
+    b, c, _ = se3_coefficients(jnp.sum(jnp.square(omega), axis=-1))
     Wv = _matvec(W, v)
     p = v + b[..., None] * Wv + c[..., None] * _matvec(W, Wv)
     return make_pose(so3_exp(omega), p)
@@ -461,7 +463,7 @@ def se3_log(X: Float[ArrayLike, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
     omega = so3_log(X[..., :3, :3])
     p = X[..., :3, 3]
     W = hat(omega)
-    _, _, d = _se3_coefficients(jnp.sum(jnp.square(omega), axis=-1))
+    _, _, d = se3_coefficients(jnp.sum(jnp.square(omega), axis=-1))
     Wp = _matvec(W, p)
     v = p - 0.5 * Wp + d[..., None] * _matvec(W, Wp)
     return jnp.concatenate([omega, v], axis=-1)

@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 __all__ = [
     "CUBE_POINTS",
@@ -39,6 +39,8 @@ __all__ = [
     "box",
     "concatenate",
     "cube",
+    "edge_neighbours",
+    "is_convex",
     "load",
     "scale",
     "tetrahedron",
@@ -515,3 +517,32 @@ def thesis_scene(
     pose = np.eye(4)
     pose[:3, 3] = position
     return Scene((tgt, room), target_pose=jnp.asarray(pose, tgt.vertices.dtype))
+
+
+def edge_neighbours(triangles: Int[Array, "T 3"]) -> tuple[Int[Array, "T 3"], Bool[Array, "T 3"]]:
+    """For edge k of each triangle (the edge opposite its vertex k) of (T, 3) vertex indices,
+    the other triangle that shares it (T, 3) (any index where none does) and whether one
+    does (T, 3). `raycast.soft_hits` walks silhouettes with it."""
+    first = triangles[:, jnp.array([1, 0, 0])]
+    second = triangles[:, jnp.array([2, 2, 1])]
+    low, high = jnp.minimum(first, second), jnp.maximum(first, second)
+    n = triangles.shape[0]
+    same = (low[:, :, None, None] == low[None, None]) & (high[:, :, None, None] == high[None, None])
+    other = jnp.arange(n)[:, None, None, None] != jnp.arange(n)[None, None, :, None]
+    match = (same & other).reshape(n, 3, n * 3)
+    return jnp.argmax(match, axis=-1) // 3, jnp.any(match, axis=-1)
+
+
+def is_convex(vertices: Float[ArrayLike, "V 3"], triangles: Int[ArrayLike, "T 3"]) -> bool:
+    """Whether every triangle's plane has all vertices on one side (a convex mesh), to a
+    tolerance of 1e-9 of the mesh's extent. Host-side (concrete arrays)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    extent = float(np.max(np.ptp(v, axis=0))) if v.size else 0.0
+    normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    lengths = np.linalg.norm(normals, axis=1)
+    keep = lengths > 0
+    normals = normals[keep] / lengths[keep, None]
+    side = np.einsum("tk,vk->tv", normals, v) - np.sum(normals * v[t[keep, 0]], axis=1)[:, None]
+    tol = 1e-9 * max(extent, 1e-300)
+    return bool(np.all((side <= tol).all(axis=1) | (side >= -tol).all(axis=1)))

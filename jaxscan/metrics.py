@@ -25,6 +25,7 @@ __all__ = [
     "settled_mask",
     "settling_time",
     "size_error",
+    "symmetry_coefficients",
     "tetrahedron_rotations",
     "within_band",
 ]
@@ -145,7 +146,7 @@ def orientation_error(
     # (cos = (tr - 1) / 2, sin >= 0), so the nearest element is the one of largest trace
     # (among exact ties the smallest sine), and a single atan2 gives its angle: XLA's atan2
     # is a scalar library call, 24 of them cost more than the rest of the metric.
-    coefficients = _symmetry_coefficients(group)
+    coefficients = symmetry_coefficients(group)
     terms = rel.reshape(*rel.shape[:-2], 9) @ coefficients.reshape(9, -1)
     terms = terms.reshape(*rel.shape[:-2], 4, group.shape[0])
     trace, vx, vy, vz = (terms[..., k, :] for k in range(4))
@@ -156,9 +157,11 @@ def orientation_error(
     return jnp.arctan2(best_sin, best_cos)
 
 
-def _symmetry_coefficients(group: Float[Array, "G 3 3"]) -> Float[Array, "3 3 4 G"]:
-    """C with sum_ij rel_ij C[i, j, :, g] = (trace, vee_x, vee_y, vee_z) of (rel g - (rel g)^T)
-    (the vee without the factor 1/2): (rel g)_ab = sum_k rel_ak g_kb."""
+def symmetry_coefficients(group: Float[Array, "G 3 3"]) -> Float[Array, "3 3 4 G"]:
+    """C (3, 3, 4, G) with sum_ij rel_ij C[i, j, :, g] = (trace, vee_x, vee_y, vee_z) of
+    (rel g - (rel g)^T) (the vee without the factor 1/2): (rel g)_ab = sum_k rel_ak g_kb,
+    for a (G, 3, 3) symmetry group. `orientation_error` reduces over it; `jaxscan.lanes`
+    unrolls the same coefficients batch-last."""
     eye = jnp.eye(3, dtype=group.dtype)
     # d(rel g)_ab / d rel_ij = delta_ai g_jb: (i, j, a, b, G).
     d = eye[:, None, :, None, None] * jnp.moveaxis(group, 0, -1)[None, :, None, :, :]

@@ -37,6 +37,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 __all__ = [
     "NoiseModel",
     "fit",
+    "float_dtype",
     "from_dict",
     "PRESETS",
     "hokuyo_ubg04lx",
@@ -48,6 +49,7 @@ __all__ = [
     "std",
     "surface_walk",
     "to_dict",
+    "valid",
 ]
 
 # Highest total degree i + j of the two polynomials; the tables are (DEGREE+1, DEGREE+1).
@@ -285,7 +287,10 @@ def preset(name: str, **kwargs: Any) -> NoiseModel:
     return PRESETS[name](**kwargs)
 
 
-def _float_dtype(*xs: ArrayLike) -> jnp.dtype:
+def float_dtype(*xs: ArrayLike) -> jnp.dtype:
+    """The dtype the noise of `xs` is computed in: their result type, or the default float
+    type where that is not a floating type (integer ranges). Shared with `jaxscan.gated`,
+    which must draw in the same dtype to reproduce `sample` bit for bit."""
     dtype = jnp.result_type(*xs)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
@@ -317,7 +322,7 @@ def mean(
     Returns:
         mu in m, broadcast shape, dtype of the inputs (float32 stays float32).
     """
-    dtype = _float_dtype(r, theta)
+    dtype = float_dtype(r, theta)
     r = jnp.asarray(r, dtype)
     theta = jnp.asarray(theta, dtype)
     return _polyval2(model.a.astype(dtype), r, theta)
@@ -339,7 +344,7 @@ def std(
     Returns:
         sigma >= 0 in m, broadcast shape, dtype of the inputs.
     """
-    dtype = _float_dtype(r, theta)
+    dtype = float_dtype(r, theta)
     r = jnp.asarray(r, dtype)
     theta = jnp.asarray(theta, dtype)
     floor = model.sigma_floor.astype(dtype)
@@ -430,7 +435,7 @@ def sample(
         value is outside [r_min, r_max]. Gradients with respect to the inputs are finite
         everywhere (NaN inputs are replaced before the polynomials are evaluated).
     """
-    dtype = _float_dtype(ranges, incidence)
+    dtype = float_dtype(ranges, incidence)
     r, theta = jnp.broadcast_arrays(jnp.asarray(ranges, dtype), jnp.asarray(incidence, dtype))
     finite = jnp.isfinite(r) & jnp.isfinite(theta)
     # Double-where: evaluate the polynomials on harmless values where the input is missing, so
@@ -446,16 +451,20 @@ def sample(
         measured = measured + surface_walk(
             key_walk, r.shape, model.walk_step, dtype=dtype, restart=restart
         )
-    return jnp.where(_valid(model, finite, r_safe, theta_safe, measured), measured, jnp.nan)
+    return jnp.where(valid(model, finite, r_safe, theta_safe, measured), measured, jnp.nan)
 
 
-def _valid(
+def valid(
     model: NoiseModel,
     finite: Bool[Array, "*b"],
     r: Float[Array, "*b"],
     theta: Float[Array, "*b"],
     measured: Float[Array, "*b"],
 ) -> Bool[Array, "*b"]:
+    """Whether a sampled range is kept (`sample`): a finite true range, outside the drop-out
+    region (incidence theta > dropout_incidence, rad, and true range r > dropout_range, m)
+    and a measured value (m) in [r_min, r_max]. Arrays broadcast together; compared in
+    `measured`'s dtype. Shared with `jaxscan.gated`, which applies the same rule."""
     dtype = measured.dtype
     dropout = (theta > model.dropout_incidence.astype(dtype)) & (
         r > model.dropout_range.astype(dtype)

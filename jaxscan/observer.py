@@ -63,7 +63,10 @@ from jaxscan.mesh import Mesh
 from jaxscan.noise import NoiseModel
 from jaxscan.raycast import is_convex, raycast, soft_hits
 
-_EPS = 1e-12
+# Norms at or below this count as zero (`_safe_norm`); public for the batch-last copy of
+# the update (`jaxscan.lanes`), which must use the same threshold.
+EPS = 1e-12
+_EPS = EPS  # the name this module's own code uses
 
 
 def _as_float(x) -> Array:
@@ -235,11 +238,15 @@ def default_window_size(variant: str = "thesis") -> int:
     return getattr(_variant_module(variant), "DEFAULT_WINDOW", 0)
 
 
-def _variant_module(variant: str):
-    """The module implementing a non-thesis variant (imported lazily: they import this one)."""
+def variant_module(variant: str):
+    """The module implementing a non-thesis variant, e.g. `jaxscan.robust` for "robust"
+    (imported lazily: the variants import this one)."""
     import importlib
 
     return importlib.import_module(f"jaxscan.{variant}")
+
+
+_variant_module = variant_module  # the name this module's own code uses
 
 
 class ObserverState(eqx.Module):

@@ -37,7 +37,7 @@ Implementation (measured on the 2-core benchmark machine; see benchmarks/bench_r
   kernel with several outputs, or one read by several consumers, ran once per output or
   consumer (up to 100x slower, 10 s compiles).
 - Everything else is cheap elementwise work on (s, index): range, point, normal (one gather
-  from the (T, 3) normals) and incidence (a vectorisable atan, `_atan_unit`: XLA's atan2 is
+  from the (T, 3) normals) and incidence (a vectorisable atan, `atan.angle`: XLA's atan2 is
   a scalar library call that cost more than the whole cast).
 - A batch of rays is cast as (blocks, `_RAY_BLOCK`) rows, the last block filled with
   copies of the last ray where that adds at most 1/8 of the rays, and the results are cut
@@ -69,7 +69,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from jaxscan.mesh import Mesh, Scene, concatenate
+from jaxscan.atan import angle
+from jaxscan.mesh import Mesh, Scene, concatenate, edge_neighbours
+from jaxscan.mesh import is_convex as is_convex  # re-exported: observer imports it here
 
 __all__ = [
     "Hits",
@@ -425,51 +427,6 @@ def _check_mesh_arrays(vertices, triangles, what):
             raise ValueError(f"{what} vertices must be finite, got NaN or inf")
 
 
-# Cephes' atan (Moshier): rational P(z)/Q(z), z = x^2, on |x| <= 0.66, relative error about
-# 1e-16 in float64. Written out because XLA's CPU atan2 is a scalar library call (about 17 ns
-# an element here, more than the whole 24-triangle cast); this form vectorises.
-_ATAN_P = (
-    -8.750608600031904122785e-1,
-    -1.615753718733365076637e1,
-    -7.500855792314704667340e1,
-    -1.228866684490136173410e2,
-    -6.485021904942025371773e1,
-)
-_ATAN_Q = (
-    2.485846490142306297962e1,
-    1.650270098316988542046e2,
-    4.328810604912902668951e2,
-    4.853903996359136964868e2,
-    1.945506571482613964425e2,
-)
-
-
-def _atan_unit(x: Float[Array, "*batch"]) -> Float[Array, "*batch"]:
-    """arctan(x) for x in [0, 1], branch-free (vectorisable) and differentiable."""
-    big = x > 0.66
-    # atan(x) = pi/4 + atan((x - 1) / (x + 1)) brings (0.66, 1] into (-0.21, 0].
-    y = jnp.where(big, (x - 1) / (x + 1), x)
-    z = y * y
-    p = jnp.asarray(_ATAN_P[0], x.dtype)
-    for c in _ATAN_P[1:]:
-        p = p * z + c
-    q = z + _ATAN_Q[0]
-    for c in _ATAN_Q[1:]:
-        q = q * z + c
-    r = y + y * (z * p / q)
-    return jnp.where(big, r + np.pi / 4, r)
-
-
-def _angle(sin: Float[Array, "*batch"], cos: Float[Array, "*batch"]) -> Float[Array, "*batch"]:
-    """atan2(sin, cos) for sin, cos >= 0, i.e. an angle in [0, pi/2]."""
-    swap = sin > cos
-    hi = jnp.where(swap, sin, cos)
-    lo = jnp.where(swap, cos, sin)
-    # Double where: 0 / 0 (both zero, only for masked rays) must not reach the graph.
-    t = _atan_unit(lo / jnp.where(hi > 0, hi, 1))
-    return jnp.where(swap, np.pi / 2 - t, t)
-
-
 def _resolve_tolerances(dtype, eps, min_range):
     d_eps, d_min = default_tolerances(dtype)
     eps = d_eps if eps is None else eps
@@ -544,7 +501,7 @@ def _finish(o, d_unit, s, index, n_sel):
     cx, cy, cz = dy * nz - dz * ny, dz * nx - dx * nz, dx * ny - dy * nx
     sin_sq = cx * cx + cy * cy + cz * cz
     sin = jnp.where(sin_sq > 0, jnp.sqrt(jnp.where(sin_sq > 0, sin_sq, 1)), 0)
-    incidence = _angle(sin, jnp.abs(cos))  # line 37-38: min(theta, pi - theta)
+    incidence = angle(sin, jnp.abs(cos))  # line 37-38: min(theta, pi - theta)
     flip = jnp.where(cos > 0, -1, 1).astype(dtype)  # face the ray's origin
     hit3 = hit[..., None]
     return dict(
@@ -849,7 +806,7 @@ def soft_hits(
     _check_mesh_arrays(v, triangles, "soft_hits")
     eps, min_range = _resolve_tolerances(dtype, eps, min_range)
     triangles = jnp.asarray(triangles).astype(jnp.int32)
-    neighbour, shared = _edge_neighbours(triangles)
+    neighbour, shared = edge_neighbours(triangles)
     ray, _ = _unit_rays(o, d, batch_shape)
     # (*batch, 1) ray components against (T,) triangle components: (*batch, T) arrays.
     ox, oy, oz, dx, dy, dz = (c[..., None] for c in ray)
@@ -925,31 +882,3 @@ def smooth_step(x: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
     t = (x + 1) / 2 between (1/2 at 0): a smooth, compactly supported step."""
     t = jnp.clip((jnp.asarray(x) + 1) / 2, 0, 1)
     return t * t * t * (t * (6 * t - 15) + 10)
-
-
-def _edge_neighbours(triangles: Int[Array, "T 3"]) -> tuple[Int[Array, "T 3"], Bool[Array, "T 3"]]:
-    """For edge k of each triangle (the edge opposite its vertex k), the other triangle that
-    shares it (any index where none does) and whether one does."""
-    first = triangles[:, jnp.array([1, 0, 0])]
-    second = triangles[:, jnp.array([2, 2, 1])]
-    low, high = jnp.minimum(first, second), jnp.maximum(first, second)
-    n = triangles.shape[0]
-    same = (low[:, :, None, None] == low[None, None]) & (high[:, :, None, None] == high[None, None])
-    other = jnp.arange(n)[:, None, None, None] != jnp.arange(n)[None, None, :, None]
-    match = (same & other).reshape(n, 3, n * 3)
-    return jnp.argmax(match, axis=-1) // 3, jnp.any(match, axis=-1)
-
-
-def is_convex(vertices: Float[ArrayLike, "V 3"], triangles: Int[ArrayLike, "T 3"]) -> bool:
-    """Whether every triangle's plane has all vertices on one side (a convex mesh), to a
-    tolerance of 1e-9 of the mesh's extent. Host-side (concrete arrays)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles)
-    extent = float(np.max(np.ptp(v, axis=0))) if v.size else 0.0
-    normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    lengths = np.linalg.norm(normals, axis=1)
-    keep = lengths > 0
-    normals = normals[keep] / lengths[keep, None]
-    side = np.einsum("tk,vk->tv", normals, v) - np.sum(normals * v[t[keep, 0]], axis=1)[:, None]
-    tol = 1e-9 * max(extent, 1e-300)
-    return bool(np.all((side <= tol).all(axis=1) | (side >= -tol).all(axis=1)))

@@ -1,7 +1,7 @@
 """Run the observer on a recording (a `jaxscan.io` file or a ROS bag): `jaxscan replay`.
 
 The recording's measured ranges and rays replace the simulated ones; everything after that is
-the simulation's observer (`simulate._observe`), so a simulated run written with
+the simulation's observer (`engine.run_member`), so a simulated run written with
 `jaxscan simulate --save-recording` and replayed gives the same estimates as the direct run.
 Errors are reported against the recording's ground truth where it has one (NaN otherwise).
 

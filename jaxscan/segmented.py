@@ -20,7 +20,7 @@ restarts on every scan line, so they get the same values), but their flags are t
 ones and none of their steps is an update. Steps outside [0, n) are out of view.
 
 What differs from the one-piece run: the rays are computed inside `jit` (the one-piece path
-computes them op by op, `simulate._eager_rays`), which can round differently in the last bit.
+computes them op by op, once, outside `jit`), which can round differently in the last bit.
 In float64 the summaries agree to rounding level (tests/test_segmented.py). Peak memory,
 summary only, batch 64, float32 (benchmarks/results/simulate.md, 2026-12-17): 667 MB at 1e4
 steps (one piece), 632 MB at 1e5, 632 MB at 1e6.
@@ -37,8 +37,11 @@ import jax.numpy as jnp
 from jaxtyping import PRNGKeyArray
 
 from jaxscan import gated as gated_lib
-from jaxscan import lanes, simulate
+from jaxscan import lanes
 from jaxscan import observer as obs
+from jaxscan.chunks import join_chunks, lane_chunks, run_chunks, split_chunks
+from jaxscan.scenario import InitialError, Scenario, ground_truth, true_poses
+from jaxscan.summary import SimResult
 
 __all__ = [
     "DEFAULT_SEGMENT_LINES",
@@ -65,7 +68,7 @@ _SLOTS = 64
 _GATED_MULTIPLE = 512
 
 
-def check_segment_steps(scenario: simulate.Scenario, segment_steps) -> int:
+def check_segment_steps(scenario: Scenario, segment_steps) -> int:
     """The segment length in steps: `segment_steps` validated, or the default (None)."""
     n_scans = scenario.scanner.n_scans
     if segment_steps is None:
@@ -93,13 +96,13 @@ def segment_plan(n_steps: int, n_scans: int, segment_steps: int) -> tuple[int, i
 
 
 def simulate_batch_segmented(
-    scenario: simulate.Scenario,
+    scenario: Scenario,
     gains: obs.Gains,
     keys: PRNGKeyArray,
-    initial_errors: simulate.InitialError,
+    initial_errors: InitialError,
     batched_gains: bool,
     segment_steps: int,
-) -> simulate.SimResult:
+) -> SimResult:
     """`simulate.simulate_batch(..., save="summary")` of the thesis observer, segment by
     segment (arguments as there; every batched argument has leading axis B).
 
@@ -115,12 +118,12 @@ def simulate_batch_segmented(
     window = length + lookback
     window_scenario = dataclasses.replace(scenario, n_steps=window)
     batch = keys.shape[0]
-    chunks = simulate._lane_chunks(batch)
-    constants = simulate._constants(scenario)
+    chunks = lane_chunks(batch)
+    constants = lanes.constants(scenario)
     motion_pose0 = _true_pose_jit(scenario, jnp.zeros((1,), jnp.int32))[0]
     # Each chunk's keys, initial errors and (batched) gains, gathered once.
-    parts = simulate._split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
-    carries = simulate._run_chunks(
+    parts = split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
+    carries = run_chunks(
         lambda _, part: _initial_jit(scenario, motion_pose0, part[1]), chunks, parts
     )
     dtype = scenario.motion.S.dtype
@@ -136,7 +139,7 @@ def simulate_batch_segmented(
         gated = gated_lib.gate_steps(window_scenario, truth)
         gated_size = max(gated_size, -(-gated.steps.shape[0] // _GATED_MULTIPLE) * _GATED_MULTIPLE)
         gated = _pad_gated(gated, gated_size)
-        measured = simulate._run_chunks(
+        measured = run_chunks(
             functools.partial(_measure_chunk, run, truth, gated, first),
             chunks,
             parts,
@@ -145,7 +148,7 @@ def simulate_batch_segmented(
         )
         most = max(int(jnp.max(jnp.sum(part[2], axis=-1))) for part in measured)
         calls = -(-most // _SLOTS)
-        observed = simulate._run_chunks(
+        observed = run_chunks(
             functools.partial(_observe_chunk, run, truth, gated, first, calls),
             chunks,
             parts,
@@ -158,24 +161,24 @@ def simulate_batch_segmented(
         tails = [part[4] for part in measured]
 
     final_pose = _true_pose_jit(scenario, jnp.full((1,), n - 1, jnp.int32))[0]
-    results = simulate._run_chunks(
+    results = run_chunks(
         lambda _, part, carry, count: _finish_jit(scenario, carry, part[1], final_pose, count),
         chunks,
         parts,
         carries,
         counts,
     )
-    summary, final = simulate._join_chunks(results, batch)
-    return simulate.SimResult(summary, final, None, None, None, None)
+    summary, final = join_chunks(results, batch)
+    return SimResult(summary, final, None, None, None, None)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Run:
     """What every segment of one `simulate_batch_segmented` call shares."""
 
-    scenario: simulate.Scenario
-    window_scenario: simulate.Scenario  # n_steps: the window's length
-    constants: tuple  # `simulate._constants(scenario)`
+    scenario: Scenario
+    window_scenario: Scenario  # n_steps: the window's length
+    constants: tuple  # `lanes.constants(scenario)`
     gains: obs.Gains  # unbatched, or the whole batch's (each chunk's are in its part)
     batched_gains: bool
 
@@ -235,7 +238,7 @@ def _pad_gated(gated: gated_lib.GatedSteps, size: int) -> gated_lib.GatedSteps:
 
 @eqx.filter_jit
 def _true_pose_jit(scenario, steps):
-    return obs.propagate(scenario.motion, steps, scenario.scanner.dt).S
+    return true_poses(scenario, steps)
 
 
 @eqx.filter_jit
@@ -245,7 +248,7 @@ def _initial_jit(scenario, true_pose0, initial_errors):
 
 @eqx.filter_jit
 def _window_truth_jit(scenario, first_step, window: int):
-    return simulate.ground_truth(scenario, steps=first_step + jnp.arange(window, dtype=jnp.int32))
+    return ground_truth(scenario, steps=first_step + jnp.arange(window, dtype=jnp.int32))
 
 
 @eqx.filter_jit
@@ -280,11 +283,11 @@ def _segment_positions_jit(scenario, truth, is_update, first_step):
     """The gated positions (B, K) of each member's updates in the window (in order), their
     number (B,) and the true-pose table (12, window + 1) from the window's first step."""
     max_updates = is_update.shape[-1]
-    positions, count = jax.vmap(lambda u: simulate._update_positions(u, max_updates))(is_update)
+    positions, count = jax.vmap(lambda u: gated_lib.update_positions(u, max_updates))(is_update)
     n = scenario.n_steps
     window = truth.ranges.shape[0]
     steps = jnp.clip(first_step + jnp.arange(window + 1, dtype=jnp.int32), 0, n - 1)
-    table = lanes._pose_table(obs.propagate(scenario.motion, steps, scenario.scanner.dt).S)
+    table = lanes.pose_table(true_poses(scenario, steps))
     return positions, count, table
 
 
@@ -307,11 +310,11 @@ def _observe_slots_jit(
 ):
     """The carry after each member's updates offset ... offset + _SLOTS - 1 of the window
     (the inputs of just these slots are gathered here)."""
-    scenario = simulate._with_constants(scenario, constants)
+    scenario = lanes.with_constants(scenario, constants)
     slot_positions = jax.lax.dynamic_slice_in_dim(positions, offset, _SLOTS, axis=1)
     active = offset + jnp.arange(_SLOTS, dtype=jnp.int32) < count[:, None]
     inputs = jax.vmap(
-        lambda m, f, p, a: simulate._gated_inputs_at(
+        lambda m, f, p, a: gated_lib.update_inputs_at(
             scenario, truth, gated, m, f, p, a, first_step=first_step
         )
     )(measured, flags, slot_positions, active)

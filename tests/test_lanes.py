@@ -118,7 +118,7 @@ def _gather_jit(n_scans, truth, measured, is_target):
 
 
 def _gather(scenario, truth, measured, is_target):
-    """The (B, K) inputs and (B,) counts exactly as `simulate._observe` gathers them."""
+    """The (B, K) inputs and (B,) counts exactly as `engine.run_member` gathers them."""
     return _gather_jit(scenario.observer.n_scans, truth, measured, is_target)
 
 

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxscan import chunks, mesh
 from jaxscan import config as config_lib
-from jaxscan import mesh
 from jaxscan import observer as obs
 from jaxscan import simulate as sim
 
@@ -302,9 +302,9 @@ def test_batch_last_path_split_into_chunks(monkeypatch):
 
     fast = run()
     assert int(np.min(fast.summary.n_updates)) > 200
-    monkeypatch.setattr(sim, "_MIN_CHUNK", 1)
-    monkeypatch.setattr(sim, "_cpu_count", lambda: 3)
-    assert [list(c) for c in sim._lane_chunks(4)] == [[0, 1], [2, 3], [3, 3]]
+    monkeypatch.setattr(chunks, "_MIN_CHUNK", 1)
+    monkeypatch.setattr(chunks, "_cpu_count", lambda: 3)
+    assert [list(c) for c in chunks.lane_chunks(4)] == [[0, 1], [2, 3], [3, 3]]
     split = run()
     _assert_trees_close(split, fast, rtol=1e-12, atol=1e-15)
 
