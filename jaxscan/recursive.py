@@ -1,13 +1,22 @@
 """Variant "recursive": the robust observer's least squares from per-face statistics.
 
-Status (measured on the shared 2-core machine, float64, batch 1; work in progress): an
-update costs about 76 us in a bare scan of updates; `simulate(default_scenario(variant=
-"recursive"), save="summary")` runs at 0.116 s per simulated second at best (median 0.20)
-against 0.041 for the thesis observer in the same process, so issue 17's 0.05 goal is not met
-yet. Without noise (fast pan) it converges from 20 deg / +30 % and tracks a cube rotating at
-10 deg/s or translating at 5 mm/s (tests/test_recursive.py). With the default scene's noise
-and surface walk (1-s pan) it does NOT settle yet: 1.2-6.5 deg and -3.7..+0.4 % after 5 s over
-8 seeds, up to 18.6 deg after 2 s (`benchmarks/bench_recursive.py`).
+Status (measured on the shared 2-core machine, float64, batch 1; work in progress, not the
+default anywhere): `simulate(default_scenario(variant="recursive"), save="summary")` runs at
+0.12 s per simulated second at best (median 0.16) against 0.067 for the thesis observer in
+the same process (issue 17's goal is 0.05). The default scene (noise, surface walk, from
+20 deg / +30 %, 5 s, 8 seeds; `benchmarks/bench_recursive.py`, results/recursive.json):
+final orientation 0.12-1.46 deg (median 0.30), size -0.15..+0.14 %, the largest
+orientation error after 2 s 0.36-1.08 deg on 7 seeds and 43 deg on one (seed 3, which
+recovers to 1.46 deg by 5 s); without the walk 0.10-0.20 deg (median 0.14), size within
+0.07 %. The defaults that got there, each measured on 3-4 seeds of that scene: twist paths
+off (with omega = v = 0.02 the noisy plane rates made it wander by up to 38 deg even
+without the walk), the walk weighting (`walk_step`: 0.7 -> 0.35-0.4 deg), a wider misfit
+gate (0.05 rad / 5 mm) averaged over 0.1 s and a 5-s time constant. Not there yet: issue
+9's comparison cases (1-3 faces, from 20 deg, 2 cm, +30 %, 3 s) end at 0.3-2.6 deg and
+0.8-11 mm when still, 9-24 deg when rotating at 10 deg/s with the twist paths off, so
+moving targets need the twist paths back with rates that noise does not move. Without
+noise (fast pan) it converges from 20 deg / +30 % and, with the twist paths on, tracks a
+cube rotating at 10 deg/s or translating at 5 mm/s (tests/test_recursive.py).
 
 The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
 update costs O(window). Everything its least squares reads from the window is a weighted sum
@@ -88,9 +97,25 @@ class RecursiveOptions(robust.RobustOptions):
     Arguments:
         time_constant: s, in (0, inf]; the statistics forget as exp(-age / time_constant)
             (inf: plain sums, nothing forgotten) once the estimate fits them.
-        settle_time: s, in (0, inf]; while it does not (the robust twist gate's misfit,
-            `robust.fit_gate`, below 1), they also forget at rate (1 - gate) / settle_time:
-            points assigned to faces by an estimate far off are dropped quickly.
+        settle_time: s, in (0, inf]; while it does not (the misfit gate `robust.fit_gate`
+            of the full corrections averaged over `mismatch_time`, below 1), they also forget
+            at rate (1 - gate) / settle_time: points assigned to faces by an estimate far off
+            are dropped quickly.
+        mismatch_time: s, in [0, inf); the full corrections are averaged over it before the
+            misfit gate reads them (0: each update's own). Noise averages out of the
+            average, a persistent misfit does not.
+        twist_gate_angle, twist_gate_length: rad, m: the misfit gate's scales (robust's
+            meaning; they gate the twist paths too). Wider than robust's 0.02 rad / 2 mm:
+            under the default noise and walk the corrections fluctuate at about that size,
+            and a narrower gate keeps forgetting good points (module docstring).
+        walk_step: m, in [0, inf): the surface walk's step (eq. 5.4; the default noise
+            model's 0.9 mm). Once the estimate has settled (`settled_angle`,
+            `settled_length`), a ray k consecutive steps into the target carries k walk
+            steps and is weighted 1 / (1 + k walk_step^2 / range_sigma^2). 0: equal weights.
+        settled_angle, settled_length: rad, m, > 0: the misfit scales of "settled" for
+            the walk weighting (robust's narrow gate): while the estimate is far off, the
+            rays nearest the silhouette, which the weighting favours, are the likeliest to
+            be assigned to the wrong face.
         gate_distance: m, in (0, inf]; a new point farther than this from its face's fitted
             plane is left out (once the face holds `min_face_points` of weight).
         silhouette_rates: let the silhouette rows' rate (their residuals' trend with age)
@@ -100,8 +125,14 @@ class RecursiveOptions(robust.RobustOptions):
             bias changes along the sweep and reads as a rate).
     """
 
-    time_constant: float = eqx.field(default=2.0, static=True)
+    time_constant: float = eqx.field(default=5.0, static=True)
     settle_time: float = eqx.field(default=0.05, static=True)
+    mismatch_time: float = eqx.field(default=0.1, static=True)
+    walk_step: float = eqx.field(default=0.0009, static=True)
+    twist_gate_angle: float = eqx.field(default=0.05, static=True)
+    twist_gate_length: float = eqx.field(default=0.005, static=True)
+    settled_angle: float = eqx.field(default=0.02, static=True)
+    settled_length: float = eqx.field(default=0.002, static=True)
     gate_distance: float = eqx.field(default=0.01, static=True)
     silhouette_rates: bool = eqx.field(default=False, static=True)
 
@@ -110,17 +141,33 @@ class RecursiveOptions(robust.RobustOptions):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
+        for name, unit in (("settled_angle", "rad"), ("settled_length", "m")):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
+        if not (self.walk_step >= 0 and self.walk_step < float("inf")):
+            raise ValueError(
+                f"RecursiveOptions.walk_step = {self.walk_step!r}: must be in [0, inf) m"
+            )
+        if not (self.mismatch_time >= 0 and self.mismatch_time < float("inf")):
+            raise ValueError(
+                f"RecursiveOptions.mismatch_time = {self.mismatch_time!r}: must be in [0, inf) s"
+            )
 
 
 def default_gains() -> obs.Gains:
-    """Orientation, position and size through the screw, twist through the plane rates."""
-    return obs.Gains(R=0.02, omega=0.02, alpha=0.0, p=0.02, v=0.02, a=0.0, s=0.02)
+    """Orientation, position and size through the screw. The twist paths (omega, v through
+    the plane rates) are off: measured on the default scene (noise, walk, 8 seeds, 5 s), with
+    omega = v = 0.02 the noisy plane rates made the estimate wander by up to 38 deg even
+    without the walk; with them off, 0.09 deg median without the walk."""
+    return obs.Gains(R=0.02, omega=0.0, alpha=0.0, p=0.02, v=0.0, a=0.0, s=0.02)
 
 
 def options_from_dict(values: dict) -> RecursiveOptions:
     """RecursiveOptions from an `[observer_options]` table (unknown keys are errors)."""
     allowed = robust.OPTION_TYPES | {"time_constant": float, "settle_time": float}
-    allowed |= {"gate_distance": float, "silhouette_rates": bool}
+    allowed |= {"gate_distance": float, "silhouette_rates": bool, "mismatch_time": float}
+    allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -223,7 +270,10 @@ class RecursiveState(eqx.Module):
 
     Attributes:
         step: the update step the ages refer to (int32; -1 before the first update).
-        mismatch: 1 - `robust.fit_gate` of the latest update's correction (1 at first).
+        mismatch: 1 - `robust.fit_gate` of the latest updates' correction, averaged over
+            `mismatch_time` (1 at first).
+        correction: (7,) that average of the full corrections (theta, dp, ds).
+        run_length: update rays in a row (consecutive steps) before the latest one (int32).
         faces: FaceMoments of the face points.
         edges: EdgeMoments of the silhouette rows.
         pending_present: the silhouette after the latest update ray was seen (bool).
@@ -233,6 +283,8 @@ class RecursiveState(eqx.Module):
 
     step: Int[Array, ""]
     mismatch: Float[Array, ""]
+    correction: Float[Array, "7"]
+    run_length: Int[Array, ""]
     faces: FaceMoments
     edges: EdgeMoments
     pending_present: Bool[Array, ""]
@@ -248,6 +300,8 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
     return RecursiveState(
         step=jnp.asarray(-1, jnp.int32),
         mismatch=jnp.ones((), dtype),
+        correction=zeros((7,), dtype),
+        run_length=jnp.asarray(0, jnp.int32),
         faces=FaceMoments(
             weight=zeros((3, n_slots), dtype),
             point=zeros((3, n_slots, 3), dtype),
@@ -525,6 +579,17 @@ def update(
     accept = present & _gate(face_moments, point, face, faces, options)
     onehot = (jnp.arange(faces.label.shape[0]) == face) & accept
     onehot = onehot.astype(dtype)
+    # The surface walk grows along a scan line from where it reached the target: a ray k
+    # steps in carries k walk steps of variance, so its weight is 1 / (1 + k a^2 / sigma^2).
+    run_length = jnp.where(inputs.step == state.step + 1, state.run_length + 1, 0)
+    if options.walk_step > 0:
+        # Only once the estimate fits (1 - mismatch): while it is far off, the rays nearest the
+        # silhouette are the likeliest to be assigned to the wrong face.
+        misfit = jnp.sum(state.correction[:3] ** 2) / options.settled_angle**2
+        misfit = misfit + jnp.sum(state.correction[3:] ** 2) / options.settled_length**2
+        settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
+        ratio = (options.walk_step / options.range_sigma) ** 2 * settled
+        onehot = onehot / (1.0 + ratio * run_length.astype(dtype))
     face_moments = FaceMoments(
         weight=face_moments.weight.at[0].add(onehot),
         point=face_moments.point.at[0].add(onehot[:, None] * point),
@@ -589,9 +654,20 @@ def update(
         )
     else:
         pending = (state.pending_present, state.pending_origin, state.pending_direction)
+    # The misfit that drives the settling forgetting, from the corrections averaged over
+    # `mismatch_time`: noise averages out of it, a persistent misfit does not.
+    if options.mismatch_time > 0:
+        blend = jnp.where(
+            state.step >= 0, -jnp.expm1(-elapsed / options.mismatch_time), jnp.ones((), dtype)
+        )
+        correction = state.correction + blend * (solution - state.correction)
+    else:
+        correction = solution
     variant_state = RecursiveState(
         step=jnp.asarray(inputs.step, jnp.int32),
-        mismatch=1.0 - robust.fit_gate(solution, options),
+        mismatch=1.0 - robust.fit_gate(correction, options),
+        correction=correction,
+        run_length=run_length.astype(jnp.int32),
         faces=face_moments,
         edges=edge_moments,
         pending_present=pending[0],

@@ -146,10 +146,12 @@ def test_exact_initial_estimate_stays_close_without_noise():
 def test_converges_from_20_degrees_and_30_percent_without_noise():
     rotation = jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / jnp.sqrt(14.0)
     result = sim.simulate(_scenario(rotation=rotation, size=0.3), save="summary")
-    # Measured at 0.6 s with the default gains (position and twist paths on): 0.81 deg,
-    # -0.72 %, still falling.
-    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 1.5
-    assert abs(float(result.summary.final_size_error)) < 0.01
+    # Measured at 0.6 s with the default gains and options: 1.41 deg, -1.53 %, still
+    # falling. (0.81 deg, -0.72 % with the earlier defaults: a 0.02 rad / 2 mm misfit scale
+    # forgets misassigned points sooner, but under noise it also forgets good ones and the
+    # default scene wandered by 7-20 deg; benchmarks/bench_recursive.py.)
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 2.0
+    assert abs(float(result.summary.final_size_error)) < 0.02
 
 
 @pytest.mark.parametrize(
@@ -159,10 +161,13 @@ def test_converges_from_20_degrees_and_30_percent_without_noise():
         [0.0, 0.0, 0.0, 0.0, 0.005, 0.0],  # 5 mm/s along body y: v path
     ],
 )
-def test_default_gains_track_a_moving_cube_without_noise(twist):
-    # The observer starts at rest: it is not told the motion. Measured at 0.6 s: rotating
-    # 0.28 deg, 0.78 mm, omega_z 4 % low; translating 0.57 deg, 1.26 mm, v_y 11 % low.
-    result = sim.simulate(_scenario(twist=twist), save="summary")
+def test_twist_paths_track_a_moving_cube_without_noise(twist):
+    # The observer starts at rest: it is not told the motion. The twist paths are off by
+    # default (noise makes their plane rates wander); on, with omega = v = 0.02, measured at
+    # 0.6 s: rotating 0.28 deg, 0.78 mm, omega_z 4 % low; translating 0.57 deg, 1.26 mm, v_y
+    # 11 % low.
+    gains = dataclasses.replace(recursive.default_gains(), omega=0.02, v=0.02)
+    result = sim.simulate(_scenario(twist=twist), gains, save="summary")
     assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 1.0
     assert float(result.summary.final_position_error) < 2e-3
     moving = int(np.argmax(np.abs(twist)))
@@ -225,6 +230,12 @@ def test_options_and_config_are_validated():
         recursive.options_from_dict({"time_constant": 0.0})
     with pytest.raises(ValueError, match=r"gate_distance = -1.0: must be in \(0, inf\] m"):
         recursive.RecursiveOptions(gate_distance=-1.0)
+    with pytest.raises(ValueError, match=r"walk_step = -0.001: must be in \[0, inf\) m"):
+        recursive.options_from_dict({"walk_step": -0.001})
+    with pytest.raises(ValueError, match=r"mismatch_time = inf: must be in \[0, inf\) s"):
+        recursive.RecursiveOptions(mismatch_time=float("inf"))
+    with pytest.raises(ValueError, match=r"settled_angle = 0.0: must be in \(0, inf\] rad"):
+        recursive.options_from_dict({"settled_angle": 0.0})
     with pytest.raises(ValueError, match="min_face_points = 2: must be an int >= 3"):
         recursive.options_from_dict({"min_face_points": 2})
     options = recursive.options_from_dict({"time_constant": float("inf"), "edges": False})
