@@ -281,9 +281,9 @@ def test_compilation_cache_is_made_and_filled(tmp_path):
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "out" / "summary.json").exists()
     names = os.listdir(tmp_path / "cache")
-    # The observer's program too: the command's progress bar (on here) puts no host
+    # The observer's program (engine.run_member) too: the progress bar (on here) puts no host
     # callback in it, and it compiles for longer than the 0.5 s minimum.
-    assert any(name.startswith("jit__observe-") for name in names), names
+    assert any(name.startswith("jit_run_member-") for name in names), names
     assert not (tmp_path / "xdg").exists() and not (tmp_path / "home").exists()
 
 
