@@ -39,16 +39,20 @@ Implementation (measured on the 2-core benchmark machine; see benchmarks/bench_r
 - Everything else is cheap elementwise work on (s, index): range, point, normal (one gather
   from the (T, 3) normals) and incidence (a vectorisable atan, `atan.angle`: XLA's atan2 is
   a scalar library call that cost more than the whole cast).
-- A batch of rays is cast as (blocks, `_RAY_BLOCK`) rows, the last block filled with
-  copies of the last ray where that adds at most 1/8 of the rays, and the results are cut
-  back (`_to_blocks`, `_from_blocks`). XLA:CPU splits a fusion's outer dimension over its
-  threads; when that length is not a multiple of the number of parts (2 here, so any odd
-  count) every element is bounds-checked and LLVM emits scalar code: float32 36,571 rays
-  took 10x as long as 36,572 (the dumped kernel had no vector instructions). Rows of 64
-  vectorise at any count and thread count. Each ray is computed on its own, so a ray's
-  results no longer depend on how many rays are cast with it: bit for bit those of an
-  unblocked cast that vectorises (tested); the scalar code of the old odd counts rounded
-  a few float32 results 1 ulp differently (its rsqrt and divisions).
+- A batch of rays is cast as (blocks, `_RAY_BLOCK`) rows (`_in_blocks`): the whole blocks
+  of the flattened rays, then the last `_RAY_BLOCK` rays as one more block of which only
+  the rays not yet cast are kept, and the two parts joined. XLA:CPU splits a fusion's
+  outer dimension over its threads; when that length is not a multiple of the number of
+  parts (2 here, so any odd count) every element is bounds-checked and LLVM emits scalar
+  code: float32 36,571 rays took 10x as long as 36,572 (the dumped kernel had no vector
+  instructions). Rows of 64 vectorise at any count and thread count. The tail block
+  repeats real rays, so nothing is padded: an earlier layout padded the last block with
+  copies of the last ray, and the stored (`_barrier`) pad and the cut cost 0.3-0.9 ms
+  (float32, 36,571 rays 0.69x and 99,681 rays 0.64x the rays/s of the next multiple of
+  64; split: 0.98x and 0.87x, measured in one process). Each ray is computed on its own,
+  so a ray's results do not depend on how many rays are cast with it: bit for bit those
+  of an unblocked cast that vectorises (tested); the scalar code of the old odd counts
+  rounded a few float32 results 1 ulp differently (its rsqrt and divisions).
 
 Gradients: the index is piecewise constant, so the exact derivative of the range is that
 of s for the selected triangle. `_selected_range` returns the kernel's s forward and, only
@@ -88,7 +92,7 @@ __all__ = [
 # chunks of _CHUNK. Compile time grows by about 35 ms a triangle unrolled (1 s at 24).
 _UNROLL_MAX = 32
 _CHUNK = 16
-# Rays a row of the (blocks, _RAY_BLOCK) layout every cast runs in (`_to_blocks`). XLA:CPU splits a
+# Rays a row of the (blocks, _RAY_BLOCK) layout every cast runs in (`_in_blocks`). XLA:CPU splits a
 # loop fusion's outer dimension over its threads ("outer_dimension_partitions", 2 on the
 # 2-core machine); when that dimension is not a multiple of the partition count, every
 # element is bounds-checked and LLVM emits scalar code (measured: 36,571 rays 10x slower
@@ -514,66 +518,72 @@ def _finish(o, d_unit, s, index, n_sel):
 
 
 def _blocked(batch_shape) -> bool:
-    """Whether rays of this batch shape are cast as (blocks, `_RAY_BLOCK`) rows: when the
-    padding is at most 1/8 of the rays (so from 512 rays always, never for a single ray, as
-    the observers cast one ray a call under `vmap`)."""
+    """Whether rays of this batch shape are cast as (blocks, `_RAY_BLOCK`) rows
+    (`_in_blocks`): from `_RAY_BLOCK` rays on (never a single ray, as the observers cast
+    one ray a call under `vmap`)."""
     n = math.prod(batch_shape)
-    pad = -n % _RAY_BLOCK if _RAY_BLOCK > 1 else 0
-    return _RAY_BLOCK > 1 and n > 0 and 8 * pad <= n
+    return _RAY_BLOCK > 1 and n >= _RAY_BLOCK
 
 
-def _to_blocks(x, batch_shape, trailing):
-    """x broadcast to (*batch_shape, *trailing), as (blocks, `_RAY_BLOCK`, *trailing).
+def _in_blocks(cast_rows, per_ray, trailing, batch_shape):
+    """cast_rows(*arrays, rows_shape) on (blocks, `_RAY_BLOCK`) rows of the rays, as a tree of
+    (*batch_shape, ...) leaves.
 
-    The rays are flattened in order and the last one is repeated to fill the last block
-    (a real ray, so the padding has finite values and finite derivatives; its outputs are
-    dropped by `_from_blocks`, so it receives zero cotangents). The result is stored
-    (`_barrier`): a pad fused into a consumer is a bounds test on each element, which
-    stops LLVM from vectorising that consumer just as the odd count did (measured 4x
-    slower at every count when the pad was fused into the kernel).
+    per_ray: arrays broadcast to (*batch_shape, *trailing[i]). The rays are flattened in
+    order; the whole blocks are cast as one (n // _RAY_BLOCK, _RAY_BLOCK) batch and, when
+    rays remain, the last `_RAY_BLOCK` rays as one more (1, _RAY_BLOCK) block of which the
+    remaining rays are kept (the others were cast in the first part and are dropped, so
+    they receive zero cotangents). No padding: every ray cast is a real one, and the slices
+    fuse into the kernel (a fused pad would bounds-check every element, module docstring).
     """
     n = math.prod(batch_shape)
-    blocks = -(-n // _RAY_BLOCK)
-    flat = jnp.broadcast_to(x, batch_shape + trailing).reshape((n,) + trailing)
-    pad = blocks * _RAY_BLOCK - n
-    if pad == 0:
-        return flat.reshape((blocks, _RAY_BLOCK) + trailing)
-    widths = [(0, pad)] + [(0, 0)] * len(trailing)
-    padded = jnp.pad(flat, widths, mode="edge")
-    return _barrier(padded.reshape((blocks, _RAY_BLOCK) + trailing))
+    whole = n // _RAY_BLOCK
+    flat = [
+        jnp.broadcast_to(x, batch_shape + tr).reshape((n,) + tr)
+        for x, tr in zip(per_ray, trailing, strict=True)
+    ]
 
+    def rows(start, count):
+        return [
+            x[start : start + count * _RAY_BLOCK].reshape((count, _RAY_BLOCK) + x.shape[1:])
+            for x in flat
+        ]
 
-def _from_blocks(tree, batch_shape):
-    """Every (blocks, `_RAY_BLOCK`, *trailing) leaf of tree back to (*batch_shape, *trailing):
-    the rays added by `_to_blocks` dropped."""
-    n = math.prod(batch_shape)
+    def joined(tree):
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
 
-    def unblock(x):
-        trailing = x.shape[2:]
-        return x.reshape((-1,) + trailing)[:n].reshape(batch_shape + trailing)
-
-    return jax.tree.map(unblock, tree)
+    parts = [joined(cast_rows(*rows(0, whole), (whole, _RAY_BLOCK)))]
+    remaining = n - whole * _RAY_BLOCK
+    if remaining:
+        tail = joined(cast_rows(*rows(n - _RAY_BLOCK, 1), (1, _RAY_BLOCK)))
+        parts.append(jax.tree.map(lambda x: x[_RAY_BLOCK - remaining :], tail))
+        out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
+    else:
+        out = parts[0]
+    return jax.tree.map(lambda x: x.reshape(batch_shape + x.shape[1:]), out)
 
 
 def _cast(o, d, vertices, triangles, eps, min_range, what):
     """`raycast` on arrays already converted to one float dtype (float32 or float64).
 
-    Any batch shape is cast as (blocks, `_RAY_BLOCK`) rows (`_to_blocks`) and the result
+    Any batch shape is cast as (blocks, `_RAY_BLOCK`) rows (`_in_blocks`) and the result
     brought back: each ray's answer is computed on its own, so it is bit for bit that of
     an unblocked cast that vectorises, and so are its derivatives.
     """
     batch_shape = _check_rays(o, d, what)
     _check_mesh_arrays(vertices, triangles, what)
     eps, min_range = _resolve_tolerances(o.dtype, eps, min_range)
-    blocked = _blocked(batch_shape)
-    if blocked:
-        o, d = (_to_blocks(x, batch_shape, (3,)) for x in (o, d))
-    rays_shape = o.shape[:-1] if blocked else batch_shape
-    ray, d_unit = _unit_rays(o, d, rays_shape)
-    s, index, n_hat, _ = _cast_selected([(ray, vertices, triangles)], eps, min_range, rays_shape)
-    n_sel = jnp.take(n_hat, jnp.where(index >= 0, index, 0), axis=0)
-    hits = Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
-    return _from_blocks(hits, batch_shape) if blocked else hits
+
+    def cast_rows(o, d, rays_shape):
+        ray, d_unit = _unit_rays(o, d, rays_shape)
+        groups = [(ray, vertices, triangles)]
+        s, index, n_hat, _ = _cast_selected(groups, eps, min_range, rays_shape)
+        n_sel = jnp.take(n_hat, jnp.where(index >= 0, index, 0), axis=0)
+        return Hits(triangle=index, **_finish(o, d_unit, s, index, n_sel))
+
+    if _blocked(batch_shape):
+        return _in_blocks(cast_rows, (o, d), ((3,), (3,)), batch_shape)
+    return cast_rows(o, d, batch_shape)
 
 
 def _float_inputs(what, *xs):
@@ -670,61 +680,67 @@ def cast_scene(
             f"shape {batch_shape}"
         ) from None
     eps, min_range = _resolve_tolerances(dtype, eps, min_range)
-    # Cast as (blocks, _RAY_BLOCK) rows, as in `_cast`; one pose for all rays stays one.
-    blocked = _blocked(batch_shape)
-    if blocked:
-        o, d = (_to_blocks(x, batch_shape, (3,)) for x in (o, d))
-        if math.prod(pose.shape[:-2]) == 1:
-            pose = pose.reshape(4, 4)
-        else:
-            pose = _to_blocks(pose, batch_shape, (4, 4))
-    rays_shape = o.shape[:-1] if blocked else batch_shape
-    o = jnp.broadcast_to(o, rays_shape + (3,))
-    d = jnp.broadcast_to(d, rays_shape + (3,))
-    rot = pose[..., :3, :3]
-    pos = pose[..., :3, 3]
-    ray, d_unit = _unit_rays(o, d, rays_shape)
-    ox, oy, oz, dx, dy, dz = ray
-
-    # The target in {B}: rays moved by the inverse pose, o_B = R^T (o - p), d_B = R^T d,
-    # written per component (R entries broadcast per ray when the pose is batched) so that
-    # XLA folds them into the kernel instead of storing (..., 3) arrays; |d_B| = |d| = 1.
-    def rot_t(x, y, z):
-        return tuple(rot[..., 0, k] * x + rot[..., 1, k] * y + rot[..., 2, k] * z for k in range(3))
-
-    ray_b = (
-        *rot_t(ox - pos[..., 0], oy - pos[..., 1], oz - pos[..., 2]),
-        *rot_t(dx, dy, dz),
-    )
-    ray_b = tuple(jnp.broadcast_to(c, rays_shape) for c in ray_b)
     target = scene.target
     label = f"cast_scene (mesh {target.name!r})"
     _check_mesh_arrays(target.vertices, target.triangles, label)
-    groups = [(ray_b, target.vertices.astype(dtype), target.triangles)]
+    background = None
     if scene.background:
         # All background meshes as one triangle set in {F}, cast in the same kernel.
-        bg = concatenate(scene.background, name="background")
-        _check_mesh_arrays(bg.vertices, bg.triangles, "cast_scene (background)")
-        groups.append((ray, bg.vertices.astype(dtype), bg.triangles))
-    s, index, n_hat, _ = _cast_selected(groups, eps, min_range, rays_shape)
-    hit = index >= 0
-    n_target = target.n_triangles
-    on_target = hit & (index < n_target)
-    n_sel = jnp.take(n_hat, jnp.where(hit, index, 0), axis=0)
-    # The target's normals are in {B}: back to {F} with R n_B.
-    n_rot = jnp.stack(
-        [sum(rot[..., k, j] * n_sel[..., j] for j in range(3)) for k in range(3)], axis=-1
-    )
-    n_sel = jnp.where(on_target[..., None], n_rot, n_sel)
-    # Mesh of each triangle index (static offsets): 0 the target, then the background's.
-    firsts = np.cumsum([0] + [m.n_triangles for m in scene.meshes[:-1]])
-    mesh_id = jnp.where(hit, 0, -1).astype(jnp.int32)
-    for k, first in enumerate(firsts[1:], start=1):
-        mesh_id = jnp.where(index >= int(first), k, mesh_id)
-    local = index - jnp.asarray(firsts, jnp.int32)[jnp.maximum(mesh_id, 0)]
-    fields = _finish(o, d_unit, s, index, n_sel)
-    hits = SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)
-    return _from_blocks(hits, batch_shape) if blocked else hits
+        background = concatenate(scene.background, name="background")
+        _check_mesh_arrays(background.vertices, background.triangles, "cast_scene (background)")
+
+    def cast_rows(o, d, pose, rays_shape):
+        o = jnp.broadcast_to(o, rays_shape + (3,))
+        d = jnp.broadcast_to(d, rays_shape + (3,))
+        rot = pose[..., :3, :3]
+        pos = pose[..., :3, 3]
+        ray, d_unit = _unit_rays(o, d, rays_shape)
+        ox, oy, oz, dx, dy, dz = ray
+
+        # The target in {B}: rays moved by the inverse pose, o_B = R^T (o - p), d_B = R^T d,
+        # written per component (R entries broadcast per ray when the pose is batched) so that
+        # XLA folds them into the kernel instead of storing (..., 3) arrays; |d_B| = |d| = 1.
+        def rot_t(x, y, z):
+            return tuple(
+                rot[..., 0, k] * x + rot[..., 1, k] * y + rot[..., 2, k] * z for k in range(3)
+            )
+
+        ray_b = (
+            *rot_t(ox - pos[..., 0], oy - pos[..., 1], oz - pos[..., 2]),
+            *rot_t(dx, dy, dz),
+        )
+        ray_b = tuple(jnp.broadcast_to(c, rays_shape) for c in ray_b)
+        groups = [(ray_b, target.vertices.astype(dtype), target.triangles)]
+        if background is not None:
+            groups.append((ray, background.vertices.astype(dtype), background.triangles))
+        s, index, n_hat, _ = _cast_selected(groups, eps, min_range, rays_shape)
+        hit = index >= 0
+        n_target = target.n_triangles
+        on_target = hit & (index < n_target)
+        n_sel = jnp.take(n_hat, jnp.where(hit, index, 0), axis=0)
+        # The target's normals are in {B}: back to {F} with R n_B.
+        n_rot = jnp.stack(
+            [sum(rot[..., k, j] * n_sel[..., j] for j in range(3)) for k in range(3)], axis=-1
+        )
+        n_sel = jnp.where(on_target[..., None], n_rot, n_sel)
+        # Mesh of each triangle index (static offsets): 0 the target, then the background's.
+        firsts = np.cumsum([0] + [m.n_triangles for m in scene.meshes[:-1]])
+        mesh_id = jnp.where(hit, 0, -1).astype(jnp.int32)
+        for k, first in enumerate(firsts[1:], start=1):
+            mesh_id = jnp.where(index >= int(first), k, mesh_id)
+        local = index - jnp.asarray(firsts, jnp.int32)[jnp.maximum(mesh_id, 0)]
+        fields = _finish(o, d_unit, s, index, n_sel)
+        return SceneHits(triangle=jnp.where(hit, local, -1), mesh=mesh_id, **fields)
+
+    # Cast as (blocks, _RAY_BLOCK) rows, as in `_cast`; one pose for all rays stays one.
+    if not _blocked(batch_shape):
+        return cast_rows(o, d, pose, batch_shape)
+    if math.prod(pose.shape[:-2]) == 1:
+        single = pose.reshape(4, 4)
+        return _in_blocks(
+            lambda o, d, shape: cast_rows(o, d, single, shape), (o, d), ((3,), (3,)), batch_shape
+        )
+    return _in_blocks(cast_rows, (o, d, pose), ((3,), (3,), (4, 4)), batch_shape)
 
 
 class SoftHits(eqx.Module):

@@ -752,7 +752,8 @@ def _vectorised_reference(monkeypatch, fn, rays, *args):
 
 
 def test_odd_ray_counts_are_bit_identical_to_the_unblocked_cast(monkeypatch):
-    # 683 float32 rays (a URG-04LX revolution: 10 blocks of 64 and 21 rays of padding).
+    # 683 float32 rays (a URG-04LX revolution: 10 blocks of 64, then rays 619-682 as one more
+    # block of which the last 43 are kept).
     tet = mesh.tetrahedron(1.0, dtype=jnp.float32)
     o, d = (x.astype(np.float32) for x in _tetrahedron_rays(683))
     blocked, plain = _cast_both_ways(
@@ -777,12 +778,13 @@ def _swap_rays(fn):
 
 
 def test_odd_scene_casts_are_bit_identical_to_the_unblocked_cast(monkeypatch):
-    # A (3, 227) batch of rays with a pose per ray (681 rays: 11 blocks, 23 rays padding).
+    # A (3, 227) batch of rays with a pose per ray (681 rays: 10 blocks and a tail block).
     scene = mesh.thesis_scene(target="tetrahedron", dtype=jnp.float32)
     o, d = (x[1:].reshape(3, 227, 3).astype(np.float32) for x in hokuyo_fan(682))
     poses = np.broadcast_to(np.asarray(scene.target_pose), (3, 227, 4, 4)).copy()
     poses[:, :, 1, 3] += np.linspace(-0.01, 0.01, 681).reshape(3, 227)
     assert raycast._blocked((3, 227)) and not raycast._blocked(()) and raycast._blocked((64,))
+    assert not raycast._blocked((63,))
     blocked = jax.jit(lambda *a: raycast.cast_scene(*a))(scene, o, d, poses)
     assert blocked.range.shape == (3, 227) and blocked.normal.shape == (3, 227, 3)
     assert set(np.unique(np.asarray(blocked.mesh))) == {0, 1}
@@ -799,7 +801,7 @@ def test_odd_scene_casts_are_bit_identical_to_the_unblocked_cast(monkeypatch):
 
 
 def test_odd_ray_count_gradients_equal_the_unblocked_cast(monkeypatch):
-    # 505 rays (8 blocks, the last padded with copies of ray 504): hits and misses.
+    # 505 rays (7 blocks and a tail block of rays 441-504, 57 of them kept): hits, misses.
     tet = mesh.tetrahedron(1.0)
     o, d = _tetrahedron_rays(505)
     assert raycast._blocked(o.shape[:-1])
@@ -816,7 +818,7 @@ def test_odd_ray_count_gradients_equal_the_unblocked_cast(monkeypatch):
 
 def test_odd_ray_count_pose_gradient_equals_the_unblocked_cast(monkeypatch):
     scene = mesh.Scene([mesh.tetrahedron(1.0)], target_pose=_pose(0.3, (0.0, 0.05, 0.0)))
-    o, d = _tetrahedron_rays(459)  # 8 blocks, 53 rays of padding
+    o, d = _tetrahedron_rays(459)  # 7 blocks and a tail block (11 rays kept)
     assert raycast._blocked(o.shape[:-1])
 
     def loss(p):
