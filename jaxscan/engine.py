@@ -52,8 +52,11 @@ def run_member(
     config = scenario.observer
     dt = scenario.scanner.dt
     n = scenario.n_steps
+    # Variants that take their update rays in blocks get (slots / block, block) of them.
+    block = obs.update_block(config)
+    slots = max_updates if block is None else -(-max_updates // block) * block
     update_steps, active, count, inputs = gather_updates(
-        truth, measured, is_target, max_updates, config.n_scans
+        truth, measured, is_target, slots, config.n_scans
     )
     if obs.uses_edges(config):
         edges = obs.edge_rays(
@@ -65,6 +68,12 @@ def run_member(
             truth.in_view,
         )
         inputs = dataclasses.replace(inputs, edges=edges)
+    n_iterations = slots
+    iteration_active = active
+    if block is not None:
+        n_iterations = slots // block
+        inputs = jax.tree.map(lambda x: x.reshape((n_iterations, block) + x.shape[1:]), inputs)
+        iteration_active = jnp.any(active.reshape(n_iterations, block), axis=1)
     estimate0, size0 = initial_estimate(scenario)
     state0 = obs.init_state(estimate0, size0, config)
     dtype = estimate0.S.dtype
@@ -91,28 +100,29 @@ def run_member(
         if window_size > 0:
             update_inputs = obs.with_window(update_inputs, padded, index, window_size)
         after, before = obs.step_with_estimate(state, update_inputs, config, gains)
+        step, active_now = obs.block_step(update_inputs)
         sampled = acc
         sampled = accumulate(
             sampled,
-            update_inputs.step * dt,
-            errors_at_step(scenario, truth, before.estimate.S, before.size, update_inputs.step),
+            step * dt,
+            errors_at_step(scenario, truth, before.estimate.S, before.size, step),
         )
         sampled = accumulate(
             sampled,
             after.step * dt,
             errors_at_step(scenario, truth, after.estimate.S, after.size, after.step),
         )
-        acc = jax.tree.map(lambda new, old: jnp.where(update_inputs.active, new, old), sampled, acc)
+        acc = jax.tree.map(lambda new, old: jnp.where(active_now, new, old), sampled, acc)
         if progress:
             jax.lax.cond(
-                update_inputs.active & (index % 32 == 0),
-                lambda: jax.debug.callback(_report_progress, update_inputs.step),
+                active_now & (index % max(1, 32 // (block or 1)) == 0),
+                lambda: jax.debug.callback(_report_progress, step),
                 lambda: None,
             )
         output = (after.estimate, after.size, after.step) if keep_states else None
         return (after, acc), output
 
-    (final, acc), outputs = jax.lax.scan(body, (state0, acc0), (inputs, jnp.arange(max_updates)))
+    (final, acc), outputs = jax.lax.scan(body, (state0, acc0), (inputs, jnp.arange(n_iterations)))
     # The run ends at its last step, n - 1.
     at_end = obs.estimate(final, jnp.maximum(final.step, n - 1), config)
     final_errors = errors_at_step(scenario, truth, at_end.estimate.S, at_end.size, n - 1)
@@ -122,7 +132,9 @@ def run_member(
     if not keep_states:
         return SimResult(summary, final, None, None, None, None)
 
-    saved = history(scenario, truth, state0, outputs, active, save_every if save != "full" else 1)
+    saved = history(
+        scenario, truth, state0, outputs, iteration_active, save_every if save != "full" else 1
+    )
     full = save == "full"
     return SimResult(
         summary=summary,

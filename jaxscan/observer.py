@@ -383,6 +383,26 @@ def uses_edges(config: ObserverConfig) -> bool:
     return bool(getattr(_variant_module(config.variant), "USES_EDGES", False))
 
 
+def update_block(config: ObserverConfig) -> int | None:
+    """Update rays per observer step for variants that take them in blocks (their module's
+    `block_size(config)`, e.g. the recursive variant's `solve_every`): the run engine then
+    passes `UpdateInputs` with a leading block axis (`block_step`). None: one ray a step."""
+    if config.variant == "thesis":
+        return None
+    block_size = getattr(_variant_module(config.variant), "block_size", None)
+    return None if block_size is None else int(block_size(config))
+
+
+def block_step(inputs: UpdateInputs) -> tuple[Int[Array, ""], Bool[Array, ""]]:
+    """The step of an update's (last active) ray and whether it is active: for a block of
+    rays (leading axis K, active rays first) its last active ray's step (-1 if none) and
+    whether any is active; for one ray its own."""
+    if inputs.step.ndim == 0:
+        return inputs.step, inputs.active
+    last = jnp.max(jnp.where(inputs.active, inputs.step, -1))
+    return last.astype(inputs.step.dtype), jnp.any(inputs.active)
+
+
 def propagate(state: RigidState, n_steps, dt: float) -> RigidState:
     """`n_steps` steps of eq. 4.8-4.10 at once: S <- S exp(dt T), T <- T + dt W, W constant.
 
@@ -966,12 +986,11 @@ def step_with_estimate(
     state: ObserverState, inputs: UpdateInputs, config: ObserverConfig, gains: Gains
 ) -> tuple[ObserverState, ObserverState]:
     """`step`, also returning the estimate X[ii] it predicted with (before the update)."""
-    at_step = estimate(state, inputs.step, config)
+    step, active = block_step(inputs)
+    at_step = estimate(state, step, config)
     if config.variant != "thesis":
         new_state = _variant_module(config.variant).update(state, at_step, inputs, config, gains)
-        new_state = jax.tree.map(
-            lambda new, old: jnp.where(inputs.active, new, old), new_state, state
-        )
+        new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
         return new_state, at_step
     if config.predictions == "current":
         predicted, incidence = predict_hits(

@@ -26,11 +26,21 @@ of the twist paths; per silhouette row, J^T W J and J^T W r. This variant keeps 
 the observer's carry (`RecursiveState`, `ObserverState.variant_state`) and adds each new ray
 once, so an update costs O(new rays):
 
-- **The new ray.** Update ii adds ray ii only (`UpdateInputs.origins[0]`, `directions[0]`,
-  `measured[0]`; no window, `window_size` 0). It is put into {B} of the estimate X[ii],
+- **Blocks of new rays.** An update takes the next `solve_every` update rays (the run
+  engine passes them as `UpdateInputs` with a leading block axis, `observer.update_block`;
+  no window, `window_size` 0), L the step of the block's last active ray. Each ray is put
+  into {B} of the estimate at its own step (X[L] propagated back with its motion; the
+  estimate is corrected once a block, so this is the estimate of its arrival),
   bias-compensated at its predicted incidence when `ObserverConfig.bias_model` is set
-  (`observer.compensate_bias`), and assigned to the face (`faces.mesh_faces`) the estimate's
-  ray cast hits (one ray, 12 triangles); a miss adds nothing.
+  (`observer.compensate_bias`), and assigned to the face (`faces.mesh_faces`) the
+  estimate's ray cast hits (12 triangles); a miss adds nothing. The block's rays enter
+  the sums together, each at its age and with that age's forgetting, then one least
+  squares and one correction, each gain g as the block's n per-ray updates would apply it
+  to a correction that stays put, 1 - (1 - g)^n (`block_gains`). Why blocks: XLA:CPU runs
+  a scan step as ~180 small kernels whatever their size, so the per-ray variant
+  (`solve_every` = 1) cost ~60 us an update ray, 0.06-0.09 s per simulated second of the
+  default scene; in blocks of 16 the same kernels handle 16 rays: 0.020 s (measured in
+  one process, quiet machine; 8: 0.025, 32: 0.014).
 - **Gated once, on arrival.** Instead of the robust fit's Cauchy reweighting of the window, a
   point farther than `gate_distance` from its face's currently fitted plane is left out,
   once that face holds `min_face_points` of weight.
@@ -66,10 +76,11 @@ once, so an update costs O(new rays):
   (`face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
   rates (`face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
   gains and size floor (`robust.correct`), with the same gains R, omega, alpha, p, v, a, s.
-- **Silhouettes.** Each update adds the silhouette mid-ray before ray ii (known now) and the
-  one after the previous update ray (known since the step after it; carried as pending), in
-  {B} at their own steps (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by
-  `robust.silhouette_chords`, weight gated by a Cauchy weight of 3 edge sigmas on arrival.
+- **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
+  ones after each but its last active ray (known by the next one's step), and the one after
+  the previous block's last ray (carried as pending), in {B} at their rays' steps
+  (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by `robust.silhouette_chords`,
+  weight gated by a Cauchy weight of 3 edge sigmas on arrival.
 """
 
 from __future__ import annotations
@@ -123,6 +134,16 @@ class RecursiveOptions(robust.RobustOptions):
             noise, from the exact estimate with a fast pan, the velocity then drifts (2.6 mm
             position error after 0.6 s against 0.07 mm without; the mid-rays' half-step
             bias changes along the sweep and reads as a rate).
+        solve_every: int >= 1; update rays taken together: the run engine passes blocks of
+            this many consecutive update rays (`observer.update_block`); each block's rays
+            enter the statistics at once (vectorised), then one solve and correction, each
+            gain g applied as its per-ray equivalent over the block's n rays,
+            1 - (1 - g)^n (`block_gains`). 1: a solve per ray.
+        trust_angle, trust_length: rad, m, in (0, inf]: the full correction's rotation
+            |theta| and its (dp, ds) are scaled down to at most these before the gains
+            (inf: not at all). The first solves, from a few points assigned by an estimate
+            20 deg off, asked for corrections of ~90 deg: measured, the estimate went from
+            20 to 40 deg within 0.05 s and some runs never recovered (module docstring).
     """
 
     time_constant: float = eqx.field(default=5.0, static=True)
@@ -135,19 +156,31 @@ class RecursiveOptions(robust.RobustOptions):
     settled_length: float = eqx.field(default=0.002, static=True)
     gate_distance: float = eqx.field(default=0.01, static=True)
     silhouette_rates: bool = eqx.field(default=False, static=True)
+    solve_every: int = eqx.field(default=8, static=True)
+    trust_angle: float = eqx.field(default=0.2, static=True)
+    trust_length: float = eqx.field(default=0.02, static=True)
 
     def __check_init__(self):
         for name, unit in (("time_constant", "s"), ("settle_time", "s"), ("gate_distance", "m")):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
-        for name, unit in (("settled_angle", "rad"), ("settled_length", "m")):
+        for name, unit in (
+            ("settled_angle", "rad"),
+            ("settled_length", "m"),
+            ("trust_angle", "rad"),
+            ("trust_length", "m"),
+        ):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
         if not (self.walk_step >= 0 and self.walk_step < float("inf")):
             raise ValueError(
                 f"RecursiveOptions.walk_step = {self.walk_step!r}: must be in [0, inf) m"
+            )
+        if not (isinstance(self.solve_every, int) and self.solve_every >= 1):
+            raise ValueError(
+                f"RecursiveOptions.solve_every = {self.solve_every!r}: must be an int >= 1"
             )
         if not (self.mismatch_time >= 0 and self.mismatch_time < float("inf")):
             raise ValueError(
@@ -168,6 +201,7 @@ def options_from_dict(values: dict) -> RecursiveOptions:
     allowed = robust.OPTION_TYPES | {"time_constant": float, "settle_time": float}
     allowed |= {"gate_distance": float, "silhouette_rates": bool, "mismatch_time": float}
     allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
+    allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -192,6 +226,29 @@ def check_config(config: obs.ObserverConfig) -> None:
 
 def _options_of(config: obs.ObserverConfig) -> RecursiveOptions:
     return config.options if config.options is not None else RecursiveOptions()
+
+
+def _clipped_norm(vector, limit):
+    """vector scaled to norm <= limit (unchanged below it; a finite gradient at 0)."""
+    squared = jnp.sum(vector * vector)
+    safe = jnp.where(squared > 0, squared, 1.0)
+    scale = jnp.minimum(1.0, limit * jax.lax.rsqrt(safe))
+    return vector * jnp.where(squared > 0, scale, 1.0)
+
+
+def _trusted(solution, options: RecursiveOptions):
+    """The full correction (theta, dp, ds) with |theta| <= `trust_angle` and |(dp, ds)| <=
+    `trust_length`: a solve from few points can say anything."""
+    if options.trust_angle == float("inf") and options.trust_length == float("inf"):
+        return solution
+    theta = _clipped_norm(solution[:3], options.trust_angle)
+    rest = _clipped_norm(solution[3:], options.trust_length)
+    return jnp.concatenate([theta, rest])
+
+
+def block_size(config: obs.ObserverConfig) -> int:
+    """`observer.update_block`: the run engine passes `solve_every` update rays an update."""
+    return _options_of(config).solve_every
 
 
 def solve_spd(
@@ -317,6 +374,18 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
         pending_direction=zeros((3,), dtype),
         pending_step=jnp.asarray(-1, jnp.int32),
     )
+
+
+def block_gains(gains: obs.Gains, count: Float[Array, ""]) -> obs.Gains:
+    """Each gain g as the fraction that `count` updates of gain g apply together to a
+    correction that stays put between them: 1 - (1 - g)^count (g itself for count = 1;
+    gains above 1 are taken as 1). Differentiable in g."""
+
+    def one(gain):
+        kept = 1.0 - jnp.minimum(gain, 1.0)
+        return 1.0 - kept**count
+
+    return jax.tree.map(one, gains)
 
 
 def shift_moments(moments, elapsed: Float[Array, ""]):
@@ -501,46 +570,79 @@ def face_rates(
     )
 
 
-def _new_point(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
-    """Ray ii in {B} of X[ii]: its body-frame point (3,), whether it counts, its face."""
-    rotation = at_step.estimate.S[:3, :3]
-    position = at_step.estimate.S[:3, 3]
-    origin = (inputs.origins[0] - position) @ rotation
-    direction = inputs.directions[0] @ rotation
+def block_step(inputs: obs.UpdateInputs) -> tuple[Int[Array, ""], Bool[Array, ""]]:
+    """A block of update rays (`UpdateInputs` with a leading axis K, its active rays first):
+    the step of its last active ray (-1 if none) and whether any is active."""
+    last = jnp.max(jnp.where(inputs.active, inputs.step, -1))
+    return last.astype(jnp.int32), jnp.any(inputs.active)
+
+
+def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
+    """The block's rays ii (K,) in {B} of X[ii], each at its own step (the estimate
+    propagated from `at_step` with its motion): body-frame points (K,3), whether each
+    counts (K,), and its face (K,)."""
+    poses = robust.window_poses(at_step.estimate, at_step.step, inputs.step, config.dt)
+    transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
+    origins = _apply(transposed, inputs.origins[:, 0] - poses[:, :3, 3])
+    directions = _apply(transposed, inputs.directions[:, 0])
     hits = raycast(
-        origin, direction, at_step.size * config.target.vertices, config.target.triangles
+        origins, directions, at_step.size * config.target.vertices, config.target.triangles
     )
-    measured = inputs.measured[0]
+    measured = inputs.measured[:, 0]
     if config.bias_model is not None:
         measured = obs.compensate_bias(measured, hits.incidence, config.bias_model)
     present = jnp.isfinite(measured) & hits.hit & inputs.active
     safe = jnp.where(present, measured, 0.0)
     face = faces.label[jnp.maximum(hits.triangle, 0)]
-    return origin + safe * direction, present, face
+    return origins + safe[:, None] * directions, present, face
 
 
-def _gate(moments: FaceMoments, point, face, faces: Faces, options: RecursiveOptions):
-    """Whether `point` lies within `gate_distance` of its face's fitted plane (true while the
-    face holds less than `min_face_points` of weight)."""
-    one = jax.tree.map(lambda x: x[:, face][:, None], moments)
-    plane = face_planes(one, faces.normal[face][None], options.flat_length)
-    residual = jnp.dot(plane.normal[0], point - plane.centroid[0])
-    young = one.weight[0, 0] < options.min_face_points
+def _gate(moments: FaceMoments, points, face, faces: Faces, options: RecursiveOptions):
+    """Whether each of `points` (K,3) lies within `gate_distance` of its face's fitted plane
+    (true while the face holds less than `min_face_points` of weight)."""
+    planes = face_planes(moments, faces.normal, options.flat_length)
+    residual = jnp.sum(planes.normal[face] * (points - planes.centroid[face]), axis=-1)
+    young = moments.weight[0, face] < options.min_face_points
     return young | (jnp.abs(residual) <= options.gate_distance)
 
 
+def _run_lengths(steps, active, state: RecursiveState):
+    """Update rays in a row (consecutive steps) before each of the block's rays (K,) int32,
+    continuing the previous block's count."""
+    previous = jnp.concatenate([state.step[None], steps[:-1]])
+    run_start = (steps != previous + 1) | ~active
+    position = jnp.arange(steps.shape[0], dtype=jnp.int32)
+    latest_break = jax.lax.cummax(jnp.where(run_start, position, -1))
+    carried = state.run_length + 1 + position
+    return jnp.where(latest_break >= 0, position - latest_break, carried).astype(jnp.int32)
+
+
 def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
-    """The silhouette rows that become known at update ii: the mid-ray before ray ii and the
-    pending one after the previous update ray, each in {B} at its own step. Returns
-    (jacobian (2,7), error (2,), weight (2,), age (2,) s)."""
+    """The silhouette rows that become known in the block: the mid-ray before each ray, the
+    one after each ray but the last active one (known by the next ray's step), and the one
+    pending after the previous block's last ray, each in {B} at its ray's step. Returns
+    (jacobian (E,7), error (E,), weight (E,), step (E,)) with E = 2K + 1, and the new
+    pending (present, origin, direction, step)."""
     edges = inputs.edges
-    origins = jnp.stack([edges.origins[0], state.pending_origin])
-    directions = jnp.stack([edges.directions[0], state.pending_direction])
-    present = jnp.stack([edges.present[0] & inputs.active, state.pending_present])
-    steps = jnp.stack([inputs.step, state.pending_step])
+    count = jnp.sum(inputs.active)
+    position = jnp.arange(inputs.step.shape[0])
+    known_after = inputs.active & (position < count - 1)
+    origins = jnp.concatenate(
+        [edges.origins[:, 0], edges.origins[:, 1], state.pending_origin[None]]
+    )
+    directions = jnp.concatenate(
+        [edges.directions[:, 0], edges.directions[:, 1], state.pending_direction[None]]
+    )
+    present = jnp.concatenate(
+        [
+            edges.present[:, 0] & inputs.active,
+            edges.present[:, 1] & known_after,
+            state.pending_present[None],
+        ]
+    )
+    steps = jnp.concatenate([inputs.step, inputs.step, state.pending_step[None]])
     poses = robust.window_poses(at_step.estimate, at_step.step, steps, config.dt)
-    rotation = poses[:, :3, :3]
-    transposed = jnp.swapaxes(rotation, -1, -2)
+    transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     body_origins = _apply(transposed, origins - poses[:, :3, 3])
     body_directions = _apply(transposed, directions)
     jacobian, error, weight = robust.silhouette_chords(
@@ -548,8 +650,15 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     )
     if not options.silhouette_orientation:
         jacobian = jacobian.at[:, :3].set(0.0)
-    age = (steps - at_step.step).astype(error.dtype) * config.dt
-    return jacobian, error, weight, jnp.where(present, age, 0.0)
+    last = jnp.maximum(count - 1, 0)
+    has_last = count > 0
+    pending = (
+        jnp.where(has_last, edges.present[last, 1], state.pending_present),
+        jnp.where(has_last, edges.origins[last, 1], state.pending_origin),
+        jnp.where(has_last, edges.directions[last, 1], state.pending_direction),
+        jnp.where(has_last, inputs.step[last], state.pending_step).astype(jnp.int32),
+    )
+    return jacobian, error, weight, steps, pending
 
 
 def update(
@@ -559,29 +668,33 @@ def update(
     config: obs.ObserverConfig,
     gains: obs.Gains,
 ) -> obs.ObserverState:
-    """X[ii+1] from X[ii] (`at_step`) and ray ii, with the statistics updated (module doc)."""
+    """X[L+1] from X[L] (`at_step`, L the step of the block's last active ray) and a block
+    of update rays (`inputs` with a leading axis K = `solve_every`, `block_step`): the rays
+    enter the statistics, then one solve and correction (module docstring)."""
     del previous
     options = _options_of(config)
     dtype = at_step.estimate.S.dtype
     gains = jax.tree.map(lambda gain: jnp.asarray(gain, dtype), gains)
     faces = mesh_faces(config.target)
     state = at_step.variant_state
+    now = at_step.step
+    count = jnp.sum(inputs.active)
 
-    # The statistics, re-referenced to this update and forgotten over the elapsed time.
-    elapsed = jnp.where(state.step >= 0, inputs.step - state.step, 0).astype(dtype) * config.dt
+    # The statistics, re-referenced to this block's last ray and forgotten over the time.
+    elapsed = jnp.where(state.step >= 0, now - state.step, 0).astype(dtype) * config.dt
     rate = 1.0 / options.time_constant + state.mismatch / options.settle_time
-    factor = jnp.exp(-elapsed * rate)
-    face_moments = decay(shift_moments(state.faces, elapsed), factor)
-    edge_moments = decay(shift_moments(state.edges, elapsed), factor)
+    face_moments = decay(shift_moments(state.faces, elapsed), jnp.exp(-elapsed * rate))
+    edge_moments = decay(shift_moments(state.edges, elapsed), jnp.exp(-elapsed * rate))
 
-    # The new ray, gated against its face's plane, enters with age 0.
-    point, present, face = _new_point(at_step, inputs, config, faces)
-    accept = present & _gate(face_moments, point, face, faces, options)
-    onehot = (jnp.arange(faces.label.shape[0]) == face) & accept
-    onehot = onehot.astype(dtype)
+    # The new rays, gated against their faces' planes, enter at their ages tau <= 0 with
+    # the forgetting of those ages.
+    points, present, face = _new_points(at_step, inputs, config, faces)
+    accept = present & _gate(face_moments, points, face, faces, options)
+    age = jnp.where(inputs.active, inputs.step - now, 0).astype(dtype) * config.dt
+    weight = jnp.where(accept, jnp.exp(age * rate), 0.0)
     # The surface walk grows along a scan line from where it reached the target: a ray k
     # steps in carries k walk steps of variance, so its weight is 1 / (1 + k a^2 / sigma^2).
-    run_length = jnp.where(inputs.step == state.step + 1, state.run_length + 1, 0)
+    run_length = _run_lengths(inputs.step, inputs.active, state)
     if options.walk_step > 0:
         # Only once the estimate fits (1 - mismatch): while it is far off, the rays nearest the
         # silhouette are the likeliest to be assigned to the wrong face.
@@ -589,25 +702,41 @@ def update(
         misfit = misfit + jnp.sum(state.correction[3:] ** 2) / options.settled_length**2
         settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
         ratio = (options.walk_step / options.range_sigma) ** 2 * settled
-        onehot = onehot / (1.0 + ratio * run_length.astype(dtype))
+        weight = weight / (1.0 + ratio * run_length.astype(dtype))
+    powers = jnp.stack([jnp.ones_like(age), age, age * age])  # (3, K)
+    onehot = (face[:, None] == jnp.arange(faces.label.shape[0])).astype(dtype)  # (K, T)
+    weighted = powers[:, :, None] * (weight[:, None] * onehot)[None]  # (3, K, T)
+    outer = points[:, :, None] * points[:, None, :]  # (K, 3, 3)
     face_moments = FaceMoments(
-        weight=face_moments.weight.at[0].add(onehot),
-        point=face_moments.point.at[0].add(onehot[:, None] * point),
-        scatter=face_moments.scatter.at[0].add(onehot[:, None, None] * jnp.outer(point, point)),
+        weight=face_moments.weight + jnp.sum(weighted, axis=1),
+        point=face_moments.point + jnp.einsum("akt,ki->ati", weighted, points),
+        scatter=face_moments.scatter + jnp.einsum("akt,kij->atij", weighted, outer),
     )
     use_edges = options.edges and inputs.edges is not None
     if use_edges:
-        jacobian, error, weight, age = _edge_rows(at_step, inputs, state, faces, config, options)
-        powers = jnp.stack([jnp.ones_like(age), age, age * age])  # (3, 2)
-        weighted = powers * weight[None, :]
-        rows = weighted[:, :, None] * jacobian[None]  # (3, 2, 7)
+        jacobian, error, edge_weight, edge_steps, pending = _edge_rows(
+            at_step, inputs, state, faces, config, options
+        )
+        edge_age = (edge_steps - now).astype(dtype) * config.dt
+        edge_weight = edge_weight * jnp.exp(jnp.minimum(edge_age, 0.0) * rate)
+        edge_age = jnp.where(edge_weight > 0, edge_age, 0.0)
+        edge_powers = jnp.stack([jnp.ones_like(edge_age), edge_age, edge_age * edge_age])
+        rows = (edge_powers * edge_weight[None])[:, :, None] * jacobian[None]  # (3, E, 7)
         edge_moments = EdgeMoments(
-            weight=edge_moments.weight + jnp.sum(weighted, axis=1),
-            information=edge_moments.information
-            + jnp.sum(rows[..., :, None] * jacobian[None, :, None, :], axis=1),
-            vector=edge_moments.vector + jnp.sum(rows * error[None, :, None], axis=1),
+            weight=edge_moments.weight + jnp.sum(edge_powers * edge_weight[None], axis=1),
+            information=edge_moments.information + jnp.einsum("aei,ej->aij", rows, jacobian),
+            vector=edge_moments.vector + jnp.einsum("aei,e->ai", rows, error),
+        )
+    else:
+        pending = (
+            state.pending_present,
+            state.pending_origin,
+            state.pending_direction,
+            state.pending_step,
         )
 
+    # Each gain as the fraction that `count` per-ray updates would apply together.
+    solve_gains = block_gains(gains, count.astype(dtype))
     # The robust variant's least squares, from the sums.
     planes = face_planes(face_moments, faces.normal, options.flat_length)
     used = planes.weight >= options.min_face_points
@@ -618,6 +747,7 @@ def update(
         system = system + edge_moments.information[0] * active[:, None] * active[None, :]
         rhs = rhs + edge_moments.vector[0] * active
     solution = robust.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
+    solution = _trusted(solution, options)
     rates = face_rates(face_moments, planes, faces.normal, options.flat_length, options.rate_time)
     twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
     if use_edges and options.silhouette_rates:
@@ -635,7 +765,7 @@ def update(
         twist_rhs = twist_rhs.at[3:].add(rate_rhs[3:6])
     twist_error = robust.solve_twist(twist_system, twist_rhs, planes, weight, options, solve_spd)
     new_state, applied, twist_step = robust.correct(
-        at_step, inputs.step, solution, twist_error, config, options, gains
+        at_step, at_step.step, solution, twist_error, config, options, solve_gains
     )
 
     # The correction moves every stored point (and silhouette row) by the same map.
@@ -647,13 +777,7 @@ def update(
         later = _apply(edge_moments.information[1:], twist_delta)  # (2, 7)
         vector = vector - jnp.concatenate([later, jnp.zeros((1, 7), dtype)])
         edge_moments = eqx.tree_at(lambda m: m.vector, edge_moments, vector)
-        pending = (
-            inputs.edges.present[1] & inputs.active,
-            inputs.edges.origins[1],
-            inputs.edges.directions[1],
-        )
-    else:
-        pending = (state.pending_present, state.pending_origin, state.pending_direction)
+
     # The misfit that drives the settling forgetting, from the corrections averaged over
     # `mismatch_time`: noise averages out of it, a persistent misfit does not.
     if options.mismatch_time > 0:
@@ -663,16 +787,17 @@ def update(
         correction = state.correction + blend * (solution - state.correction)
     else:
         correction = solution
+    last = jnp.maximum(count - 1, 0)
     variant_state = RecursiveState(
-        step=jnp.asarray(inputs.step, jnp.int32),
+        step=jnp.asarray(now, jnp.int32),
         mismatch=1.0 - robust.fit_gate(correction, options),
         correction=correction,
-        run_length=run_length.astype(jnp.int32),
+        run_length=run_length[last],
         faces=face_moments,
         edges=edge_moments,
         pending_present=pending[0],
         pending_origin=pending[1].astype(dtype),
         pending_direction=pending[2].astype(dtype),
-        pending_step=jnp.asarray(inputs.step, jnp.int32),
+        pending_step=pending[3],
     )
     return eqx.tree_at(lambda s: s.variant_state, new_state, variant_state)

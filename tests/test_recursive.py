@@ -144,14 +144,35 @@ def test_exact_initial_estimate_stays_close_without_noise():
 
 
 def test_converges_from_20_degrees_and_30_percent_without_noise():
-    rotation = jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / jnp.sqrt(14.0)
-    result = sim.simulate(_scenario(rotation=rotation, size=0.3), save="summary")
-    # Measured at 0.6 s with the default gains and options: 1.41 deg, -1.53 %, still
-    # falling. (0.81 deg, -0.72 % with the earlier defaults: a 0.02 rad / 2 mm misfit scale
-    # forgets misassigned points sooner, but under noise it also forgets good ones and the
-    # default scene wandered by 7-20 deg; benchmarks/bench_recursive.py.)
-    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 2.0
-    assert abs(float(result.summary.final_size_error)) < 0.02
+    # 20 deg about four axes (the first the one this test always used; the others drawn at
+    # random, two of which the variant without `trust_angle`/`trust_length` never recovered
+    # from within 0.6 s: 24 and 19 deg), +-30 % size, in one batch.
+    axes = np.array(
+        [
+            [1.0, 2.0, 3.0],
+            [-0.368, 0.248, 0.896],
+            [0.4, -0.2, 0.9],
+            [0.7, 0.7, -0.1],
+        ]
+    )
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    scenario = _scenario()
+    dtype = scenario.motion.S.dtype
+    errors = sim.InitialError(
+        rotation=jnp.asarray(np.deg2rad(20.0) * axes, dtype),
+        position=jnp.zeros((4, 3), dtype),
+        size=jnp.asarray([0.3, -0.3, 0.3, -0.3], dtype),
+        twist=jnp.zeros((4, 6), dtype),
+        wrench=jnp.zeros((4, 6), dtype),
+    )
+    keys = jax.random.split(jax.random.key(0), 4)
+    summary = sim.simulate_batch(scenario, keys=keys, initial_errors=errors).summary
+    # Measured at 0.6 s with the default gains and options: 0.16, 0.07, 0.04, 0.43 deg,
+    # sizes +0.28, -0.05, +0.09, +0.76 %. (16 random axes, +-30 %: all within 2.9 deg at
+    # 0.6 s; without the trust region 5 of 8 were 24-45 deg off.)
+    orientation = np.rad2deg(np.asarray(summary.final_orientation_error))
+    assert np.all(orientation < 1.0), orientation
+    assert np.all(np.abs(np.asarray(summary.final_size_error)) < 0.01)
 
 
 @pytest.mark.parametrize(
@@ -218,6 +239,79 @@ def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     np.testing.assert_allclose(float(gradient.R), float(up - down) / (2 * step), rtol=1e-2)
 
 
+def test_block_gains_are_the_per_ray_updates_compounded():
+    gains = obs.Gains(R=0.02, omega=0.0, alpha=0.5, p=0.1, v=1.0, a=2.0, s=0.02)
+    one = recursive.block_gains(gains, jnp.asarray(1.0))
+    sixteen = recursive.block_gains(gains, jnp.asarray(16.0))
+    for name, gain in gains.to_dict().items():
+        assert float(getattr(one, name)) == pytest.approx(min(gain, 1.0), abs=1e-15)
+        expected = 1.0 - (1.0 - min(gain, 1.0)) ** 16
+        assert float(getattr(sixteen, name)) == pytest.approx(expected, rel=1e-12, abs=1e-15)
+    # Sixteen updates of 0.02 applied to a correction that stays put: what is left of it.
+    assert (1.0 - 0.02) ** 16 == pytest.approx(1.0 - float(sixteen.R), rel=1e-12)
+
+
+def test_trust_region_clips_the_correction_and_keeps_gradients_finite():
+    options = recursive.RecursiveOptions(trust_angle=0.2, trust_length=0.02)
+    big = jnp.array([0.3, 0.4, 0.0, 0.0, 0.03, 0.0, 0.04])
+    clipped = recursive._trusted(big, options)
+    np.testing.assert_allclose(clipped[:3], big[:3] * 0.2 / 0.5, rtol=1e-12)
+    np.testing.assert_allclose(clipped[3:], big[3:] * 0.02 / 0.05, rtol=1e-12)
+    small = jnp.array([0.01, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(recursive._trusted(small, options), small)
+    gradient = jax.grad(lambda x: jnp.sum(recursive._trusted(x, options) ** 2))(jnp.zeros(7))
+    np.testing.assert_array_equal(gradient, jnp.zeros(7))
+    unlimited = recursive.RecursiveOptions(trust_angle=float("inf"), trust_length=float("inf"))
+    np.testing.assert_array_equal(recursive._trusted(big, unlimited), big)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_run_lengths_continue_over_blocks_like_a_loop(seed):
+    rng = np.random.default_rng(seed)
+    steps = np.cumsum(rng.integers(1, 3, size=16)) + 40
+    active = np.arange(16) < rng.integers(1, 17)
+    previous_step, previous_run = (39, 5) if seed % 2 else (30, 2)
+    state = recursive.initial_variant_state(_scenario(duration=0.1).observer, jnp.float64)
+    state = dataclasses.replace(
+        state,
+        step=jnp.asarray(previous_step, jnp.int32),
+        run_length=jnp.asarray(previous_run, jnp.int32),
+    )
+    got = np.asarray(recursive._run_lengths(jnp.asarray(steps), jnp.asarray(active), state))
+    expected, last, run = [], previous_step, previous_run
+    for step, is_active in zip(steps, active, strict=True):
+        run = run + 1 if (is_active and step == last + 1) else 0
+        expected.append(run)
+        last = step
+    np.testing.assert_array_equal(got[active], np.asarray(expected)[active])
+
+
+def test_blocks_of_rays_give_the_per_ray_statistics():
+    # Zero gains (the estimate is pure prediction), no misfit forgetting, no walk weighting,
+    # no gate and no silhouettes: the sums must not depend on how the rays are grouped.
+    options = dict(settle_time=float("inf"), walk_step=0.0, gate_distance=float("inf"))
+    finals = {}
+    for every in (1, 16):
+        scenario = _scenario(duration=0.2, noise=True, rotation=jnp.array([0.0, 0.05, 0.0]))
+        config = dataclasses.replace(
+            scenario.observer,
+            options=recursive.RecursiveOptions(solve_every=every, edges=False, **options),
+        )
+        scenario = dataclasses.replace(scenario, observer=config)
+        result = sim.simulate(scenario, obs.Gains.zeros(), save="summary")
+        finals[every] = result.final
+    per_ray, blocked = finals[1], finals[16]
+    assert int(per_ray.variant_state.step) == int(blocked.variant_state.step)
+    assert float(jnp.sum(per_ray.variant_state.faces.weight[0])) > 50
+    for a, b in zip(
+        jax.tree.leaves(per_ray.variant_state.faces),
+        jax.tree.leaves(blocked.variant_state.faces),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(per_ray.estimate.S, blocked.estimate.S, rtol=0, atol=1e-12)
+
+
 def test_options_and_config_are_validated():
     with pytest.raises(ValueError, match="colour: unknown for variant 'recursive'"):
         recursive.options_from_dict({"colour": 1})
@@ -231,6 +325,10 @@ def test_options_and_config_are_validated():
         recursive.RecursiveOptions(mismatch_time=float("inf"))
     with pytest.raises(ValueError, match=r"settled_angle = 0.0: must be in \(0, inf\] rad"):
         recursive.options_from_dict({"settled_angle": 0.0})
+    with pytest.raises(ValueError, match=r"trust_angle = 0.0: must be in \(0, inf\] rad"):
+        recursive.options_from_dict({"trust_angle": 0.0})
+    with pytest.raises(ValueError, match="solve_every = 0: must be an int >= 1"):
+        recursive.options_from_dict({"solve_every": 0})
     with pytest.raises(ValueError, match="min_face_points = 2: must be an int >= 3"):
         recursive.options_from_dict({"min_face_points": 2})
     options = recursive.options_from_dict({"time_constant": float("inf"), "edges": False})
