@@ -1,22 +1,26 @@
 """Variant "recursive": the robust observer's least squares from per-face statistics.
 
-Status (measured on the shared 2-core machine, float64, batch 1; work in progress, not the
-default anywhere): `simulate(default_scenario(variant="recursive"), save="summary")` runs at
-0.12 s per simulated second at best (median 0.16) against 0.067 for the thesis observer in
-the same process (issue 17's goal is 0.05). The default scene (noise, surface walk, from
-20 deg / +30 %, 5 s, 8 seeds; `benchmarks/bench_recursive.py`, results/recursive.json):
-final orientation 0.12-1.46 deg (median 0.30), size -0.15..+0.14 %, the largest
-orientation error after 2 s 0.36-1.08 deg on 7 seeds and 43 deg on one (seed 3, which
-recovers to 1.46 deg by 5 s); without the walk 0.10-0.20 deg (median 0.14), size within
-0.07 %. The defaults that got there, each measured on 3-4 seeds of that scene: twist paths
+Status (measured on the 2-core machine, float64, batch 1; not yet the default anywhere):
+`simulate(default_scenario(variant="recursive"), save="summary")` runs at about 0.025 s per
+simulated second (blocks of 8 rays; `benchmarks/bench_simulate.py --variants` and
+results/variants.md for every variant and batch size). The default scene (noise, surface
+walk, from 20 deg / +30 %, 5 s): over seeds 0-31, final orientation median 0.24 (seeds
+0-15) and 0.28 deg (16-31), at most 0.83 deg, size within 0.21 %; after 2 s, 25 of the 32
+seeds stay below 1 deg, the other 7 have excursions of 1.2-37 deg from which they recover
+by 5 s (issue 17's goal: none above 1 deg). Without noise, with a fast pan, from 20 deg
+about 16 random axes and +-30 % size: within 2.9 deg after 0.6 s (tests/test_recursive.py
+checks four). Defaults measured on those cases (the harness: the default scene's seeds
+and random axes, `solve_every` 1, 4, 8, 16, with and without the trust region): the trust
+region took the default scene from 7 of 16 seeds with excursions (up to 59 deg) to 2-4
+and the fast-pan runs that never recovered from 5 of 8 to none; blocks of 16 (0.020 s)
+were better on the noisy scene but left 3 of 16 fast-pan runs at 19-39 deg. Twist paths
 off (with omega = v = 0.02 the noisy plane rates made it wander by up to 38 deg even
-without the walk), the walk weighting (`walk_step`: 0.7 -> 0.35-0.4 deg), a wider misfit
-gate (0.05 rad / 5 mm) averaged over 0.1 s and a 5-s time constant. Not there yet: issue
-9's comparison cases (1-3 faces, from 20 deg, 2 cm, +30 %, 3 s) end at 0.3-2.6 deg and
-0.8-11 mm when still, 9-24 deg when rotating at 10 deg/s with the twist paths off, so
-moving targets need the twist paths back with rates that noise does not move. Without
-noise (fast pan) it converges from 20 deg / +30 % and, with the twist paths on, tracks a
-cube rotating at 10 deg/s or translating at 5 mm/s (tests/test_recursive.py).
+without the walk), the walk weighting (`walk_step`), a wider misfit gate (0.05 rad /
+5 mm) averaged over 0.1 s and a 5-s time constant. Not there yet: issue 9's comparison
+cases (1-3 faces, from 20 deg, 2 cm, +30 %, 3 s; benchmarks/bench_recursive.py) with the
+twist paths off cannot follow a rotating target, so moving targets need the twist paths
+back with rates that noise does not move. Without noise (fast pan), with the twist paths
+on, it tracks a cube rotating at 10 deg/s or translating at 5 mm/s (tests).
 
 The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
 update costs O(window). Everything its least squares reads from the window is a weighted sum
