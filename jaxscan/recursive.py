@@ -649,8 +649,10 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     body_origins = _apply(transposed, origins - poses[:, :3, 3])
     body_directions = _apply(transposed, directions)
+    # The exact derivative of the run (the weight is computed once, on arrival): with the
+    # weight's gradient stopped, d/ds and d/dp of a run were 15-23 % off central differences.
     jacobian, error, weight = robust.silhouette_chords(
-        body_origins, body_directions, present, faces, at_step.size, options
+        body_origins, body_directions, present, faces, at_step.size, options, weight_gradient=True
     )
     if not options.silhouette_orientation:
         jacobian = jacobian.at[:, :3].set(0.0)

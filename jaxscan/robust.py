@@ -448,10 +448,14 @@ def silhouette_chords(
     faces: Faces,
     size: Float[Array, ""],
     options: RobustOptions,
+    weight_gradient: bool = False,
 ) -> tuple[Float[Array, "E 7"], Float[Array, " E"], Float[Array, " E"]]:
     """Silhouette rows of mid-rays in {B} (m, unit): Jacobian (E,7) of their chords through
     the estimate of `size` with respect to (theta, dp, ds), residual -chord (m), and weight
-    (Cauchy of scale 3 edge sigmas over edge_sigma^2, 1/m^2); all 0 where not `present`."""
+    (Cauchy of scale 3 edge sigmas over edge_sigma^2, 1/m^2); all 0 where not `present`.
+    `weight_gradient`: differentiate through the Cauchy weight too (False: the weight is a
+    constant of the reweighted fit, as in this variant's window fit; the recursive variant
+    weighs each row once and wants the exact derivative of its run)."""
 
     def chords(x):
         # Rotating the target by theta and moving it by dp is turning and moving the rays the
@@ -466,7 +470,9 @@ def silhouette_chords(
     jacobian = jax.jacfwd(chords)(zero)  # (E, 7)
     error = jnp.where(present, -values, 0.0)
     cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
-    weight = jnp.where(present, jax.lax.stop_gradient(cauchy), 0.0) / options.edge_sigma**2
+    if not weight_gradient:
+        cauchy = jax.lax.stop_gradient(cauchy)
+    weight = jnp.where(present, cauchy, 0.0) / options.edge_sigma**2
     return jnp.where(present[:, None], jacobian, 0.0), error, weight
 
 

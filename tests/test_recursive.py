@@ -230,13 +230,15 @@ def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     values = np.array(list(gradient.to_dict().values()))
     assert np.all(np.isfinite(values))
     assert float(gradient.s) != 0 and float(gradient.p) != 0
-    # d/dR matches central differences (measured 0.43 %). d/ds and d/dp do not yet: measured
-    # -0.0394 against -0.0466 (15 %) and 0.00185 against 0.00151, the same at steps 1e-5 and
-    # 1e-4 (so the loss is smooth there and the gradient misses a dependence; not yet found).
+    # Every gain on a path matches central differences (measured to 6 digits: R -0.63076,
+    # s -0.048831, p 0.00041896). With the silhouette weights' gradient stopped (as the
+    # robust variant's reweighted fit does) d/ds and d/dp were 15-23 % off.
     step = 1e-5
-    up = loss(dataclasses.replace(gains, R=gains.R + step))
-    down = loss(dataclasses.replace(gains, R=gains.R - step))
-    np.testing.assert_allclose(float(gradient.R), float(up - down) / (2 * step), rtol=1e-2)
+    for name in ("R", "s", "p"):
+        up = loss(dataclasses.replace(gains, **{name: getattr(gains, name) + step}))
+        down = loss(dataclasses.replace(gains, **{name: getattr(gains, name) - step}))
+        numeric = float(up - down) / (2 * step)
+        np.testing.assert_allclose(float(getattr(gradient, name)), numeric, rtol=1e-3)
 
 
 def test_block_gains_are_the_per_ray_updates_compounded():
