@@ -85,6 +85,20 @@ def _batch_inputs(scenario, batch: int):
     return keys, errors
 
 
+def _timed_calls(run, repeats: int):
+    """run() once (compile and run: its result and wall time, s), then `repeats` more times
+    (their wall times, s)."""
+    start = time.perf_counter()
+    first = run()
+    first_time = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return first, first_time, times
+
+
 def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str = "auto") -> dict:
     """One row: `simulate_batch` as a user calls it (path "auto": the batch-last path for
     this configuration), or the `vmap` path it replaced (path "vmap"), as the baseline."""
@@ -105,14 +119,7 @@ def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str
             result = sim.simulate_batch(scenario, gains, keys=keys, initial_errors=errors)
         return jax.block_until_ready(result)
 
-    start = time.perf_counter()
-    first = run()
-    first_time = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
+    first, first_time, times = _timed_calls(run, repeats)
     best = min(times)
     steps = scenario.n_steps * batch
     return {
@@ -153,14 +160,7 @@ def measure_variant(variant: str, batch: int, duration: float, repeats: int) -> 
             result = sim.simulate_batch(scenario, keys=keys, initial_errors=errors)
         return jax.block_until_ready(result)
 
-    start = time.perf_counter()
-    run()
-    first = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
+    _, first, times = _timed_calls(run, repeats)
     best = min(times)
     median = sorted(times)[len(times) // 2]
     seconds = duration * batch
