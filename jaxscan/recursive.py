@@ -574,13 +574,6 @@ def face_rates(
     )
 
 
-def block_step(inputs: obs.UpdateInputs) -> tuple[Int[Array, ""], Bool[Array, ""]]:
-    """A block of update rays (`UpdateInputs` with a leading axis K, its active rays first):
-    the step of its last active ray (-1 if none) and whether any is active."""
-    last = jnp.max(jnp.where(inputs.active, inputs.step, -1))
-    return last.astype(jnp.int32), jnp.any(inputs.active)
-
-
 def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
     """The block's rays ii (K,) in {B} of X[ii], each at its own step (the estimate
     propagated from `at_step` with its motion): body-frame points (K,3), whether each
@@ -675,7 +668,7 @@ def update(
     gains: obs.Gains,
 ) -> obs.ObserverState:
     """X[L+1] from X[L] (`at_step`, L the step of the block's last active ray) and a block
-    of update rays (`inputs` with a leading axis K = `solve_every`, `block_step`): the rays
+    of update rays (`inputs` with a leading axis K = `solve_every`, `observer.block_step`): the rays
     enter the statistics, then one solve and correction (module docstring)."""
     del previous
     options = _options_of(config)
