@@ -310,11 +310,10 @@ def run_comparison(quick: bool = False) -> list[dict[str, Any]]:
 
 def _icp(faces: int, motion: str) -> dict[str, Any] | None:
     """Sweep-wise point-to-plane ICP (Open3D, bias compensated, true size), if installed."""
-    try:
-        import open3d  # noqa: F401
-    except ImportError:
-        return None
     from experiments import icp_baseline
+
+    if icp_baseline.open3d_problem() is not None:
+        return None
 
     scenario, _ = config_lib.build(comparison_config(faces, motion, "robust"))
     result = icp_baseline.run_icp(scenario, bias_compensation=True)

@@ -48,17 +48,37 @@ from jaxscan import observer as obs
 from jaxscan import simulate as sim
 from jaxscan.lie import make_pose
 
-__all__ = ["faces_scenario", "run_icp", "sample_surface", "sweep_groups", "sweep_points"]
+__all__ = [
+    "faces_scenario",
+    "open3d_problem",
+    "run_icp",
+    "sample_surface",
+    "sweep_groups",
+    "sweep_points",
+]
+
+
+def open3d_problem() -> str | None:
+    """Why Open3D cannot be used here, or None when it imports.
+
+    Not only "not installed": its wheel links system libraries (libusb-1.0 for its sensor
+    support) and, where one is missing, `import open3d` raises OSError, not ImportError."""
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError) as error:  # pragma: no cover - depends on the environment
+        return f"{type(error).__name__}: {error}"
+    return None
 
 
 def _open3d():
-    try:
-        import open3d
-    except ImportError as error:  # pragma: no cover - depends on the environment
+    problem = open3d_problem()
+    if problem is not None:  # pragma: no cover - depends on the environment
         raise ImportError(
             "experiments.icp_baseline needs Open3D: install the optional extra "
-            "`pip install 'jaxscan[bench]'` (open3d >= 0.18)"
-        ) from error
+            f"`pip install 'jaxscan[bench]'` (open3d >= 0.18); importing it gave {problem}"
+        )
+    import open3d
+
     return open3d
 
 

@@ -444,9 +444,11 @@ def identify(
     measurement (NaN: out of view, miss, drop-out) is never the target and leaves c and the
     last valid range as they were (THESIS-NOTES).
 
-    Each step's rule is a map of {false, true} onto itself (keep, toggle or reset), and maps
-    compose associatively, so the sequence is one `lax.associative_scan` (log depth) rather
-    than a loop over steps.
+    Each step's rule is a map of {false, true} onto itself (keep, toggle or reset), so c after
+    step i is the parity of the toggles since the last reset at or before i (a reset wins over
+    a toggle at the same step). That is a cumulative sum, a cumulative max and one gather:
+    no loop over steps, and a small program (the equivalent `lax.associative_scan` of the
+    maps compiled for ~3 s at every new length n on the 2-core machine).
 
     Arguments:
         measured: (..., n) measured ranges in time order, m, NaN where missing.
@@ -471,19 +473,14 @@ def identify(
     reset = jnp.zeros_like(valid)
     if range_assumption:
         reset = valid & (safe_measured > r_max)
-    # A map f on {0,1} is stored as (f(0), f(1)).
-    image_of_false = jnp.where(reset, False, toggle)
-    image_of_true = jnp.where(reset, False, ~toggle)
-
-    def compose(earlier, later):
-        f0, f1 = earlier
-        g0, g1 = later
-        return jnp.where(f0, g1, g0), jnp.where(f1, g1, g0)
-
-    state_false, _ = jax.lax.associative_scan(
-        compose, (image_of_false, image_of_true), axis=measured.ndim - 1
-    )
-    return state_false & valid
+    axis = measured.ndim - 1
+    # Toggles counted up to each step; at a reset step the count restarts (its toggle, if
+    # any, is overridden by the reset).
+    counted = jnp.cumsum((toggle & ~reset).astype(jnp.int32), axis=axis)
+    last_reset = jax.lax.cummax(jnp.where(reset, index, -1), axis=axis)
+    at_reset = jnp.take_along_axis(counted, jnp.maximum(last_reset, 0), axis=-1)
+    since_reset = counted - jnp.where(last_reset >= 0, at_reset, 0)
+    return (since_reset % 2 == 1) & valid
 
 
 def gather_inputs(

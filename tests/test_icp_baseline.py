@@ -60,7 +60,9 @@ def test_sweep_points_and_surface_samples():
 
 
 def test_noise_free_three_faces_recovers_the_pose():
-    pytest.importorskip("open3d")
+    problem = icp.open3d_problem()
+    if problem is not None:
+        pytest.skip(f"Open3D cannot be imported: {problem}")
     scenario = icp.faces_scenario(3, noise=False, duration=1.0)
     # A fast pan: four sweeps in 1 s.
     scanner = dataclasses.replace(scenario.scanner, sweep_time=0.25)

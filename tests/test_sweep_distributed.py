@@ -1,15 +1,15 @@
 """`jaxscan sweep --distributed` in two local CPU processes (jaxscan.batch.run_chunks and
-initialize_distributed): the grid equals the single-process one, and a run whose writer is
-killed after its first chunk is finished by `--resume` with no chunk lost or computed twice.
+initialize_distributed): a run whose writer is killed after its first chunk is finished by
+`--resume` with no chunk lost or computed twice, and its grid equals the single-process one.
 
 The processes find each other as on two hosts without a cluster manager (README, "Experiments
 and sweeps"): JAX_COORDINATOR_ADDRESS=localhost:PORT, JAX_NUM_PROCESSES=2, JAX_PROCESS_ID=0/1,
 gloo CPU collectives, one CPU device each, so the device mesh spans both processes. The sweep
 is tests/test_sweep.py's DATA (thesis observer, 3 x 2 cells, chunks of 2, 0.3 s).
 
-Time goes to compiling: process 1 compiles the sweep program on each of the three launches
-(on CPUs JAX 0.10.1 serves the compilation cache to process 0 only, jaxscan.batch), 40-70 s
-a launch on the shared 2-core machine at load 5-6, where the module took 290-300 s.
+Time goes to compiling: process 1 compiles the sweep program on each launch (on CPUs JAX
+0.10.1 serves the compilation cache to process 0 only, jaxscan.batch), 40-70 s a launch on the
+shared 2-core machine at load 5-6; so the module launches twice (87 s alone, quiet machine).
 """
 
 import os
@@ -152,39 +152,11 @@ def config(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope="module")
-def two(config, tmp_path_factory):
-    """The grid of the uninterrupted two-process sweep, and both processes' stderr."""
-    out = tmp_path_factory.mktemp("two")
-    errors = _finish(_start(config, out))
-    return out, errors
-
-
 @two_processes
-def test_two_processes_give_the_single_process_grid(two, tmp_path):
-    out, errors = two
-    assert "on 2 device(s), process 0 of 2" in errors[0]
-    assert "on 2 device(s), process 1 of 2" in errors[1]
-    assert _chunks(errors) == [(3, 0), (3, 0)]
-    names = sorted(p.name for p in (out / "chunks").glob("chunk_*.npz"))
-    assert names == ["chunk_0000.npz", "chunk_0001.npz", "chunk_0002.npz"]
-    # One process, one device (tests/test_sweep.py's compiled program): each device ran a
-    # batch of 1 there against 2 here, which XLA:CPU vectorises differently, so floats agree
-    # to rounding (3.5e-15 relative measured), counts and flags exactly (jaxscan.batch).
-    spec, simulation, _ = sweep.sweep_from_dict(DATA)
-    one = sweep.run_sweep(simulation, spec, tmp_path, progress=False)
-    grid = _grid(out)
-    assert set(grid) == {k for k, v in one.items() if isinstance(v, np.ndarray)} - {"config_toml"}
-    for name, value in grid.items():
-        if value.dtype.kind == "f":
-            np.testing.assert_allclose(value, one[name], rtol=1e-12, atol=1e-13, err_msg=name)
-        else:
-            np.testing.assert_array_equal(value, one[name], err_msg=name)
-    assert int(grid["n_updates"].min()) > 0 and np.isfinite(grid["settling_size_s"]).any()
-
-
-@two_processes
-def test_killed_process_then_resume_completes_the_grid(config, two, tmp_path):
+def test_killed_process_then_resume_completes_the_single_process_grid(config, tmp_path):
+    """One interrupted launch and its resume (two launches, not three: each costs 40-70 s
+    of compiling). The resumed grid is checked against the single-process one; chunk 0,
+    computed before the kill, is read back bit for bit."""
     chunks = tmp_path / "chunks"
     processes = _start(config, tmp_path, paused=True)
     try:
@@ -209,17 +181,33 @@ def test_killed_process_then_resume_completes_the_grid(config, two, tmp_path):
     assert sorted(p.name for p in chunks.glob("chunk_*.npz")) == ["chunk_0000.npz"]
     assert not (tmp_path / "sweep.npz").exists()
     first = batch.chunk_path(chunks, 0).stat().st_mtime_ns
+    with np.load(batch.chunk_path(chunks, 0)) as saved:
+        chunk_zero = {name: saved[name] for name in saved.files}
 
     errors = _finish(_start(config, tmp_path, "--resume"))
+    assert "on 2 device(s), process 0 of 2" in errors[0]
+    assert "on 2 device(s), process 1 of 2" in errors[1]
     # Chunk 0 read back, not recomputed (nor rewritten); chunks 1 and 2 computed once each.
     assert _chunks(errors) == [(2, 1), (2, 1)]
     assert batch.chunk_path(chunks, 0).stat().st_mtime_ns == first
-    assert all(batch.chunk_path(chunks, i).exists() for i in (1, 2))
-    # The same programs on the same shapes as the uninterrupted run: bit for bit.
-    resumed, uninterrupted = _grid(tmp_path), _grid(two[0])
-    assert resumed.keys() == uninterrupted.keys()
-    for name, value in resumed.items():
-        np.testing.assert_array_equal(value, uninterrupted[name], err_msg=name)
+    with np.load(batch.chunk_path(chunks, 0)) as saved:
+        for name in saved.files:
+            np.testing.assert_array_equal(saved[name], chunk_zero[name], err_msg=name)
+    names = sorted(p.name for p in chunks.glob("chunk_*.npz"))
+    assert names == ["chunk_0000.npz", "chunk_0001.npz", "chunk_0002.npz"]
+    # One process, one device (tests/test_sweep.py's compiled program): each device ran a
+    # batch of 1 there against 2 here, which XLA:CPU vectorises differently, so floats agree
+    # to rounding (3.5e-15 relative measured), counts and flags exactly (jaxscan.batch).
+    spec, simulation, _ = sweep.sweep_from_dict(DATA)
+    one = sweep.run_sweep(simulation, spec, tmp_path / "one", progress=False)
+    grid = _grid(tmp_path)
+    assert set(grid) == {k for k, v in one.items() if isinstance(v, np.ndarray)} - {"config_toml"}
+    for name, value in grid.items():
+        if value.dtype.kind == "f":
+            np.testing.assert_allclose(value, one[name], rtol=1e-12, atol=1e-13, err_msg=name)
+        else:
+            np.testing.assert_array_equal(value, one[name], err_msg=name)
+    assert int(grid["n_updates"].min()) > 0 and np.isfinite(grid["settling_size_s"]).any()
 
 
 def test_process_count_and_index_variables_are_checked():
