@@ -1,8 +1,11 @@
 """experiments: every case configuration parses and states the thesis rules, bad
-configurations name the key, the claims' criteria, and a small end-to-end reproduce run."""
+configurations name the key, the claims' criteria, and (in CI, after `reproduce --quick`) every
+output of a real reproduce run."""
 
 import json
+import os
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -147,33 +150,23 @@ def test_signed_axis_error_is_positive_ahead_of_the_rotation():
     np.testing.assert_allclose(phi, [7.0, -4.0, 7.0], atol=1e-9)
 
 
-def test_reproduce_end_to_end_on_small_cases(tmp_path):
-    config = tmp_path / "configs"
-    config.mkdir()
-    common = (
-        '[scanner]\nsweep_time = 0.25\n[observer]\nvariant = "thesis"\n'
-        '[run]\nduration = 0.3\nsave = "decimated"\nsave_every = 64\n'
-    )
-    (config / "one.toml").write_text(
-        '[experiment]\nname = "orientation_stationary"\nfigure = "4.8"\n'
-        '[experiment.vary.predictions]\ncurrent = { observer = { predictions = "current" } }\n'
-        '[noise]\nmodel = "none"\n' + common
-    )
-    (config / "two.toml").write_text(
-        '[experiment]\nname = "size_stationary_noise"\nfigure = "4.17"\n'
-        "[initial_error]\nrotation_deg = 0.0\n" + common
-    )
-    out = tmp_path / "out"
-    result = reproduce.reproduce(
-        out,
-        quick=True,
-        config_paths=sorted(config.glob("*.toml")),
-        sweep_config_paths=[],
-        comparison=False,
-        # The robust counterparts (two more programs, ~80 s of this test's compile time) run
-        # in CI's `reproduce --quick` step; their table's layout is checked below.
-        counterparts=False,
-    )
+REPORT_DIR_VARIABLE = "JAXSCAN_REPORT_DIR"
+
+
+@pytest.mark.skipif(
+    not os.environ.get(REPORT_DIR_VARIABLE),
+    reason=f"checks a `reproduce --quick` output folder named by {REPORT_DIR_VARIABLE} "
+    "(CI's step after reproduce --quick; see README)",
+)
+def test_reproduce_quick_output_is_complete():
+    """Every output of a real `python -m experiments.reproduce --quick` run, every stage
+    (each case's run, metrics, claims, figures, histories, the robust counterparts' table).
+
+    A run takes 10-15 minutes on the 2-core machine, so it is a CI step, not a unit test: CI
+    runs reproduce, then this test on its folder (`JAXSCAN_REPORT_DIR=DIR pytest -n 0
+    tests/test_experiments.py -k reproduce_quick_output`). Its 0.3-s two-case smoke version
+    was 72 s of the unit tests and checked a subset of this."""
+    out = Path(os.environ[REPORT_DIR_VARIABLE])
     report = (out / "REPORT.md").read_text()
     assert "| claim | holds |" in report and "orientation_stationary_current" in report
     table = [line for line in report.splitlines() if line.startswith("| `")]
@@ -183,21 +176,27 @@ def test_reproduce_end_to_end_on_small_cases(tmp_path):
     assert claims["mode"] == "quick"
     by_id = {c["id"]: c for c in claims["claims"]}
     assert set(by_id) == set(claims_lib.CLAIM_IDS)
+    assert all(c["holds"] in (True, False) for c in claims["claims"]), claims["claims"]
     assert by_id["orientation_error_modulo_symmetry"]["holds"] is True
-    assert by_id["size_converges"]["holds"] is None
-    for name in ("orientation_stationary_current", "size_stationary_noise"):
-        summary = json.loads((out / "cases" / name / "summary.json").read_text())
-        assert summary["n_updates"] > 0 and "stats" in summary
-        assert (out / "cases" / name / "errors.png").stat().st_size > 10_000
-        assert set(np.load(out / "cases" / name / "history.npz").files) >= {"times"}
-    assert result["runs"]["size_stationary_noise"].summary["final_size_error_rel"] != 0.0
-    assert result["robust_runs"] is None and "Thesis vs robust" not in report
-    # The thesis-vs-robust table: one row per case, both observers' columns.
-    cases = cases_lib.load_cases(sorted(config.glob("*.toml")), claims_lib.CLAIM_IDS)
-    table = reproduce._robust_table(cases, result["runs"], result["runs"], quick=True)
-    rows = [line for line in table if line.startswith("| ") and "case |" not in line]
-    assert len(rows) == len(cases) and all(line.count("|") == 8 for line in rows), rows
+    cases = cases_lib.load_cases(None, claims_lib.CLAIM_IDS)
     for case in cases:
+        folder = out / "cases" / case.name
+        summary = json.loads((folder / "summary.json").read_text())
+        assert summary["n_updates"] > 0 and "stats" in summary, case.name
+        assert (folder / "errors.png").stat().st_size > 10_000, case.name
+        with np.load(folder / "history.npz") as history:
+            assert {"times"} <= set(history.files), case.name
+    # The thesis-vs-robust table: one row per case, both observers' columns.
+    section = report.split("## Thesis vs robust observer, every case", 1)[1]
+    rows = [line for line in section.split("\n## ", 1)[0].splitlines() if line.startswith("| ")]
+    rows = [line for line in rows if "case |" not in line]
+    assert len(rows) == len(cases) and all(line.count("|") == 8 for line in rows), rows
+
+
+def test_robust_counterparts_keep_the_case_and_switch_the_observer():
+    for case in cases_lib.load_cases(None, claims_lib.CLAIM_IDS):
         robust_config = reproduce.robust_counterpart(case.config)
         assert robust_config.observer.variant == "robust"
         assert robust_config.observer.bias_compensation
+        assert robust_config.scene == case.config.scene
+        assert robust_config.initial_error == case.config.initial_error
