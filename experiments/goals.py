@@ -550,16 +550,23 @@ def run(
     only: list[str] | None = None,
     comparison: bool = True,
     duration: float | None = None,
+    variants: list[str] | None = None,
 ) -> dict[str, Any]:
     """Run every row (or those in `only`), write the outputs, return the results.
 
     `duration` (s), when given, replaces every row's duration (and the --quick cap): a test
-    hook for short smoke runs of every stage; None (the default) runs the rows' own."""
+    hook for short smoke runs of every stage; None (the default) runs the rows' own.
+    `variants`: the observers to run (default: every available one; a test hook too, each
+    variant is its own compiled program)."""
     rows = [row for row in ROWS if not only or row.id in only]
     unknown = set(only or ()) - {row.id for row in ROWS}
     if unknown:
         raise ValueError(f"--only: unknown rows {sorted(unknown)}; allowed {[r.id for r in ROWS]}")
-    variants = _available_variants()
+    available = _available_variants()
+    if variants is None:
+        variants = available
+    elif not set(variants) <= set(available):
+        raise ValueError(f"variants: {sorted(set(variants) - set(available))} not in {available}")
     started = time.perf_counter()
     results: dict[str, Any] = {"variants": variants, "quick": quick, "rows": []}
     (out / "figures").mkdir(parents=True, exist_ok=True)

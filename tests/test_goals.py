@@ -34,13 +34,21 @@ def config_has_bias_off_for_thesis(row):
 
 def test_one_row_runs_and_writes_the_table(tmp_path):
     # Every stage (each variant's run, metrics, verdict, figure, goals.json, GOALS.md) on a
-    # 0.5 s run (the cube is in the beam from about 0.26 s): compiling dominates, not the run.
+    # 0.5 s run (the cube is in the beam from about 0.26 s): compiling dominates, not the run,
+    # so only the reference and the variant the verdict reads run (gauss_newton and ekf, 20-40
+    # s of compiling each, run in their own modules' tests).
     results = goals.run(
-        tmp_path, quick=True, only=["size_3faces_noise"], comparison=False, duration=0.5
+        tmp_path,
+        quick=True,
+        only=["size_3faces_noise"],
+        comparison=False,
+        duration=0.5,
+        variants=["thesis", "robust"],
     )
     (row,) = results["rows"]
     assert row["duration_s"] == 0.5
-    assert set(row["metrics"]) >= {"thesis", "robust", "gauss_newton"}
+    assert set(row["metrics"]) == {"thesis", "robust"}
+    assert results["variants"] == ["thesis", "robust"]
     (verdict,) = row["verdicts"]
     assert verdict["variant"] == "robust" and isinstance(verdict["met"], bool)
     saved = json.loads((tmp_path / "goals.json").read_text())
@@ -50,3 +58,5 @@ def test_one_row_runs_and_writes_the_table(tmp_path):
     assert (tmp_path / "figures" / "size_3faces_noise.png").stat().st_size > 0
     with pytest.raises(ValueError, match="unknown rows"):
         goals.run(tmp_path, only=["nope"], comparison=False)
+    with pytest.raises(ValueError, match=r"variants: \['kalman'\] not in"):
+        goals.run(tmp_path, only=["size_3faces_noise"], comparison=False, variants=["kalman"])
