@@ -143,10 +143,13 @@ def test_exact_initial_estimate_stays_close_without_noise():
     assert abs(float(result.summary.final_size_error)) < 1e-9
 
 
-def test_converges_from_20_degrees_and_30_percent_without_noise():
-    # 20 deg about four axes (the first the one this test always used; the others drawn at
-    # random, two of which the variant without `trust_angle`/`trust_length` never recovered
-    # from within 0.6 s: 24 and 19 deg), +-30 % size, in one batch.
+@pytest.fixture(scope="module")
+def twenty_degrees():
+    """One batch of four noise-free runs from 20 deg about four axes and +-30 % size: the
+    scenario, the initial errors (4, ...) and the batch's SimResult (summary)."""
+    # The first axis is the one this test always used; the others drawn at random, two of
+    # which the variant without `trust_angle`/`trust_length` never recovered from within
+    # 0.6 s: 24 and 19 deg.
     axes = np.array(
         [
             [1.0, 2.0, 3.0],
@@ -166,13 +169,32 @@ def test_converges_from_20_degrees_and_30_percent_without_noise():
         wrench=jnp.zeros((4, 6), dtype),
     )
     keys = jax.random.split(jax.random.key(0), 4)
-    summary = sim.simulate_batch(scenario, keys=keys, initial_errors=errors).summary
+    return scenario, errors, sim.simulate_batch(scenario, keys=keys, initial_errors=errors)
+
+
+def test_converges_from_20_degrees_and_30_percent_without_noise(twenty_degrees):
+    summary = twenty_degrees[2].summary
     # Measured at 0.6 s with the default gains and options: 0.16, 0.07, 0.04, 0.43 deg,
     # sizes +0.28, -0.05, +0.09, +0.76 %. (16 random axes, +-30 %: all within 2.9 deg at
     # 0.6 s; without the trust region 5 of 8 were 24-45 deg off.)
     orientation = np.rad2deg(np.asarray(summary.final_orientation_error))
     assert np.all(orientation < 1.0), orientation
     assert np.all(np.abs(np.asarray(summary.final_size_error)) < 0.01)
+
+
+def test_vmap_over_a_batch_equals_single_runs(twenty_degrees):
+    # The batch above against a Python loop of single runs (the batch's compiled program is
+    # shared with the test above; its runs are nonlinear ones: 20-deg starts, trust region
+    # active). Noise keys are vmapped in tests/test_simulate.py's batch tests.
+    scenario, errors, batch = twenty_degrees
+    for index in range(4):
+        error = jax.tree.map(lambda x, index=index: x[index], errors)
+        single = sim.simulate(dataclasses.replace(scenario, initial_error=error), save="summary")
+        np.testing.assert_allclose(
+            batch.final.estimate.S[index], single.final.estimate.S, rtol=0, atol=1e-12
+        )
+        np.testing.assert_allclose(batch.final.size[index], single.final.size, atol=1e-12)
+        np.testing.assert_array_equal(batch.summary.n_updates[index], single.summary.n_updates)
 
 
 @pytest.mark.parametrize(
@@ -202,18 +224,6 @@ def test_zero_gains_is_pure_prediction():
     expected = obs.propagate(estimate, result.final.step, scenario.scanner.dt)
     np.testing.assert_allclose(result.final.estimate.S, expected.S, atol=1e-12)
     np.testing.assert_allclose(result.final.size, size, atol=1e-15)
-
-
-def test_vmap_over_a_batch_equals_single_runs():
-    scenario = _scenario(duration=0.2, noise=True, rotation=jnp.array([0.0, 0.0, 0.1]))
-    keys = jax.random.split(jax.random.key(7), 3)
-    batch = sim.simulate_batch(scenario, keys=keys, save="summary")
-    for index in range(3):
-        single = sim.simulate(dataclasses.replace(scenario, key=keys[index]), save="summary")
-        np.testing.assert_allclose(
-            batch.final.estimate.S[index], single.final.estimate.S, rtol=0, atol=1e-12
-        )
-        np.testing.assert_allclose(batch.final.size[index], single.final.size, atol=1e-12)
 
 
 def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
