@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxscan import _files
+from jaxscan import _files, recursive
 from jaxscan import config as config_lib
 from jaxscan import simulate as sim
 
@@ -42,7 +42,16 @@ THESIS = {"R": 0.005, "omega": 0.0, "alpha": 0.0, "p": 0.0005, "v": 0.0, "a": 0.
 ROBUST = {"R": 0.02, "omega": 0.0, "alpha": 0.0, "p": 0.02, "v": 0.0, "a": 0.0, "s": 0.02}
 GAUSS_NEWTON = {"R": 0.1, "omega": 0.0, "alpha": 0.0, "p": 0.1, "v": 0.0, "a": 0.0, "s": 0.1}
 EKF = {"R": 1.0, "omega": 1.0, "alpha": 0.0, "p": 1.0, "v": 1.0, "a": 0.0, "s": 1.0}
-VARIANT_GAINS = {"thesis": THESIS, "robust": ROBUST, "gauss_newton": GAUSS_NEWTON, "ekf": EKF}
+# The default observer: its default gains, and its twist paths (off by default) at
+# `recursive.TWIST_GAIN` where a row turns them on.
+RECURSIVE = {**ROBUST, "omega": recursive.TWIST_GAIN, "v": recursive.TWIST_GAIN}
+VARIANT_GAINS = {
+    "thesis": THESIS,
+    "robust": ROBUST,
+    "gauss_newton": GAUSS_NEWTON,
+    "ekf": EKF,
+    "recursive": RECURSIVE,
+}
 
 
 @dataclass(frozen=True)
@@ -229,6 +238,13 @@ COMPARISON_GAINS = {
     "robust": {"R": 0.02, "p": 0.02, "s": 0.02, "omega": 0.01, "v": 0.01},
     "gauss_newton": {"R": 0.1, "p": 0.1, "s": 0.1, "omega": 0.0, "v": 0.0},
     "ekf": {"R": 1.0, "p": 1.0, "s": 1.0, "omega": 1.0, "v": 1.0},
+    "recursive": {
+        "R": 0.02,
+        "p": 0.02,
+        "s": 0.02,
+        "omega": recursive.TWIST_GAIN,
+        "v": recursive.TWIST_GAIN,
+    },
 }
 
 
@@ -406,7 +422,7 @@ def _metrics(result: sim.SimResult, start_size: float) -> dict[str, float]:
 
 
 def _available_variants() -> list[str]:
-    variants = ["thesis", "robust", "gauss_newton"]
+    variants = ["thesis", "recursive", "robust", "gauss_newton"]
     try:
         import jaxscan.ekf  # noqa: F401
     except ImportError:

@@ -17,10 +17,10 @@
 Cases with one static structure (duration, scanner, observer settings, target mesh) run as
 one batch split across all devices (`jaxscan.batch.simulate_cases`); noise-free cases get a
 noise model that adds exactly nothing so that they batch with the noisy ones. `--quick` caps
-every duration at 4 s (1 s for the robust observer's counterparts) and the sweep at 4 x 4
-cells (CI; about 27 minutes on one busy core of the 2-core machine, most of it the robust
-observer, which re-fits a window of 1024 rays every update); the verdicts then come from those
-shorter runs.
+every duration at 4 s (1 s for a case that runs a windowed observer, "robust" or
+"gauss_newton") and the sweep at 4 x 4 cells (CI); the verdicts then come from those shorter
+runs. Every case and sweep also runs with the default observer of `jaxscan simulate`
+("recursive", `default_counterpart`) for REPORT.md's thesis-vs-default table.
 """
 
 from __future__ import annotations
@@ -43,14 +43,15 @@ from experiments import claims as claims_lib
 from experiments import goals as goals_lib
 from experiments import sweep as sweep_lib
 from jaxscan import config as config_lib
+from jaxscan import recursive
 
 QUICK_DURATION = 4.0
 QUICK_SWEEP_CELLS = 4
-# The robust observer re-fits a window of 1024 rays every update: about 5 s of CPU per
-# simulated second on one core against 0.1 s for the thesis's (December 2026), so with
-# --quick its counterparts run 1 s (its settling times on these cases are 0.3-2.4 s: the
-# quick robust table is a smoke test, not a verdict).
-QUICK_ROBUST_DURATION = 1.0
+# The windowed observers ("robust", "gauss_newton") re-fit a window of 1024 rays every
+# update: about 3 s per simulated second at batch 1 and nothing gained by batching
+# (benchmarks/results/variants.md), so with --quick a case of theirs runs 1 s.
+QUICK_WINDOWED_DURATION = 1.0
+WINDOWED_VARIANTS = ("robust", "gauss_newton")
 
 
 @dataclass
@@ -75,33 +76,52 @@ def effective_config(config: config_lib.SimulationConfig, quick: bool):
 
 
 def quick_duration(config: config_lib.SimulationConfig) -> float:
-    """The --quick duration cap of a configuration, s (shorter for the robust observer)."""
-    return QUICK_ROBUST_DURATION if config.observer.variant == "robust" else QUICK_DURATION
+    """The --quick duration cap of a configuration, s (shorter for the windowed observers)."""
+    if config.observer.variant in WINDOWED_VARIANTS:
+        return QUICK_WINDOWED_DURATION
+    return QUICK_DURATION
 
 
-# The robust observer's gains on the paths a thesis case uses (`jaxscan.robust`: fractions of
-# the least-squares correction per update; its twist paths measure the twist from plane rates).
-ROBUST_GAINS = {"R": 0.02, "omega": 0.01, "alpha": 0.0, "p": 0.02, "v": 0.01, "a": 0.0, "s": 0.02}
+# The counterparts run the default observer of `jaxscan simulate` (ObserverSection's variant)
+# with its default gains on the paths a thesis case uses, and COUNTERPART_TWIST_GAIN on its
+# twist paths (off by default: `recursive.default_gains`). The twist paths of "recursive"
+# measure the rate from how its face planes move; the pose is only corrected through the
+# screw, so a thesis case that turns the orientation (position) "via twist" (R = 0, omega > 0)
+# gets the screw path R (p) too: with R = 0 its counterpart never corrects the orientation
+# (measured, fig. 4.11's case: 43 deg after 4 s).
+COUNTERPART_VARIANT = config_lib.ObserverSection().variant
+COUNTERPART_TWIST_GAIN = recursive.TWIST_GAIN
 
 
-def robust_counterpart(config: config_lib.SimulationConfig) -> config_lib.SimulationConfig:
-    """The same case with the robust observer: variant "robust", bias compensation, its
-    default gains on the paths the thesis case uses (a zero thesis gain stays zero) and its
-    default window (which a moving target needs too: the twist is measured across it)."""
-    thesis_gains = config_lib.resolved_gains(config)
-    gains = {
-        name: ROBUST_GAINS[name] if value != 0 else 0.0 for name, value in thesis_gains.items()
-    }
-    gains = config_lib.GainsSection(**gains)
-    window = 0
+def default_counterpart(config: config_lib.SimulationConfig) -> config_lib.SimulationConfig:
+    """The same case (scene, motion, noise, initial error, duration) with the default observer
+    (`COUNTERPART_VARIANT`, "recursive"): bias compensation, 'current' predictions, its
+    default window (none), its default gains on the paths the thesis case uses (a zero
+    thesis gain stays zero, except R and p, which a twist path turns on too: see above) and
+    COUNTERPART_TWIST_GAIN on its twist paths omega and v."""
+    from jaxscan import observer as obs
+
     observer = replace(
         config.observer,
-        variant="robust",
+        variant=COUNTERPART_VARIANT,
         bias_compensation=True,
         predictions="current",
-        window_size=window,
+        window_size=obs.default_window_size(COUNTERPART_VARIANT),
     )
-    return replace(config, observer=observer, gains=gains)
+    thesis_gains = config_lib.resolved_gains(config)
+    defaults = config_lib.resolved_gains(
+        replace(config, observer=observer, gains=config_lib.GainsSection())
+    )
+    on = {name: value != 0 for name, value in thesis_gains.items()}
+    on["R"] = on["R"] or on["omega"]
+    on["p"] = on["p"] or on["v"]
+    gains = {
+        name: (COUNTERPART_TWIST_GAIN if name in ("omega", "v") else defaults[name])
+        if on[name]
+        else 0.0
+        for name in thesis_gains
+    }
+    return replace(config, observer=observer, gains=config_lib.GainsSection(**gains))
 
 
 def _structure_key(scenario, save_every: int):
@@ -116,7 +136,7 @@ def run_cases(
     cases: list[cases_lib.Case], *, quick: bool, mesh=None, transform=None
 ) -> dict[str, CaseRun]:
     """Run every case, batching those with one static structure; {case name: CaseRun}.
-    `transform` (e.g. `robust_counterpart`) maps each case's configuration first."""
+    `transform` (e.g. `default_counterpart`) maps each case's configuration first."""
     import jax
 
     from jaxscan import batch, simulate
@@ -436,15 +456,15 @@ def report_markdown(
     sweeps: dict[str, Any],
     overlays: list,
     environment: dict[str, Any],
-    robust_runs: dict[str, CaseRun] | None = None,
-    robust_sweeps: dict[str, Any] | None = None,
+    counterpart_runs: dict[str, CaseRun] | None = None,
+    counterpart_sweeps: dict[str, Any] | None = None,
     comparison: list[dict[str, Any]] | None = None,
 ) -> str:
-    """REPORT.md: claims, cases, thesis vs robust, figures, sweeps (both observers)."""
+    """REPORT.md: claims, cases, thesis vs default observer, figures, sweeps (both)."""
     mode = (
-        f"--quick: durations capped at {QUICK_DURATION:g} s ({QUICK_ROBUST_DURATION:g} s for "
-        f"the robust observer), sweep {QUICK_SWEEP_CELLS} x {QUICK_SWEEP_CELLS}; verdicts come "
-        "from these shorter runs"
+        f"--quick: durations capped at {QUICK_DURATION:g} s ({QUICK_WINDOWED_DURATION:g} s "
+        f"for the windowed observers), sweep {QUICK_SWEEP_CELLS} x {QUICK_SWEEP_CELLS}; "
+        "verdicts come from these shorter runs"
         if quick
         else "full: the durations and grids of the configuration files"
     )
@@ -501,8 +521,8 @@ def report_markdown(
             f"{_fmt(st['position']['initial'])} -> {_fmt(1e3 * s['final_position_error_m'])} | "
             f"{_fmt(100 * s['final_size_error_rel'], '+.3g')} | {settling} | {s['n_updates']} |"
         )
-    if robust_runs:
-        lines += _robust_table(cases, runs, robust_runs, quick)
+    if counterpart_runs:
+        lines += _counterpart_table(cases, runs, counterpart_runs)
     if comparison:
         scope = "3 faces only (--quick)" if quick else "1, 2 and 3 faces"
         icp = any(r["method"].startswith("icp") for r in comparison)
@@ -525,7 +545,9 @@ def report_markdown(
             lines += [f"### {stem} ({label}{', '.join(names)})", ""]
             lines += [f"![{stem}](figures/{path.name})", ""]
     labelled = [(name, record, "thesis") for name, record in sweeps.items()]
-    labelled += [(name, record, "robust") for name, record in (robust_sweeps or {}).items()]
+    labelled += [
+        (name, record, COUNTERPART_VARIANT) for name, record in (counterpart_sweeps or {}).items()
+    ]
     for name, record, observer in labelled:
         f = record["fraction_converged"]
         a, s = record["shape"]
@@ -547,31 +569,30 @@ def report_markdown(
     return "\n".join(lines) + "\n"
 
 
-def _robust_table(cases, runs, robust_runs, quick: bool = False) -> list[str]:
-    """The thesis-vs-robust table: every case with both observers, final errors, settling."""
-    from jaxscan import robust
+def counterpart_heading() -> str:
+    """The heading of REPORT.md's thesis-vs-default table (CI and the tests look for it)."""
+    return f"## Thesis vs default ({COUNTERPART_VARIANT}) observer, every case"
 
-    durations = (
-        f" With --quick the thesis observer ran {QUICK_DURATION:g} s and the robust one "
-        f"{QUICK_ROBUST_DURATION:g} s: the columns are not at the same time."
-        if quick
-        else ""
-    )
+
+def _counterpart_table(cases, runs, counterpart_runs) -> list[str]:
+    """The thesis-vs-default table: every case with both observers, final errors, settling."""
+    name = COUNTERPART_VARIANT
     lines = [
         "",
-        "## Thesis vs robust observer, every case",
+        counterpart_heading(),
         "",
-        "The same scenario, initial error and noise with the robust observer "
-        "(`experiments.reproduce.robust_counterpart`: variant 'robust', bias compensation, its "
-        "gains on the paths the thesis case uses, its default window of "
-        f"{robust.DEFAULT_WINDOW} rays). Final errors; settling o / p / s in s.{durations}",
+        f"The same scenario, initial error, noise and duration with the default observer of "
+        f"`jaxscan simulate` (`experiments.reproduce.default_counterpart`: variant '{name}', "
+        "bias compensation, its default gains on the paths the thesis case uses, the screw "
+        "path where the thesis turns the pose via twist, twist paths at "
+        f"{COUNTERPART_TWIST_GAIN:g}). Final errors; settling o / p / s in s.",
         "",
-        "| case | noise | orientation deg thesis / robust | position mm thesis / robust "
-        "| size % thesis / robust | settling thesis | settling robust |",
+        f"| case | noise | orientation deg thesis / {name} | position mm thesis / {name} "
+        f"| size % thesis / {name} | settling thesis | settling {name} |",
         "|---|---|---|---|---|---|---|",
     ]
     for case in cases:
-        thesis, robust = runs[case.name].summary, robust_runs[case.name].summary
+        thesis, other = runs[case.name].summary, counterpart_runs[case.name].summary
         d = _describe(case.config)
 
         def settle(summary):
@@ -582,12 +603,12 @@ def _robust_table(cases, runs, robust_runs, quick: bool = False) -> list[str]:
 
         lines.append(
             f"| {case.name} | {d['noise']} | {_fmt(thesis['final_orientation_error_deg'])} / "
-            f"{_fmt(robust['final_orientation_error_deg'])} | "
+            f"{_fmt(other['final_orientation_error_deg'])} | "
             f"{_fmt(1e3 * thesis['final_position_error_m'])} / "
-            f"{_fmt(1e3 * robust['final_position_error_m'])} | "
+            f"{_fmt(1e3 * other['final_position_error_m'])} | "
             f"{_fmt(100 * thesis['final_size_error_rel'], '+.3g')} / "
-            f"{_fmt(100 * robust['final_size_error_rel'], '+.3g')} | {settle(thesis)} | "
-            f"{settle(robust)} |"
+            f"{_fmt(100 * other['final_size_error_rel'], '+.3g')} | {settle(thesis)} | "
+            f"{settle(other)} |"
         )
     return lines
 
@@ -646,10 +667,9 @@ def reproduce(
         mesh: device mesh (default: all devices).
         comparison: also run issue 9's comparison of every observer (`experiments.goals`;
             3 faces with `quick`) and add it to REPORT.md.
-        counterparts: also run every case and sweep with the robust observer
-            (`robust_counterpart`) for REPORT.md's thesis-vs-robust table. False skips them
-            (a test hook: the robust programs cost most of a small run's compile time; the
-            table's layout is tested on its own).
+        counterparts: also run every case and sweep with the default observer
+            (`default_counterpart`) for REPORT.md's thesis-vs-default table. False skips
+            them.
     Returns:
         dict with "claims" (the claims.json list), "runs" ({name: CaseRun}), "sweeps".
     """
@@ -667,12 +687,17 @@ def reproduce(
         write_case(out, case, runs[case.name], quick)
     overlays = overlay_figures(out, cases, runs)
     sweeps = run_sweeps(out, sweep_paths, quick=quick, mesh=mesh)
-    robust_runs, robust_sweeps = None, None
+    counterpart_runs, counterpart_sweeps = None, None
     if counterparts:
-        _log("the same cases and sweeps with the robust observer")
-        robust_runs = run_cases(cases, quick=quick, mesh=mesh, transform=robust_counterpart)
-        robust_sweeps = run_sweeps(
-            out, sweep_paths, quick=quick, mesh=mesh, transform=robust_counterpart, folder="robust"
+        _log(f"the same cases and sweeps with the default observer ({COUNTERPART_VARIANT})")
+        counterpart_runs = run_cases(cases, quick=quick, mesh=mesh, transform=default_counterpart)
+        counterpart_sweeps = run_sweeps(
+            out,
+            sweep_paths,
+            quick=quick,
+            mesh=mesh,
+            transform=default_counterpart,
+            folder=COUNTERPART_VARIANT,
         )
     records = None
     if comparison:
@@ -711,8 +736,8 @@ def reproduce(
             sweeps=sweeps,
             overlays=overlays,
             environment=environment,
-            robust_runs=robust_runs,
-            robust_sweeps=robust_sweeps,
+            counterpart_runs=counterpart_runs,
+            counterpart_sweeps=counterpart_sweeps,
             comparison=records,
         ),
     )
@@ -722,8 +747,8 @@ def reproduce(
         "claims": claims,
         "runs": runs,
         "sweeps": sweeps,
-        "robust_runs": robust_runs,
-        "robust_sweeps": robust_sweeps,
+        "counterpart_runs": counterpart_runs,
+        "counterpart_sweeps": counterpart_sweeps,
         "comparison": records,
     }
 

@@ -92,12 +92,13 @@ class InitialErrorSection:
 class ObserverSection:
     """[observer]: separation (Algorithm 3), predictions and update-rule options.
 
-    `variant` is "robust" by default (the best observer the experiments support, see
-    `jaxscan.robust`); "thesis" is section 4.1.5.3. `bias_compensation` subtracts the [noise]
-    model's mean bias from measured ranges (on by default; it does nothing without a noise
-    model; the thesis experiments turn it off); `min_size` (m) floors the estimated size, 0
-    disables it (the thesis); `window_size` is the number of recent target rays a windowed
-    variant fits, 0 meaning the variant's default (none for "thesis")."""
+    `variant` is "recursive" by default (per-face statistics, O(new rays) an update, see
+    `jaxscan.recursive`); "robust" is its windowed reference, "thesis" section 4.1.5.3.
+    `bias_compensation` subtracts the [noise] model's mean bias from measured ranges (on by
+    default; it does nothing without a noise model; the thesis experiments turn it off);
+    `min_size` (m) floors the estimated size, 0 disables it (the thesis); `window_size` is
+    the number of recent target rays a windowed variant fits, 0 meaning the variant's default
+    (none for "thesis" and "recursive")."""
 
     difference_assumption: bool = True
     range_assumption: bool = True
@@ -107,7 +108,7 @@ class ObserverSection:
     history_size: int = 64
     quarter_pi_rule: bool = True
     size_signs: tuple[float, float] = (1.0, -1.0)
-    variant: str = "robust"
+    variant: str = "recursive"
     bias_compensation: bool = True
     min_size: float = 0.0
     window_size: int = 0

@@ -1,26 +1,29 @@
 """Variant "recursive": the robust observer's least squares from per-face statistics.
 
-Status (measured on the 2-core machine, float64, batch 1; not yet the default anywhere):
-`simulate(default_scenario(variant="recursive"), save="summary")` runs at about 0.025 s per
-simulated second (blocks of 8 rays; `benchmarks/bench_simulate.py --variants` and
-results/variants.md for every variant and batch size). The default scene (noise, surface
-walk, from 20 deg / +30 %, 5 s): over seeds 0-31, final orientation median 0.24 (seeds
-0-15) and 0.28 deg (16-31), at most 0.83 deg, size within 0.21 %; after 2 s, 25 of the 32
-seeds stay below 1 deg, the other 7 have excursions of 1.2-37 deg from which they recover
-by 5 s (issue 17's goal: none above 1 deg). Without noise, with a fast pan, from 20 deg
-about 16 random axes and +-30 % size: within 2.9 deg after 0.6 s (tests/test_recursive.py
-checks four). Defaults measured on those cases (the harness: the default scene's seeds
-and random axes, `solve_every` 1, 4, 8, 16, with and without the trust region): the trust
-region took the default scene from 7 of 16 seeds with excursions (up to 59 deg) to 2-4
-and the fast-pan runs that never recovered from 5 of 8 to none; blocks of 16 (0.020 s)
-were better on the noisy scene but left 3 of 16 fast-pan runs at 19-39 deg. Twist paths
-off (with omega = v = 0.02 the noisy plane rates made it wander by up to 38 deg even
-without the walk), the walk weighting (`walk_step`), a wider misfit gate (0.05 rad /
-5 mm) averaged over 0.1 s and a 5-s time constant. Not there yet: issue 9's comparison
-cases (1-3 faces, from 20 deg, 2 cm, +30 %, 3 s; benchmarks/bench_recursive.py) with the
-twist paths off cannot follow a rotating target, so moving targets need the twist paths
-back with rates that noise does not move. Without noise (fast pan), with the twist paths
-on, it tracks a cube rotating at 10 deg/s or translating at 5 mm/s (tests).
+The default observer of `jaxscan simulate`, replay and `simulate.default_scenario` (since
+December 2026; the windowed "robust" stays selectable as the reference). Status (measured on
+the 2-core machine, float64, batch 1): `simulate(default_scenario(variant="recursive"),
+save="summary")` runs at about 0.025 s per simulated second (blocks of 8 rays;
+`benchmarks/bench_simulate.py --variants` and results/variants.md for every variant and
+batch size). The default scene (noise, surface walk, from 20 deg / +30 %, 5 s): over seeds
+0-31, final orientation median 0.24 (seeds 0-15) and 0.28 deg (16-31), at most 0.83 deg,
+size within 0.21 %; after 2 s, 25 of the 32 seeds stay below 1 deg, the other 7 have
+excursions of 1.2-37 deg from which they recover by 5 s (issue 17's goal: none above 1 deg;
+the robust variant on seeds 0-7: finals 0.43-1.26 deg, median 1.01 against 0.28 here, sizes
+within 0.93 %, every seed above 1 deg after 2 s, at most 1.3-5.1). Without noise, with a
+fast pan, from 20 deg about 16 random axes and +-30 % size: within 2.9 deg after 0.6 s
+(tests/test_recursive.py checks four). Defaults measured on those cases (the harness: the
+default scene's seeds and random axes, `solve_every` 1, 4, 8, 16, with and without the trust
+region): the trust region took the default scene from 7 of 16 seeds with excursions (up to
+59 deg) to 2-4 and the fast-pan runs that never recovered from 5 of 8 to none; blocks of 16
+(0.020 s) were better on the noisy scene but left 3 of 16 fast-pan runs at 19-39 deg. Twist
+paths off (with omega = v = 0.02 the noisy plane rates made it wander by up to 38 deg even
+without the walk), the walk weighting (`walk_step`), a wider misfit gate (0.05 rad / 5 mm)
+averaged over 0.1 s and a 5-s time constant. Not there yet: issue 9's comparison cases (1-3
+faces, from 20 deg, 2 cm, +30 %, 3 s; benchmarks/bench_recursive.py) with the twist paths
+off cannot follow a rotating target, so moving targets need the twist paths back with rates
+that noise does not move. Without noise (fast pan), with the twist paths on, it tracks a
+cube rotating at 10 deg/s or translating at 5 mm/s (tests).
 
 The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
 update costs O(window). Everything its least squares reads from the window is a weighted sum
@@ -190,6 +193,13 @@ class RecursiveOptions(robust.RobustOptions):
             raise ValueError(
                 f"RecursiveOptions.mismatch_time = {self.mismatch_time!r}: must be in [0, inf) s"
             )
+
+
+TWIST_GAIN = 0.002
+"""The value of a twist path (omega, v) that a case turns on (they are off by default):
+measured on issue 9's comparison cases (noise, 3 s, from 20 deg / 2 cm / +30 %, default
+options), 3 faces rotating at 10 deg/s: 8.3 deg with the twist paths off, 0.94 deg at
+0.002, 1.03 deg at 0.02; 1 face rotating: 2.5 deg at 0.002, 38 deg at 0.02."""
 
 
 def default_gains() -> obs.Gains:

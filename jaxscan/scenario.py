@@ -117,16 +117,17 @@ def default_scenario(
     rotation_error_deg: float = 20.0,
     size_error: float = 0.3,
     key: int = 0,
-    variant: str = "robust",
+    variant: str = "recursive",
 ) -> Scenario:
     """The built-in default: a stationary 0.1 m cube at 0.5 m, three faces visible, Hokuyo
     UBG-04LX scanner (pan +-12 deg about y, 1 s a sweep) and noise, the estimate 20 deg and
-    +30% off, corrected in orientation and size through the screw (`default_gains(variant)`).
+    +30% off, corrected through the screw with the variant's default gains
+    (`observer.default_gains(variant)`: orientation, position and size for "recursive").
 
-    `variant` picks the observer: "robust" (the default of `jaxscan simulate`, with its
-    default window and the noise model's bias subtracted) or "thesis" (section 4.1.5.3, no
-    window, no compensation); "gauss_newton", "ekf" and "recursive" (no window: it keeps
-    per-face statistics, `jaxscan.recursive`) likewise with their defaults."""
+    `variant` picks the observer: "recursive" (the default of `jaxscan simulate`: per-face
+    statistics, no window, `jaxscan.recursive`, the noise model's bias subtracted) or
+    "thesis" (section 4.1.5.3, no window, no compensation); "robust" and "gauss_newton"
+    (with their default windows) and "ekf" likewise with their defaults."""
     from jaxscan.mesh import thesis_scene
 
     scanner = scanner_lib.hokuyo_ubg04lx()

@@ -35,7 +35,7 @@ def test_import_is_fast_and_compiles_nothing():
 
 def _short_config(tmp_path, extra=""):
     # The thesis observer: the command's outputs are the same for every variant, and its
-    # program compiles in a few seconds (the default robust one takes 20-45 s).
+    # program compiles in a few seconds (the default recursive one takes 15-25 s).
     path = tmp_path / "short.toml"
     path.write_text(
         "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.3\n[noise]\nmodel = 'none'\n"
@@ -181,7 +181,7 @@ def _assert_same_tree(a, b):
 def test_print_config_prints_what_runs_and_runs_the_same(tmp_path, capsys):
     # Printing needs no run. "Runs the same thing" is checked twice: the printed file builds
     # the same scenario and gains, leaf for leaf (what `jaxscan simulate` runs, with [run]
-    # save and save_every), for a preset config and for the robust default, without
+    # save and save_every), for a preset config and for the default (recursive), without
     # compiling an observer; and one tiny thesis run of `_short_config` (the program of
     # test_simulate_writes_summary_histories_and_figure, compiled once per process) gives a
     # bit-identical summary.
@@ -222,10 +222,13 @@ def test_print_config_prints_what_runs_and_runs_the_same(tmp_path, capsys):
     _assert_same_tree(config_lib.build(again), config_lib.build(merged))
     assert (again.run.save, again.run.save_every) == (merged.run.save, merged.run.save_every)
 
-    # The robust default: window 1024 and the float32-rounded gains written as 0.02.
+    # The default (recursive): no window, every option of the variant at its value, and the
+    # float32-rounded gains written as 0.02.
     default = printed()
     assert default == config_lib.default_config_toml()
-    assert "window_size = 1024" in default and "R = 0.02\n" in default
+    assert 'variant = "recursive"' in default and "window_size = 0" in default
+    assert "time_constant = 5.0" in default and "solve_every = 8" in default
+    assert "R = 0.02\n" in default
     assert "0.0199999" not in default
     again = config_lib.load_config(reload(default, "default.toml"))
     _assert_same_tree(config_lib.build(again), config_lib.build(config_lib.SimulationConfig()))

@@ -15,7 +15,7 @@ def test_default_toml_round_trips():
         "R": 0.02,
         "omega": 0.0,
         "alpha": 0.0,
-        "p": 0.0,
+        "p": 0.02,
         "v": 0.0,
         "a": 0.0,
         "s": 0.02,
@@ -75,10 +75,10 @@ def test_build_makes_a_consistent_scenario():
     scenario, gains = config_lib.build(config)
     assert scenario.n_steps == round(0.5 / scenario.scanner.dt)
     assert float(scenario.motion.T[2]) == pytest.approx(0.17)
-    # The default variant is "robust", with its window and the noise model's bias subtracted.
+    # The default variant is "recursive" (no window) with the noise model's bias subtracted.
     assert float(gains.R) == pytest.approx(0.02)
-    assert scenario.observer.variant == "robust"
-    assert scenario.observer.window_size == 1024
+    assert scenario.observer.variant == "recursive"
+    assert scenario.observer.window_size == 0
     assert scenario.observer.bias_model is not None
 
 

@@ -13,6 +13,7 @@ import pytest
 from experiments import cases as cases_lib
 from experiments import claims as claims_lib
 from experiments import reproduce, sweep
+from jaxscan import config as config_lib
 
 CONFIGS = sorted(cases_lib.CONFIG_DIR.glob("*.toml"))
 
@@ -160,7 +161,8 @@ REPORT_DIR_VARIABLE = "JAXSCAN_REPORT_DIR"
 )
 def test_reproduce_quick_output_is_complete():
     """Every output of a real `python -m experiments.reproduce --quick` run, every stage
-    (each case's run, metrics, claims, figures, histories, the robust counterparts' table).
+    (each case's run, metrics, claims, figures, histories, the default observer's
+    counterparts' table).
 
     A run takes 10-15 minutes on the 2-core machine, so it is a CI step, not a unit test: CI
     runs reproduce, then this test on its folder (`JAXSCAN_REPORT_DIR=DIR pytest -n 0
@@ -186,17 +188,34 @@ def test_reproduce_quick_output_is_complete():
         assert (folder / "errors.png").stat().st_size > 10_000, case.name
         with np.load(folder / "history.npz") as history:
             assert {"times"} <= set(history.files), case.name
-    # The thesis-vs-robust table: one row per case, both observers' columns.
-    section = report.split("## Thesis vs robust observer, every case", 1)[1]
+    # The thesis-vs-default table: one row per case, both observers' columns.
+    section = report.split(reproduce.counterpart_heading(), 1)[1]
     rows = [line for line in section.split("\n## ", 1)[0].splitlines() if line.startswith("| ")]
     rows = [line for line in rows if "case |" not in line]
     assert len(rows) == len(cases) and all(line.count("|") == 8 for line in rows), rows
 
 
-def test_robust_counterparts_keep_the_case_and_switch_the_observer():
+def test_default_counterparts_keep_the_case_and_switch_the_observer():
+    """Every case's counterpart runs `jaxscan simulate`'s default observer on the same case;
+    a path the thesis case leaves off stays off, except that a twist path turns the screw
+    path on with it (the recursive observer corrects the pose through the screw only)."""
+    assert reproduce.COUNTERPART_VARIANT == config_lib.ObserverSection().variant == "recursive"
+    defaults = config_lib.resolved_gains(
+        config_lib.config_from_dict({"observer": {"variant": "recursive"}})
+    )
     for case in cases_lib.load_cases(None, claims_lib.CLAIM_IDS):
-        robust_config = reproduce.robust_counterpart(case.config)
-        assert robust_config.observer.variant == "robust"
-        assert robust_config.observer.bias_compensation
-        assert robust_config.scene == case.config.scene
-        assert robust_config.initial_error == case.config.initial_error
+        other = reproduce.default_counterpart(case.config)
+        assert other.observer.variant == "recursive"
+        assert other.observer.bias_compensation
+        assert other.scene == case.config.scene
+        assert other.initial_error == case.config.initial_error
+        assert other.motion == case.config.motion and other.run == case.config.run
+        thesis, gains = config_lib.resolved_gains(case.config), config_lib.resolved_gains(other)
+        for name in ("alpha", "a", "s"):
+            assert gains[name] == (defaults[name] if thesis[name] else 0.0), name
+        for screw, twist in (("R", "omega"), ("p", "v")):
+            expected = reproduce.COUNTERPART_TWIST_GAIN if thesis[twist] else 0.0
+            assert gains[twist] == expected, (case.name, twist)
+            on = thesis[screw] != 0 or thesis[twist] != 0
+            assert gains[screw] == (defaults[screw] if on else 0.0), (case.name, screw)
+        config_lib.build(other)  # a valid configuration of the variant

@@ -198,7 +198,7 @@ def test_options_and_config_are_validated():
     with pytest.raises(ValueError, match="min_face_points = 2"):
         robust.options_from_dict({"min_face_points": 2})
     assert robust.options_from_dict({"damping": 0.01}).damping == 0.01
-    scenario = sim.default_scenario(noise=False, duration=0.1)
+    scenario = sim.default_scenario(noise=False, duration=0.1, variant="robust")
     with pytest.raises(ValueError, match="window_size = 0: variant 'robust' needs"):
         dataclasses.replace(scenario.observer, window_size=0)
     with pytest.raises(ValueError, match="predictions = 'stored'"):
