@@ -229,8 +229,9 @@ COMPARISON_MOTIONS = {
     "translating": {"kind": "twist", "twist": TRANSLATION_5MM_S},
 }
 COMPARISON_DURATION = 3.0
-# Pose and size through the screw for every observer; the EKF (its constant-velocity model)
-# and robust (its plane rates, `robust.fit_rates`) also estimate the twist. Gauss-Newton's
+# Pose and size through the screw for every observer; the EKF (its constant-velocity model),
+# robust (its plane rates, `robust.fit_rates`) and recursive (the same rates from its
+# statistics, at `recursive.TWIST_GAIN`) also estimate the twist. Gauss-Newton's
 # twist parameters were measured unstable with pose and size corrected together (diverged,
 # also on the stationary cube), so its twist path is off here, like the thesis's.
 COMPARISON_GAINS = {
@@ -347,12 +348,12 @@ def _icp(faces: int, motion: str) -> dict[str, Any] | None:
 
 def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "## Issue 9: thesis / robust / Gauss-Newton / EKF / ICP",
+        "## Issue 9: thesis / recursive / robust / Gauss-Newton / EKF / ICP",
         "",
         f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
-        "corrected through the screw, the motion unknown to the observers (the EKF and robust "
-        "also estimate the twist); rotating 10 deg/s about the body z axis, translating 5 mm/s "
-        "along body y. "
+        "corrected through the screw, the motion unknown to the observers (the EKF, robust and "
+        "recursive also estimate the twist); rotating 10 deg/s about the body z axis, "
+        "translating 5 mm/s along body y. "
         "ICP registers each pan sweep against the true-size cube (bias subtracted), from the "
         "previous sweep's result. Runtime: wall seconds per simulated second, batch 1, "
         "compiled.",
