@@ -73,6 +73,18 @@ def auto_initial_pose(
     return np.asarray(make_pose(np.eye(3), centre))
 
 
+def default_observer(target: Mesh | None = None) -> obs.ObserverConfig:
+    """The observer `jaxscan replay` runs without a config (`config.SimulationConfig()`'s,
+    the default of `jaxscan simulate`: variant "recursive", the Hokuyo UBG-04LX noise
+    model's bias subtracted) on `target` (default: the unit cube)."""
+    import dataclasses
+
+    from jaxscan import config as config_lib
+
+    observer = config_lib.build(config_lib.SimulationConfig())[0].observer
+    return dataclasses.replace(observer, target=cube(1.0) if target is None else target)
+
+
 def replay(
     recording: Recording,
     gains: obs.Gains | None = None,
@@ -90,9 +102,11 @@ def replay(
 
     Arguments:
         recording: the recording (see `jaxscan.io`).
-        gains: observer gains (default `Gains()`).
+        gains: observer gains (default: the observer variant's, `observer.default_gains`).
         observer: the observer's configuration; its dt and n_scans are replaced by the
-            recording's scanner's (default: `ObserverConfig` defaults with a unit cube).
+            recording's scanner's (default: what `jaxscan replay` runs without a config, the
+            default observer of `jaxscan simulate`: variant "recursive" on a unit cube, the
+            Hokuyo noise model's bias subtracted, `config.SimulationConfig()`).
         target, symmetry: the unit target mesh and its rotation group (default: the cube).
         nominal_size: the size the default initial estimate assumes, m (and the size error's
             reference when the recording has no target size).
@@ -102,12 +116,12 @@ def replay(
     scanner = recording.scanner
     target = cube(1.0) if target is None else target
     symmetry = metrics.cube_rotations() if symmetry is None else symmetry
-    if observer is None:
-        observer = obs.ObserverConfig(target=target, dt=scanner.dt, n_scans=scanner.n_scans)
-    else:
-        import dataclasses
+    import dataclasses
 
-        observer = dataclasses.replace(observer, dt=scanner.dt, n_scans=scanner.n_scans)
+    observer = default_observer(target) if observer is None else observer
+    observer = dataclasses.replace(observer, dt=scanner.dt, n_scans=scanner.n_scans)
+    if gains is None:
+        gains = obs.default_gains(observer.variant)
     dtype = recording.ranges.dtype
     origins, directions, in_view = recording_rays(recording)
     n = recording.n_steps

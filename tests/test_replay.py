@@ -32,7 +32,13 @@ def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
     scenario, result, recording = direct
     io.write_recording(tmp_path / "run.npz", recording)
     loaded = replay.load(tmp_path / "run.npz")
-    replayed = replay.replay(loaded, GAINS, initial="truth", initial_error=scenario.initial_error)
+    replayed = replay.replay(
+        loaded,
+        GAINS,
+        observer=scenario.observer,
+        initial="truth",
+        initial_error=scenario.initial_error,
+    )
     np.testing.assert_array_equal(replayed.is_target, result.is_target)
     # Bitwise: the same rays, ranges and observer.
     np.testing.assert_array_equal(replayed.history.pose, result.history.pose)
@@ -56,15 +62,24 @@ def test_auto_initial_estimate_is_near_the_cube(direct):
 
 
 def test_recording_without_truth_runs_with_nan_errors(direct):
-    _, _, recording = direct
+    scenario, _, recording = direct
     bare = dataclasses.replace(recording, target_pose=None, target_size=None)
     # The default save ("full"): the program of the replays above (only traced values differ).
-    result = replay.replay(bare, GAINS)
+    result = replay.replay(bare, GAINS, observer=scenario.observer)
     assert int(result.summary.n_updates) > 0
     assert np.isnan(float(result.summary.final_orientation_error))
     assert np.all(np.isnan(np.asarray(result.history.orientation_error)))
     with pytest.raises(ValueError, match="initial = 'truth' needs"):
         replay.replay(bare, GAINS, initial="truth")
+
+
+def test_default_observer_is_the_one_jaxscan_replay_runs():
+    from jaxscan import config as config_lib
+
+    observer = replay.default_observer()
+    cli_default = config_lib.build(config_lib.SimulationConfig())[0].observer
+    assert observer == cli_default and observer.variant == "recursive"
+    assert observer.bias_model is not None and observer.window_size == 0
 
 
 def test_replay_command_writes_outputs(direct, tmp_path):
@@ -94,7 +109,13 @@ def test_replay_of_a_ros_bag_is_close_to_the_direct_run(direct, tmp_path):
     scenario, result, recording = direct
     rosbag.write_bag(tmp_path / "run.bag", recording, format="ros1")
     loaded = replay.load(tmp_path / "run.bag", target_size=0.1)
-    replayed = replay.replay(loaded, GAINS, initial="truth", initial_error=scenario.initial_error)
+    replayed = replay.replay(
+        loaded,
+        GAINS,
+        observer=scenario.observer,
+        initial="truth",
+        initial_error=scenario.initial_error,
+    )
     # A bag holds whole revolutions (the last one padded with no-returns), and LaserScan
     # stores float32 ranges, so the estimates agree to float32 rounding on the common steps.
     n = scenario.n_steps
