@@ -228,8 +228,9 @@ def test_zero_gains_is_pure_prediction():
 
 def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     scenario = _scenario(duration=0.15, rotation=jnp.deg2rad(5.0) * jnp.eye(3)[2], size=0.1)
-    result = sim.simulate(scenario, save="summary")
-    max_updates = int(result.summary.n_updates)
+    # The scan length a plain `simulate` would pick, from the cheap first pass only: the loss's
+    # forward program is then compiled once (for the six differences), the gradient once.
+    max_updates = sim._count_updates(sim.prepare(scenario)[2])
 
     def loss(gains):
         summary = sim.simulate(scenario, gains, save="summary", max_updates=max_updates).summary
