@@ -198,8 +198,9 @@ class RecursiveOptions(robust.RobustOptions):
 TWIST_GAIN = 0.002
 """The value of a twist path (omega, v) that a case turns on (they are off by default):
 measured on issue 9's comparison cases (noise, 3 s, from 20 deg / 2 cm / +30 %, default
-options), 3 faces rotating at 10 deg/s: 8.3 deg with the twist paths off, 0.94 deg at
-0.002, 1.03 deg at 0.02; 1 face rotating: 2.5 deg at 0.002, 38 deg at 0.02."""
+options, one noise seed each, so a guide rather than a tuned value), 3 faces rotating at
+10 deg/s: 8.3 deg with the twist paths off, 0.94 deg at 0.002, 1.03 deg at 0.02; 1 face
+rotating: 2.5 deg at 0.002, 38 deg at 0.02."""
 
 
 def default_gains() -> obs.Gains:

@@ -28,17 +28,22 @@ def direct():
     return scenario, result, recording
 
 
-def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
-    scenario, result, recording = direct
-    io.write_recording(tmp_path / "run.npz", recording)
-    loaded = replay.load(tmp_path / "run.npz")
-    replayed = replay.replay(
+def _replay_as_direct(loaded, scenario):
+    """Replay `loaded` with the direct run's observer, gains and initial estimate."""
+    return replay.replay(
         loaded,
         GAINS,
         observer=scenario.observer,
         initial="truth",
         initial_error=scenario.initial_error,
     )
+
+
+def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
+    scenario, result, recording = direct
+    io.write_recording(tmp_path / "run.npz", recording)
+    loaded = replay.load(tmp_path / "run.npz")
+    replayed = _replay_as_direct(loaded, scenario)
     np.testing.assert_array_equal(replayed.is_target, result.is_target)
     # Bitwise: the same rays, ranges and observer.
     np.testing.assert_array_equal(replayed.history.pose, result.history.pose)
@@ -109,13 +114,7 @@ def test_replay_of_a_ros_bag_is_close_to_the_direct_run(direct, tmp_path):
     scenario, result, recording = direct
     rosbag.write_bag(tmp_path / "run.bag", recording, format="ros1")
     loaded = replay.load(tmp_path / "run.bag", target_size=0.1)
-    replayed = replay.replay(
-        loaded,
-        GAINS,
-        observer=scenario.observer,
-        initial="truth",
-        initial_error=scenario.initial_error,
-    )
+    replayed = _replay_as_direct(loaded, scenario)
     # A bag holds whole revolutions (the last one padded with no-returns), and LaserScan
     # stores float32 ranges, so the estimates agree to float32 rounding on the common steps.
     n = scenario.n_steps
