@@ -274,13 +274,35 @@ def solve_spd(
 
     XLA:CPU runs `jnp.linalg.solve` as LAPACK calls with copies around them, each a
     separate step of the observer's loop; these operations fuse with their neighbours.
+    A matrix that is not positive definite gives NaN or inf (`solve_spd_checked` instead
+    says which ones are not).
     """
+    return _cholesky_solve(matrix, vector, guard=False)[0]
+
+
+def solve_spd_checked(
+    matrix: Float[Array, "*batch n n"], vector: Float[Array, "*batch n"]
+) -> tuple[Float[Array, "*batch n"], Bool[Array, "*batch"]]:
+    """`solve_spd` and, per matrix, whether every pivot of its factorisation was positive
+    (the matrix positive definite to rounding). Where one was not, the solution is finite
+    but meaningless (the pivot is replaced by 1) and so is its gradient: mask it with the
+    flag (the double-`where` pattern). Where every pivot is positive the solution is
+    `solve_spd`'s, bit for bit."""
+    return _cholesky_solve(matrix, vector, guard=True)
+
+
+def _cholesky_solve(matrix, vector, guard: bool):
     n = matrix.shape[-1]
     a = [[matrix[..., i, j] for j in range(n)] for i in range(n)]
     lower = [[None] * n for _ in range(n)]
     inverse = [None] * n
+    positive = jnp.ones(matrix.shape[:-2], dtype=bool)
     for j in range(n):
         diagonal = a[j][j] - sum((lower[j][k] ** 2 for k in range(j)), 0.0)
+        if guard:
+            pivot_positive = diagonal > 0
+            positive = positive & pivot_positive
+            diagonal = jnp.where(pivot_positive, diagonal, 1.0)
         inverse[j] = jax.lax.rsqrt(diagonal)
         lower[j][j] = diagonal * inverse[j]
         for i in range(j + 1, n):
@@ -294,7 +316,7 @@ def solve_spd(
     for i in reversed(range(n)):
         rest = sum((lower[k][i] * solution[k] for k in range(i + 1, n)), 0.0)
         solution[i] = (forward[i] - rest) * inverse[i]
-    return jnp.stack(solution, axis=-1)
+    return jnp.stack(solution, axis=-1), positive
 
 
 def _quadratic(basis_a, matrix, basis_b):
@@ -577,11 +599,19 @@ def face_rates(
         ],
         dtype,
     )
-    solution = solve_spd(system + jnp.diag(damping), rhs)
+    solution, positive = solve_spd_checked(system + jnp.diag(damping), rhs)
+    # The sums of a face are a Gram matrix of its points' features, positive definite with
+    # the damping, but `twist_transform` moves their age moments to first order only (the
+    # age^2 ones stay): after twist corrections a face's system can lose definiteness, and
+    # its solve would be NaN (and NaN the gains' gradient). Such a face measures no rate.
+    time_variance = weight[2] / total
+    measured = positive & (time_variance > 0)
     normal_rate = jnp.sum(solution[:, 2:4, None] * basis, axis=1)
     offset_rate = solution[:, 5] + jnp.sum(normal_rate * planes.centroid, axis=-1)
     return robust.FaceRates(
-        normal_rate=normal_rate, offset_rate=offset_rate, time_variance=weight[2] / total
+        normal_rate=jnp.where(measured[:, None], normal_rate, 0.0),
+        offset_rate=jnp.where(measured, offset_rate, 0.0),
+        time_variance=jnp.where(measured, time_variance, 0.0),
     )
 
 

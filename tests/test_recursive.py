@@ -124,6 +124,48 @@ def test_solve_spd_matches_numpy():
     np.testing.assert_allclose(recursive.solve_spd(matrix, vector), expected, rtol=1e-9)
 
 
+def test_checked_solve_flags_matrices_that_are_not_positive_definite():
+    key = jax.random.key(5)
+    factor = jax.random.normal(key, (4, 6, 6))
+    matrix = factor @ jnp.swapaxes(factor, -1, -2) + 0.1 * jnp.eye(6)
+    # The third matrix indefinite (one negative eigenvalue), the others positive definite.
+    matrix = matrix.at[2].set(matrix[2] - (jnp.linalg.eigvalsh(matrix[2])[0] + 1.0) * jnp.eye(6))
+    vector = jnp.arange(24.0).reshape(4, 6)
+    solution, positive = recursive.solve_spd_checked(matrix, vector)
+    np.testing.assert_array_equal(positive, [True, True, False, True])
+    # Bit for bit the unchecked solve where every pivot is positive; finite elsewhere.
+    unchecked = recursive.solve_spd(matrix, vector)
+    np.testing.assert_array_equal(solution[positive], unchecked[positive])
+    assert bool(jnp.all(jnp.isfinite(solution)))
+    assert not bool(jnp.all(jnp.isfinite(unchecked[2])))
+
+
+def test_a_face_whose_age_moments_are_inconsistent_measures_no_rate():
+    # After twist corrections the age^2 sums are first-order only (`twist_transform`), and a
+    # face's rate system can stop being positive definite: measured in tuning runs, its
+    # solve was NaN and so was every gain's gradient. Such a face measures no rate.
+    points, ages, membership, faces = _points(2, count=300)
+    moments = _moments(points, ages, membership)
+    broken = 0
+    # The age^2 weight far below (sum w tau)^2 / sum w: a negative time variance.
+    moments = eqx.tree_at(lambda m: m.weight, moments, moments.weight.at[2, broken].set(-1.0))
+    planes = recursive.face_planes(moments, faces.normal, 0.003)
+
+    def rates_of(moments):
+        return recursive.face_rates(moments, planes, faces.normal, 0.003, 0.1)
+
+    rates = rates_of(moments)
+    assert float(jnp.abs(rates.normal_rate[broken]).max()) == 0.0
+    assert float(rates.offset_rate[broken]) == 0.0
+    assert float(rates.time_variance[broken]) == 0.0
+    other = faces.label[faces.label != faces.label[broken]][0]
+    assert float(rates.time_variance[other]) > 0
+    gradient = jax.grad(
+        lambda m: jnp.sum(rates_of(m).offset_rate) + jnp.sum(rates_of(m).normal_rate)
+    )(moments)
+    assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(gradient))
+
+
 def test_exact_initial_estimate_stays_close_without_noise():
     result = sim.simulate(_scenario(), save="summary")
     assert int(result.summary.n_updates) > 400
