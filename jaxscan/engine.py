@@ -44,11 +44,14 @@ def run_member(
     save: SaveMode,
     save_every: int,
     progress: bool = False,
+    checkpoint: bool = False,
 ) -> SimResult:
     """One member's run of the observer on its measured ranges (n,) and target flags (n,):
     the update scan of `max_updates` slots, the summary and, unless `save` is "summary",
     the history (every `save_every`-th step, or every step with "full"). `progress`: report
-    the steps reached to the innermost `progress_bar` (host callbacks)."""
+    the steps reached to the innermost `progress_bar` (host callbacks). `checkpoint`: wrap
+    each update in `jax.checkpoint` (for reverse-mode gradients: memory O(carry) an
+    update)."""
     config = scenario.observer
     dt = scenario.scanner.dt
     n = scenario.n_steps
@@ -122,6 +125,12 @@ def run_member(
         output = (after.estimate, after.size, after.step) if keep_states else None
         return (after, acc), output
 
+    if checkpoint:
+        # Gradients keep the carry of each update, not its intermediates (ray casts, the
+        # solves): measured on the tuner's 64 scenarios x 2 s, 2.2 instead of 4.8 GB and
+        # 2.5-3.2 instead of 4.7-5.5 s a gradient (the recomputation costs less than the
+        # stores it saves). Forward values move by rounding (~1e-11 relative, float64).
+        body = jax.checkpoint(body, prevent_cse=False)
     (final, acc), outputs = jax.lax.scan(body, (state0, acc0), (inputs, jnp.arange(n_iterations)))
     # The run ends at its last step, n - 1.
     at_end = obs.estimate(final, jnp.maximum(final.step, n - 1), config)

@@ -521,12 +521,19 @@ def face_planes(
     basis = tangent_basis(face_normals)  # (T, 2, 3)
     spread = _quadratic(basis, covariance, basis)
     coupling = _apply(basis, _apply(covariance, face_normals))
-    tangent_variance = 0.5 * (spread[:, 0, 0] + spread[:, 1, 1])
+    tangent_variance = jnp.maximum(0.5 * (spread[:, 0, 0] + spread[:, 1, 1]), 0.0)
     spread = spread + flat_length**2 * jnp.eye(2, dtype=dtype)
-    delta = -solve_spd(spread, coupling)  # (T, 2)
+    delta, positive = solve_spd_checked(spread, coupling)  # (T, 2)
+    # As in `face_rates`: `twist_transform` moves the scatter to first order only, and after
+    # twist corrections a face's tangent scatter can turn indefinite (measured: pivots down
+    # to -3e-6 m^2 in tuning runs, NaN gradients). Such a face keeps its predicted normal.
+    delta = jnp.where(positive[:, None], -delta, 0.0)
     tilted = face_normals + jnp.sum(delta[:, :, None] * basis, axis=1)
     normal = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
-    tilt = jnp.arctan(jnp.sqrt(jnp.sum(delta * delta, axis=-1)))
+    squared_tilt = jnp.sum(delta * delta, axis=-1)
+    # sqrt's gradient at 0 is infinite: the double where.
+    safe_tilt = jnp.where(squared_tilt > 0, squared_tilt, 1.0)
+    tilt = jnp.where(squared_tilt > 0, jnp.arctan(jnp.sqrt(safe_tilt)), 0.0)
     return robust.FacePlanes(
         weight=total,
         centroid=centroid,

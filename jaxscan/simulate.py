@@ -154,6 +154,7 @@ def simulate(
     save_every: int = 64,
     max_updates: int | None = None,
     progress: bool = False,
+    checkpoint: bool = False,
 ) -> SimResult:
     """Simulate one scenario: cast, noise, separation, observer.
 
@@ -166,13 +167,24 @@ def simulate(
         max_updates: static length of the observer's scan; None counts the updates first
             (not possible inside a user's `jit`/`grad`: give it there).
         progress: show a tqdm progress bar over the simulated steps (host callbacks).
+        checkpoint: for gradients (`engine.run_member`): the reverse pass recomputes each
+            update instead of storing its intermediates.
     Returns:
         SimResult.
     """
     _check_save(save, save_every)
     truth, measured, is_target = _prepare(scenario, _eager_rays(scenario))
     return _run(
-        scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress
+        scenario,
+        gains,
+        truth,
+        measured,
+        is_target,
+        save,
+        save_every,
+        max_updates,
+        progress,
+        checkpoint,
     )
 
 
@@ -186,27 +198,48 @@ def observe(
     save_every: int = 64,
     max_updates: int | None = None,
     progress: bool = False,
+    checkpoint: bool = False,
 ) -> SimResult:
     """The observer alone on given rays and measured ranges (e.g. a recording, see
     `jaxscan.replay`): separation, then the update scan; arguments as in `simulate`."""
     _check_save(save, save_every)
     is_target = _identify_jit(scenario, measured)
     return _run(
-        scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress
+        scenario,
+        gains,
+        truth,
+        measured,
+        is_target,
+        save,
+        save_every,
+        max_updates,
+        progress,
+        checkpoint,
     )
 
 
 _identify_jit = eqx.filter_jit(identify)
 
 
-def _run(scenario, gains, truth, measured, is_target, save, save_every, max_updates, progress):
+def _run(
+    scenario,
+    gains,
+    truth,
+    measured,
+    is_target,
+    save,
+    save_every,
+    max_updates,
+    progress,
+    checkpoint=False,
+):
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     max_updates = _static_length(max_updates, is_target, "simulate", scenario, gains)
     arguments = (scenario, gains, truth, measured, is_target, max_updates, save, save_every)
     if not progress:
-        return _observe_jit(*arguments, False)
+        return _observe_jit(*arguments, False, checkpoint)
     with engine.progress_bar(scenario.n_steps) as bar:
-        result = _observe_jit(*arguments, True)
+        result = _observe_jit(*arguments, True, checkpoint)
         jax.block_until_ready(result)
         bar.update(bar.total - bar.n)
     return result

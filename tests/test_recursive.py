@@ -12,7 +12,7 @@ from jaxscan import config as config_lib
 from jaxscan import observer as obs
 from jaxscan import recursive, robust
 from jaxscan import simulate as sim
-from jaxscan.faces import mesh_faces
+from jaxscan.faces import mesh_faces, tangent_basis
 from jaxscan.lie import so3_exp
 from jaxscan.mesh import cube
 
@@ -163,6 +163,30 @@ def test_a_face_whose_age_moments_are_inconsistent_measures_no_rate():
     gradient = jax.grad(
         lambda m: jnp.sum(rates_of(m).offset_rate) + jnp.sum(rates_of(m).normal_rate)
     )(moments)
+    assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(gradient))
+
+
+def test_a_face_whose_scatter_is_indefinite_keeps_its_predicted_normal():
+    # The same first-order drift of the age^0 scatter (measured in tuning runs): the tangent
+    # covariance turns indefinite; the face keeps its predicted normal, gradients stay finite.
+    points, ages, membership, faces = _points(3, count=300)
+    moments = _moments(points, ages, membership)
+    broken = 0
+    tangent = tangent_basis(faces.normal)[broken, 0]
+    dent = -(moments.weight[0, broken] * 0.01) * jnp.outer(tangent, tangent)
+    moments = eqx.tree_at(lambda m: m.scatter, moments, moments.scatter.at[0, broken].add(dent))
+
+    def planes_of(moments):
+        return recursive.face_planes(moments, faces.normal, 0.003)
+
+    planes = planes_of(moments)
+    np.testing.assert_array_equal(planes.normal[broken], faces.normal[broken])
+    assert float(planes.tilt_angle[broken]) == 0.0
+    assert float(planes.spread[broken]) >= 0.0
+    assert float(planes.tilt_angle[faces.label != faces.label[broken]].max()) > 0
+    gradient = jax.grad(lambda m: jnp.sum(planes_of(m).normal) + jnp.sum(planes_of(m).tilt_angle))(
+        moments
+    )
     assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(gradient))
 
 

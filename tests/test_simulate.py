@@ -416,3 +416,41 @@ def test_batch_last_path_gradient_float32():
     grads = jax.grad(loss)(obs.Gains(R=0.005, p=0.001, s=0.003, omega=0.001, v=0.001))
     values = np.array([float(getattr(grads, name)) for name in obs.Gains.names()])
     assert np.all(np.isfinite(values)) and np.all(values[[0, 3, 6]] != 0), values
+
+
+def test_checkpointed_updates_give_the_same_gradient():
+    """`observe(..., checkpoint=True)` (each update recomputed in the reverse pass, as the
+    tuner runs it) gives the gradient of the plain scan, to rounding."""
+    config = config_lib.config_from_dict(
+        {
+            "scanner": {"pan_half_angle_deg": 3.0},
+            "noise": {"model": "none"},
+            "observer": {"variant": "thesis", "bias_compensation": False},
+            "run": {"duration": 0.1, "dtype": "float64"},
+        }
+    )
+    scenario, _ = config_lib.build(config)
+    truth, measured, is_target = sim.prepare(scenario)
+    max_updates = sim._count_updates(is_target)
+
+    def loss(gains, checkpoint):
+        summary = sim.observe(
+            scenario,
+            gains,
+            truth,
+            measured,
+            save="summary",
+            max_updates=max_updates,
+            checkpoint=checkpoint,
+        ).summary
+        return summary.mean_orientation_error + summary.mean_size_error
+
+    gains = obs.Gains(R=0.005, p=0.001, s=0.003, omega=0.001, v=0.001)
+    plain, stored = jax.value_and_grad(lambda g: loss(g, False))(gains)
+    again, recomputed = jax.value_and_grad(lambda g: loss(g, True))(gains)
+    np.testing.assert_allclose(float(again), float(plain), rtol=1e-12)
+    for name in obs.Gains.names():
+        np.testing.assert_allclose(
+            float(getattr(recomputed, name)), float(getattr(stored, name)), rtol=1e-9, atol=1e-15
+        )
+    assert float(recomputed.s) != 0 and float(recomputed.R) != 0
