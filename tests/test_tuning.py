@@ -25,7 +25,7 @@ from jaxscan.lie import make_pose, so3_exp
 from jaxscan.mesh import Mesh, cube
 from jaxscan.raycast import raycast, smooth_step, soft_hits
 from tuning import search
-from tuning.cli import REPORT_KEYS
+from tuning.cli import PEERS, REPORT_KEYS
 from tuning.config import load_tuning_config, tuning_config_from_dict
 from tuning.problem import build_problem, loss
 
@@ -245,6 +245,10 @@ def test_tuning_finds_the_best_size_gain(problem, tuned):
     assert abs(np.log(s_tuned / s_best)) < 1.5 * spacing
     assert report["training_loss"]["tuned"] <= 1.02 * values[best]
     assert report["training_loss"]["tuned"] < 0.5 * report["training_loss"]["default"]
+    # Every peer gets near the optimum too at the same budget (24 simulations).
+    for peer in ("random_search", "cmaes", "tpe"):
+        s_peer = report["gains"][peer]["s"]
+        assert abs(np.log(s_peer / s_best)) < 3 * spacing, (peer, s_peer, s_best)
 
 
 def test_tune_cli_writes_outputs_and_report(tuned):
@@ -253,16 +257,25 @@ def test_tune_cli_writes_outputs_and_report(tuned):
         assert (out / name).stat().st_size > 0
     for key in REPORT_KEYS:
         assert key in report
-    assert set(report["settling_time_s"]) == {"default", "tuned", "random_search", "cmaes"}
-    assert report["best_method"] in report["settling_time_s"]
+    assert set(report["settling_time_s"]) == {"default", "tuned"}
+    assert report["best_method"] in {"default", *PEERS}
     assert report["conclusion"]
+    assert set(report["heldout_loss_median"]) == {"default", *PEERS}
+    # Equal budgets: every tuner spends at most the budget; the population tuners all of it.
     budget = report["budget_training_batch_simulations"]
-    for used in report["training_batch_simulations_used"].values():
-        assert used <= budget
+    used = report["training_batch_simulations_used"]
+    assert set(used) == set(PEERS)
+    assert all(max(runs) <= budget for runs in used.values())
+    assert used["random"] == used["tpe"] == [budget] and used["cmaes"] == [budget // 8 * 8]
     # A gradient counts as three simulations.
     steps = [h for h in report["history"]["gradient"] if h["kind"] == "relaxed"]
     exact = [h for h in report["history"]["gradient"] if h["kind"] == "exact"]
-    assert report["training_batch_simulations_used"]["tuned"] == 3 * len(steps) + len(exact)
+    assert used["gradient"] == [3 * len(steps) + len(exact)]
+    # The held-out loss by motion: the one motion of the tiny configuration.
+    assert set(report["heldout_loss_by_motion"]["tuned"]) == {"stationary"}
+    np.testing.assert_allclose(
+        report["heldout_loss_by_motion"]["tuned"]["stationary"], report["heldout_loss_tuned"]
+    )
 
 
 def test_frozen_gains_stay_unchanged(tuned):
@@ -270,8 +283,8 @@ def test_frozen_gains_stay_unchanged(tuned):
     default, result = report["gains"]["default"], report["gains"]["tuned"]
     for name in ("R", "omega", "alpha", "p", "v", "a"):
         assert result[name] == default[name]
-        assert report["gains"]["cmaes"][name] == default[name]
-        assert report["gains"]["random_search"][name] == default[name]
+        for peer in ("cmaes", "random_search", "tpe"):
+            assert report["gains"][peer][name] == default[name]
     assert result["s"] != default["s"]
 
 
@@ -321,6 +334,12 @@ def test_tuned_gains_toml_round_trips_into_simulate(tuned, problem):
             r"\[simulation.observer\] variant",
         ),
         (lambda d: d.update(extra={}), r"unknown section \[extra\]"),
+        (lambda d: d["scenarios"].update(faces_visible=[0]), r"\[scenarios\] faces_visible"),
+        (lambda d: d["scenarios"].update(faces_visible=[]), r"\[scenarios\] faces_visible"),
+        (
+            lambda d: d["heldout"].update(extra_motions=[{"kind": "spin"}]),
+            r"\[heldout\] extra_motions\[0\].*\[motion\] kind",
+        ),
     ],
 )
 def test_bad_tuning_config_names_the_key(change, message):
@@ -343,11 +362,30 @@ def test_tune_cli_rejects_bad_config(tmp_path, capsys):
 
 
 def test_default_tuning_config_is_valid():
+    from tuning.config import motion_label
+    from tuning.problem import cases
+
     config = load_tuning_config()
     assert config.tuned == obs.Gains.names()
-    assert config.training.per_motion * len(config.motions) == 64
+    # The default observer of `jaxscan simulate`, its default gains the baseline.
+    assert config.simulation.observer == config_lib.SimulationConfig().observer
+    assert config.simulation.observer.variant == "recursive"
+    assert config.base_gains() == obs.default_gains("recursive").to_dict()
+    assert config.method.temperatures == ()
+    # Still, rotating, translating and screwing, each with 1-3 faces; one more motion held out.
+    labels = [motion_label(m) for m in config.motions]
+    assert labels == [
+        "stationary",
+        "rotating 10 deg/s about z",
+        "translating 5 mm/s along y",
+        "rotating 10 deg/s about z + translating 5 mm/s along y",
+    ]
+    assert [motion_label(m) for m in config.extra_heldout_motions] == ["rotating 15 deg/s about x"]
+    assert len(cases(config)) == 12 and len(cases(config, heldout=True)) == 15
+    assert config.training.per_motion * len(cases(config)) == 48
     assert config.heldout.seed != config.training.seed
-    assert config.simulation.observer.variant == "thesis"
+    assert config.training.position_m == (0.01, 0.03)
+    assert config.simulation.noise.walk
 
 
 def test_print_config_prints_what_runs_and_reloads_the_same(tmp_path, capsys):
@@ -400,3 +438,68 @@ def test_print_config_prints_what_runs_and_reloads_the_same(tmp_path, capsys):
         base = parsed.base_gains()
     assert parsed.initial == {"s": 0.003} and base["R"] == 0.005 and base["s"] == 0.003
     assert tuning_config_toml(parsed.with_method("cmaes")) == printed
+
+
+def test_motion_labels_name_the_motion():
+    from tuning.config import motion_label
+
+    def label(**motion):
+        return motion_label(config_lib.config_from_dict({"motion": motion}).motion)
+
+    assert label(kind="stationary") == "stationary"
+    assert label(kind="twist", twist=[0, 0, 0, 0, 0, 0]) == "stationary"
+    assert label(kind="twist", twist=[0.2617993877991494, 0, 0, 0, 0, 0]) == (
+        "rotating 15 deg/s about x"
+    )
+    assert label(kind="twist", twist=[0, 0, 0, 0, 0.005, 0]) == "translating 5 mm/s along y"
+    assert label(kind="twist", twist=[0.1, 0.1, 0, 0, 0, 0]).startswith(
+        "rotating 8.1 deg/s about [0.71, 0.71, 0.00]"
+    )
+
+
+def test_groups_run_stacked_as_one_program_like_one_program_each():
+    """Cases that differ in their motion only (here 2 motions x 2 visible-face counts) run
+    as one `vmap` over groups and members (`Batch.stacked`): the same summaries as the loop
+    over groups, and the losses by motion and case are the means of their scenarios'."""
+    from tuning.problem import Batch, build_batch, losses_by_group, summaries
+
+    data = copy.deepcopy(TINY)
+    data["scenarios"]["motions"] = [
+        {"kind": "stationary"},
+        {"kind": "twist", "twist": [0.0, 0.0, 0.2, 0.0, 0.0, 0.0]},
+    ]
+    data["scenarios"]["faces_visible"] = [2, 3]
+    data["scenarios"]["per_motion"] = 1
+    config = tuning_config_from_dict(data)
+    batch = build_batch(config, config.training)
+    assert batch.stacked is not None and batch.stacked.measured.shape[:2] == (4, 1)
+    assert [g.label for g in batch.groups] == [
+        "stationary, 2 faces",
+        "stationary, 3 faces",
+        "rotating 11.5 deg/s about z, 2 faces",
+        "rotating 11.5 deg/s about z, 3 faces",
+    ]
+    looped = Batch(groups=batch.groups, max_updates=batch.max_updates, stacked=None)
+    gains = obs.Gains(R=0.005, s=0.003)
+    stacked_summary = eqx.filter_jit(summaries)(gains, batch)
+    looped_summary = eqx.filter_jit(summaries)(gains, looped)
+    for a, b in zip(jax.tree.leaves(stacked_summary), jax.tree.leaves(looped_summary), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+    weights = np.asarray([1.0, 0.0, 1.0]) / 2
+    by_group = losses_by_group(stacked_summary, batch, weights)
+    each = [
+        float(
+            (
+                float(stacked_summary.mean_orientation_error[i]) / float(g.normaliser[0, 0])
+                + float(stacked_summary.mean_size_error[i]) / float(g.normaliser[0, 2])
+            )
+            / 2
+        )
+        for i, g in enumerate(batch.groups)
+    ]
+    assert by_group["case"] == pytest.approx(
+        dict(zip([g.label for g in batch.groups], each, strict=True))
+    )
+    assert by_group["motion"] == pytest.approx(
+        {"stationary": np.mean(each[:2]), "rotating 11.5 deg/s about z": np.mean(each[2:])}
+    )

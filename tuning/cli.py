@@ -27,22 +27,36 @@ from pathlib import Path
 
 import numpy as np
 
-from tuning.config import GAIN_NAMES, TuningConfig, load_tuning_config, tuning_config_toml
+from tuning.config import (
+    GAIN_NAMES,
+    TuningConfig,
+    load_tuning_config,
+    motion_label,
+    tuning_config_toml,
+)
 
 REPORT_KEYS = (
     "heldout_loss_default",
     "heldout_loss_tuned",
     "heldout_loss_random_search",
     "heldout_loss_cmaes",
+    "heldout_loss_tpe",
+    "heldout_loss_median",
+    "heldout_loss_range",
+    "heldout_loss_by_motion",
     "settling_time_s",
     "simulations_used",
     "wall_time_s",
 )
-_LABELS = {
-    "default": "default gains",
-    "tuned": "tuned gains",
-    "random_search": "random search",
+# The tuners every run compares at the same budget (the chosen one among them or beside).
+PEERS = ("gradient", "random", "cmaes", "tpe")
+_KEYS = {"gradient": "gradient", "random": "random_search", "cmaes": "cmaes", "tpe": "tpe"}
+_NAMES = {
+    "default": "the default gains",
+    "gradient": "gradient",
+    "random": "random search",
     "cmaes": "CMA-ES",
+    "tpe": "Optuna TPE",
 }
 
 
@@ -90,8 +104,13 @@ def _plot(results: dict, default_loss: float, path: Path) -> None:
     from jaxscan import plotting
 
     figure, ax = plt.subplots(figsize=(7.5, 4.5), layout="constrained")
-    colours = {"gradient": "C0", "random": "C1", "cmaes": "C2"}
-    names = {"gradient": "gradient (relaxed loss)", "random": "random search", "cmaes": "CMA-ES"}
+    colours = {"gradient": "C0", "random": "C1", "cmaes": "C2", "tpe": "C3"}
+    names = {
+        "gradient": "gradient",
+        "random": "random search",
+        "cmaes": "CMA-ES",
+        "tpe": "Optuna TPE",
+    }
     for method, result in results.items():
         colour = colours[method]
         history = result.history
@@ -138,9 +157,18 @@ def _plot(results: dict, default_loss: float, path: Path) -> None:
     plotting.save_figure(figure, path)
 
 
-def run_tune(config: TuningConfig, out: str | Path, method: str | None = None, log=None) -> dict:
+def run_tune(
+    config: TuningConfig,
+    out: str | Path,
+    method: str | None = None,
+    log=None,
+    seeds: int = 1,
+) -> dict:
     """Tune, compare on the held-out batch and write the three files (module doc); returns
-    the report."""
+    the report. `seeds`: every tuner runs this many times (`[method] seed` + 0 ..
+    seeds - 1); held-out losses are medians over the seeds, `best_method` is decided on
+    the medians, and the tuned gains written are the chosen tuner's run with the lowest
+    *training* loss (the held-out batch never selects)."""
     import jax
     import jax.numpy as jnp
 
@@ -150,6 +178,7 @@ def run_tune(config: TuningConfig, out: str | Path, method: str | None = None, l
     from tuning.problem import (
         build_problem,
         gains_dict,
+        losses_by_group,
         losses_from_summaries,
         population_summaries,
     )
@@ -158,105 +187,153 @@ def run_tune(config: TuningConfig, out: str | Path, method: str | None = None, l
         if log is not None:
             log(message)
 
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ValueError(f"--seeds = {seeds!r}: must be an int >= 1")
     start = time.perf_counter()
     if method is not None:
         config = config.with_method(method)
     method = config.method.name
+    faces = len(config.cases_faces())
+    n_training = config.training.per_motion * len(config.motions) * faces
+    n_heldout = (
+        config.heldout.per_motion
+        * (len(config.motions) + len(config.extra_heldout_motions))
+        * faces
+    )
     say(
-        f"building {config.training.per_motion * len(config.motions)} training and "
-        f"{config.heldout.per_motion * len(config.motions)} held-out scenarios "
+        f"building {n_training} training and {n_heldout} held-out scenarios "
         f"({config.simulation.run.duration} s each)"
     )
     problem = build_problem(config)
     build_time = time.perf_counter() - start
     parametrisation = problem.parametrisation
-    runs = [method] + [m for m in ("random", "cmaes") if m != method]
-    results = {}
+    runs = [method] + [m for m in PEERS if m != method]
+    results: dict[str, list] = {}
     for name in runs:
-        say(f"running {name} (budget {config.method.budget} simulations)")
-        results[name] = search.TUNERS[name](problem, config, log=say)
-    chosen = {
-        "tuned": results[method],
-        "random_search": results["random"],
-        "cmaes": results["cmaes"],
-    }
+        results[name] = []
+        for index in range(seeds):
+            seed = config.method.seed + index
+            say(f"running {name} (seed {seed}, budget {config.method.budget} simulations)")
+            results[name].append(search.TUNERS[name](problem, config, log=say, seed=seed))
     base = config.base_gains()
-    gains = {"default": base}
-    gains.update(
-        {
-            key: gains_dict(parametrisation.gains_from_unit(jnp.asarray(r.unit, problem.dtype)))
-            for key, r in chosen.items()
-        }
-    )
-    order = ("default", "tuned", "random_search", "cmaes")
-    stacked = Gains(
-        **{n: jnp.asarray([gains[k][n] for k in order], problem.dtype) for n in GAIN_NAMES}
-    )
+
+    def gains_of(result) -> dict[str, float]:
+        return gains_dict(parametrisation.gains_from_unit(jnp.asarray(result.unit, problem.dtype)))
+
     say("evaluating on the held-out scenarios (exact simulation)")
     heldout = problem.heldout.with_temperature(None)
-    # One set of gains at a time: the shapes of the tuners' own exact evaluations, whose
-    # compiled simulation this reuses. The default gains may lie outside the tuned gains'
-    # bounds (a zero gain): they are evaluated as they are, not clipped into the box.
-    summaries = [
-        jax.device_get(population_summaries(_row(stacked, i), heldout)) for i in range(len(order))
-    ]
-    summary = jax.tree.map(lambda *xs: np.concatenate(xs), *summaries)
-    heldout_values = losses_from_summaries(summary, heldout, problem.weights)
-    heldout_loss = {key: float(heldout_values[i]) for i, key in enumerate(order)}
+
+    def evaluate(gains: dict[str, float]):
+        # One set of gains at a time: the default gains may lie outside the tuned gains'
+        # bounds (a zero gain): they are evaluated as they are, not clipped into the box.
+        one = Gains(**{n: jnp.asarray([gains[n]], problem.dtype) for n in GAIN_NAMES})
+        summary = jax.device_get(population_summaries(one, heldout))
+        value = float(losses_from_summaries(summary, heldout, problem.weights)[0])
+        per_group = losses_by_group(_row_of(summary, 0), heldout, problem.weights)
+        return value, summary, per_group
+
+    default_value, default_summary, default_groups = evaluate(base)
+    evaluations = {
+        name: [evaluate(gains_of(result)) for result in runs_of]
+        for name, runs_of in results.items()
+    }
+    medians = {name: float(np.median([e[0] for e in evs])) for name, evs in evaluations.items()}
+    # The chosen tuner's gains: its run with the lowest training loss.
+    chosen_index = int(np.argmin([r.training_loss for r in results[method]]))
+    chosen = results[method][chosen_index]
+    tuned_value, tuned_summary, tuned_groups = evaluations[method][chosen_index]
+    heldout_loss = {"default": default_value, "tuned": tuned_value}
+    for name in PEERS:
+        heldout_loss[_KEYS[name]] = medians[name]
+    finite = {k: v if np.isfinite(v) else np.inf for k, v in medians.items()}
+    best_tuner = min(runs, key=lambda k: finite[k])
+    best = "default" if default_value <= finite[best_tuner] else best_tuner
+    improvement = 1 - medians[method] / default_value
+    rivals = [m for m in runs if m != method]
+    seeds_text = f" (median of {seeds} seeds)" if seeds > 1 else ""
+    if best == method:
+        sentence = (
+            f"The {_NAMES[method]} tuner has the lowest held-out loss{seeds_text}, "
+            f"{medians[method]:.4f}: {100 * improvement:.1f}% below the default gains "
+            f"({default_value:.4f}) and below "
+            + " and ".join(f"{_NAMES[k]} ({medians[k]:.4f})" for k in rivals)
+            + " at the same budget."
+        )
+    elif best == "default":
+        sentence = (
+            f"No tuner beats the default gains on the held-out scenarios: default "
+            f"{default_value:.4f}, "
+            + ", ".join(f"{_NAMES[k]} {medians[k]:.4f}" for k in runs)
+            + f"{seeds_text}."
+        )
+    else:
+        sentence = (
+            f"{_NAMES[best]} wins on the held-out scenarios{seeds_text}: {medians[best]:.4f} "
+            f"against {medians[method]:.4f} for the {_NAMES[method]} tuner and "
+            f"{default_value:.4f} for the default gains."
+        )
     training_batch = problem.training.with_temperature(None)
-    default_only = _row(stacked, 0)
+    default_only = Gains(**{n: jnp.asarray([base[n]], problem.dtype) for n in GAIN_NAMES})
     default_training = float(
         losses_from_summaries(
             population_summaries(default_only, training_batch), training_batch, problem.weights
         )[0]
     )
-    training_loss = {"default": default_training}
-    training_loss.update({k: float(chosen[k].training_loss) for k in order[1:]})
-    finite = {k: v if np.isfinite(v) else np.inf for k, v in heldout_loss.items()}
-    best = min(order, key=lambda k: finite[k])
-    improvement = 1 - heldout_loss["tuned"] / heldout_loss["default"]
-    # The baselines that are not the chosen tuner itself.
-    rivals = [k for k in ("random_search", "cmaes") if results[method] is not chosen[k]]
-    if best == "tuned":
-        sentence = (
-            f"The tuned gains ({method}) have the lowest held-out loss, "
-            f"{heldout_loss['tuned']:.4f}: {100 * improvement:.1f}% below the default gains "
-            f"({heldout_loss['default']:.4f})"
-        )
-        if rivals:
-            sentence += " and below " + " and ".join(
-                f"{_LABELS[k]} ({heldout_loss[k]:.4f})" for k in rivals
-            )
-        sentence += " at the same budget."
-    else:
-        sentence = (
-            f"{_LABELS[best]} wins on the held-out scenarios: {heldout_loss[best]:.4f} against "
-            f"{heldout_loss['tuned']:.4f} for the tuned gains ({method}) and "
-            f"{heldout_loss['default']:.4f} for the default gains."
-        )
     wall = time.perf_counter() - start
     n_training = problem.training.size
+    gains = {"default": base, "tuned": gains_of(chosen)}
+    for name in PEERS:
+        runs_of = results[name]
+        gains[_KEYS[name]] = gains_of(runs_of[int(np.argmin([r.training_loss for r in runs_of]))])
     report = {
         "method": method,
         "optimiser": config.method.optimiser if method == "gradient" else None,
-        "heldout_loss_default": heldout_loss["default"],
-        "heldout_loss_tuned": heldout_loss["tuned"],
+        "seeds": seeds,
+        "heldout_loss_default": default_value,
+        "heldout_loss_tuned": tuned_value,
         "heldout_loss_random_search": heldout_loss["random_search"],
         "heldout_loss_cmaes": heldout_loss["cmaes"],
+        "heldout_loss_tpe": heldout_loss["tpe"],
+        "heldout_loss_median": {"default": default_value, **medians},
+        "heldout_loss_range": {
+            name: [float(min(e[0] for e in evs)), float(max(e[0] for e in evs))]
+            for name, evs in evaluations.items()
+        },
+        "heldout_loss_by_seed": {
+            name: [float(e[0]) for e in evs] for name, evs in evaluations.items()
+        },
+        "heldout_loss_by_motion": {
+            "default": default_groups["motion"],
+            "tuned": tuned_groups["motion"],
+        },
+        "heldout_loss_by_case": {
+            "default": default_groups["case"],
+            "tuned": tuned_groups["case"],
+        },
+        "unseen_motions": [motion_label(m) for m in config.extra_heldout_motions],
         "heldout_improvement_over_default": improvement,
         "best_method": best,
         "conclusion": sentence,
-        "training_loss": training_loss,
-        "settling_time_s": {key: _settling(summary, i) for i, key in enumerate(order)},
+        "training_loss": {
+            "default": default_training,
+            "tuned": float(chosen.training_loss),
+            **{
+                name: [float(r.training_loss) for r in runs_of] for name, runs_of in results.items()
+            },
+        },
+        "settling_time_s": {
+            "default": _settling(default_summary, 0),
+            "tuned": _settling(tuned_summary, 0),
+        },
         "gains": gains,
         "tuned": list(config.tuned),
         "frozen": list(config.frozen),
         "bounds": {name: list(config.bounds[name]) for name in config.tuned},
         "simulations_used": {
-            key: chosen[key].simulations * n_training for key in ("tuned", "random_search", "cmaes")
+            name: [r.simulations * n_training for r in runs_of] for name, runs_of in results.items()
         },
         "training_batch_simulations_used": {
-            key: chosen[key].simulations for key in ("tuned", "random_search", "cmaes")
+            name: [r.simulations for r in runs_of] for name, runs_of in results.items()
         },
         "budget_training_batch_simulations": config.method.budget,
         "simulation_unit": (
@@ -267,9 +344,11 @@ def run_tune(config: TuningConfig, out: str | Path, method: str | None = None, l
         "scenarios": {
             "training": n_training,
             "heldout": problem.heldout.size,
-            "motions": len(config.motions),
+            "motions": [motion_label(m) for m in config.motions],
+            "faces_visible": list(config.cases_faces()),
             "duration_s": config.simulation.run.duration,
             "dtype": config.simulation.run.dtype,
+            "variant": config.simulation.observer.variant,
             "training_seed": config.training.seed,
             "heldout_seed": config.heldout.seed,
         },
@@ -279,25 +358,36 @@ def run_tune(config: TuningConfig, out: str | Path, method: str | None = None, l
             "size": config.loss.size,
         },
         "wall_time_s": wall,
-        "wall_time_by_method_s": {r.method: r.wall_time_s for r in results.values()},
+        "wall_time_by_method_s": {
+            name: [r.wall_time_s for r in runs_of] for name, runs_of in results.items()
+        },
         "build_time_s": build_time,
         "peak_memory_mb": _peak_memory_mb(),
-        "history": {r.method: r.history for r in results.values()},
+        "history": {name: runs_of[0].history for name, runs_of in results.items()},
         "config": str(config.source) if config.source is not None else None,
     }
     header = [
-        f"written by jaxscan tune ({method}); held-out loss {heldout_loss['tuned']:.4f}, "
-        f"default gains {heldout_loss['default']:.4f}",
+        f"written by jaxscan tune ({method}); held-out loss {tuned_value:.4f}, "
+        f"default gains {default_value:.4f}",
         "load with: jaxscan simulate --gains tuned_gains.toml",
     ]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # Everything is computed before anything is written; each file is renamed into place.
     _files.write_text(out / "tuned_gains.toml", _gains_toml(gains["tuned"], header))
-    _plot(results, default_training, out / "loss.png")
+    _plot(
+        {name: runs_of[0] for name, runs_of in results.items()}, default_training, out / "loss.png"
+    )
     _files.write_json(out / "tuning_report.json", report)
     say(sentence)
     return report
+
+
+def _row_of(tree, index: int):
+    """Row `index` of a stacked pytree (host arrays), without the leading axis."""
+    import jax
+
+    return jax.tree.map(lambda x: x[index], tree)
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -313,12 +403,21 @@ def _command(args: argparse.Namespace) -> int:
         # --method applied, every key at its value.
         print(tuning_config_toml(config), end="")
         return 0
-    report = run_tune(config, args.out, log=lambda m: print(f"jaxscan tune: {m}", file=sys.stderr))
+    if args.seeds < 1:
+        print(f"jaxscan tune: --seeds = {args.seeds}: must be >= 1", file=sys.stderr)
+        return 2
+    report = run_tune(
+        config,
+        args.out,
+        log=lambda m: print(f"jaxscan tune: {m}", file=sys.stderr),
+        seeds=args.seeds,
+    )
+    medians = report["heldout_loss_median"]
     print(
-        f"held-out loss: default {report['heldout_loss_default']:.4f}, tuned "
-        f"{report['heldout_loss_tuned']:.4f}, random search "
-        f"{report['heldout_loss_random_search']:.4f}, CMA-ES {report['heldout_loss_cmaes']:.4f} "
-        f"(wall {report['wall_time_s']:.0f} s) -> {args.out}",
+        f"held-out loss: default {medians['default']:.4f}, tuned "
+        f"{report['heldout_loss_tuned']:.4f}; medians gradient {medians['gradient']:.4f}, "
+        f"random search {medians['random']:.4f}, CMA-ES {medians['cmaes']:.4f}, "
+        f"Optuna TPE {medians['tpe']:.4f} (wall {report['wall_time_s']:.0f} s) -> {args.out}",
         file=sys.stderr,
     )
     return 0
@@ -341,8 +440,16 @@ def add_tune_parser(commands) -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE.toml", help="tuning configuration")
     parser.add_argument("--out", default="out/tune", metavar="DIR", help="output folder")
     parser.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="N",
+        help="run every tuner N times (seeds [method] seed .. + N - 1); the report gives the "
+        "median and range of each tuner's held-out loss and decides best_method on medians",
+    )
+    parser.add_argument(
         "--method",
-        choices=("gradient", "cmaes", "random"),
+        choices=("gradient", "cmaes", "random", "tpe"),
         help="the tuner whose gains are written (default: [method] name of the config)",
     )
     parser.add_argument(

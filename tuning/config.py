@@ -66,7 +66,7 @@ import tomli_w
 from jaxscan import config as config_lib
 
 GAIN_NAMES = ("R", "omega", "alpha", "p", "v", "a", "s")
-METHODS = ("gradient", "cmaes", "random")
+METHODS = ("gradient", "cmaes", "random", "tpe")
 OPTIMISERS = ("bfgs", "adam")
 SIZE_SIGNS = ("random", "positive", "negative")
 _SECTIONS = ("simulation", "scenarios", "heldout", "gains", "loss", "method")
@@ -132,6 +132,10 @@ class TuningConfig:
         loss: the loss weights and floors.
         method: the tuner and its budget.
         source: the file it was read from (None: built in Python).
+        faces_visible: the visible faces of the cases: every motion is simulated with each
+            ([scenarios] faces_visible; empty: the [simulation] scene's).
+        extra_heldout_motions: motions of the held-out batch only ([heldout] extra_motions):
+            a test of generalisation to a motion the tuner never saw.
     """
 
     simulation: config_lib.SimulationConfig
@@ -144,6 +148,12 @@ class TuningConfig:
     loss: LossWeights = field(default_factory=LossWeights)
     method: MethodSection = field(default_factory=MethodSection)
     source: Path | None = None
+    faces_visible: tuple[int, ...] = ()
+    extra_heldout_motions: tuple[config_lib.MotionSection, ...] = ()
+
+    def cases_faces(self) -> tuple[int, ...]:
+        """The visible faces of every case (default: the [simulation] scene's)."""
+        return self.faces_visible or (self.simulation.scene.faces_visible,)
 
     @property
     def frozen(self) -> tuple[str, ...]:
@@ -212,18 +222,58 @@ def _simulation(table: Any, folder: Path) -> config_lib.SimulationConfig:
         raise ValueError(f"[simulation] {error}") from None
 
 
-def _motions(value: Any, base: config_lib.SimulationConfig):
+def motion_label(motion: config_lib.MotionSection) -> str:
+    """A short name of a motion for reports: "stationary", or its twist in deg/s and mm/s
+    ("rotating 10 deg/s about z", "translating 5 mm/s along y", "screw ...")."""
+    if motion.kind == "stationary" or (motion.kind == "twist" and not any(motion.twist)):
+        return "stationary"
+    if motion.kind == "wrench":
+        return f"wrench {list(motion.wrench)}"
+    omega, velocity = motion.twist[:3], motion.twist[3:]
+
+    def along(vector, scale, unit, word):
+        norm = math.sqrt(sum(v * v for v in vector))
+        nonzero = [i for i, v in enumerate(vector) if v != 0]
+        axis = (
+            "xyz"[nonzero[0]]
+            if len(nonzero) == 1
+            else "[" + ", ".join(f"{v / norm:.2f}" for v in vector) + "]"
+        )
+        return f"{scale * norm:.3g} {unit} {word} {axis}"
+
+    parts = []
+    if any(omega):
+        parts.append("rotating " + along(omega, 180 / math.pi, "deg/s", "about"))
+    if any(velocity):
+        parts.append("translating " + along(velocity, 1000.0, "mm/s", "along"))
+    return " + ".join(parts)
+
+
+def _faces(value: Any) -> tuple[int, ...]:
+    _check(
+        "[scenarios] faces_visible",
+        isinstance(value, list)
+        and len(value) >= 1
+        and all(_integer(v) and v in (1, 2, 3) for v in value)
+        and len(set(value)) == len(value),
+        value,
+        "must be a non-empty array of distinct values from 1, 2, 3",
+    )
+    return tuple(value)
+
+
+def _motions(value: Any, base: config_lib.SimulationConfig, where_key="[scenarios] motions"):
     if value is None:
         return (base.motion,)
     _check(
-        "[scenarios] motions",
+        where_key,
         isinstance(value, list) and len(value) >= 1,
         value,
         "must be a non-empty array of [motion] tables",
     )
     motions = []
     for index, motion in enumerate(value):
-        where = f"[scenarios] motions[{index}]"
+        where = f"{where_key}[{index}]"
         motion = _table(where, motion)
         try:
             # Start from the defaults, not the base's motion: each entry is a whole [motion].
@@ -440,11 +490,18 @@ def tuning_config_from_dict(data: dict[str, Any], source: Path | None = None) ->
     folder = source.parent if source is not None else Path.cwd()
     simulation = _simulation(data.get("simulation", {}), folder)
     scenarios = dict(_table("[scenarios]", data.get("scenarios", {})))
-    _known("[scenarios]", scenarios, ("motions", *_DRAW_KEYS))
+    _known("[scenarios]", scenarios, ("motions", "faces_visible", *_DRAW_KEYS))
     motions = _motions(scenarios.pop("motions", None), simulation)
+    faces_visible = (
+        _faces(scenarios.pop("faces_visible"))
+        if "faces_visible" in scenarios
+        else (simulation.scene.faces_visible,)
+    )
     training = _draws("scenarios", scenarios, Draws())
-    heldout_table = _table("[heldout]", data.get("heldout", {}))
-    _known("[heldout]", heldout_table, _DRAW_KEYS)
+    heldout_table = dict(_table("[heldout]", data.get("heldout", {})))
+    _known("[heldout]", heldout_table, ("extra_motions", *_DRAW_KEYS))
+    extra = heldout_table.pop("extra_motions", [])
+    extra_motions = _motions(extra, simulation, "[heldout] extra_motions") if extra != [] else ()
     heldout = _draws(
         "heldout", heldout_table, dataclasses.replace(training, seed=training.seed + 1)
     )
@@ -468,6 +525,8 @@ def tuning_config_from_dict(data: dict[str, Any], source: Path | None = None) ->
         loss=_loss(_table("[loss]", data.get("loss", {}))),
         method=_method(_table("[method]", data.get("method", {}))),
         source=source,
+        faces_visible=faces_visible,
+        extra_heldout_motions=extra_motions,
     )
     _validate_method(config)
     return config
@@ -498,9 +557,13 @@ def tuning_config_to_dict(config: TuningConfig) -> dict[str, Any]:
         "simulation": config_lib.config_to_dict(config.simulation),
         "scenarios": {
             "motions": [_section_dict(motion) for motion in config.motions],
+            "faces_visible": list(config.cases_faces()),
             **_section_dict(config.training),
         },
-        "heldout": _section_dict(config.heldout),
+        "heldout": {
+            "extra_motions": [_section_dict(motion) for motion in config.extra_heldout_motions],
+            **_section_dict(config.heldout),
+        },
         "gains": {
             "tune": list(config.tuned),
             "frozen": list(config.frozen),

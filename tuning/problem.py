@@ -40,15 +40,18 @@ from tuning.config import GAIN_NAMES, Draws, TuningConfig
 
 
 class Group(eqx.Module):
-    """Scenarios of one motion: shared ground truth, B noise keys and initial errors.
+    """Scenarios of one case (a motion and a number of visible faces): shared ground truth,
+    B noise keys and initial errors.
 
     Arguments:
-        scenario: the motion's scenario (its key and initial error are replaced per member).
+        scenario: the case's scenario (its key and initial error are replaced per member).
         truth: the shared ground truth (n steps).
         measured: (B, n) measured ranges, m (NaN: no measurement).
         keys: (B,) noise keys.
         initial_errors: `InitialError` with leading axis B.
         normaliser: (B, 3) the loss's normalisers: orientation (rad), position (m), size.
+        motion: the motion's label (`tuning.config.motion_label`).
+        faces_visible: the scene's visible faces.
     """
 
     scenario: sim.Scenario
@@ -57,14 +60,34 @@ class Group(eqx.Module):
     keys: PRNGKeyArray
     initial_errors: sim.InitialError
     normaliser: Float[Array, "B 3"]
+    motion: str = eqx.field(static=True, default="")
+    faces_visible: int = eqx.field(static=True, default=3)
+
+    @property
+    def label(self) -> str:
+        return f"{self.motion}, {self.faces_visible} face{'s' if self.faces_visible > 1 else ''}"
+
+
+def _relaxed(group: Group, temperature: float | None) -> Group:
+    observer = dataclasses.replace(group.scenario.observer, relaxation_temperature=temperature)
+    return eqx.tree_at(lambda g: g.scenario.observer, group, observer)
 
 
 class Batch(eqx.Module):
     """The groups of a training or held-out batch, and the static scan length of the
-    observer (`max_updates`, the most updates of any of its scenarios rounded up to 64)."""
+    observer (`max_updates`, the most updates of any of its scenarios rounded up to 64).
+
+    `stacked`: where every group has as many scenarios and the groups' scenarios differ in
+    their motion only (the visible faces are the target's initial pose), the groups'
+    arrays along a leading group axis (G, B, ...; the scenario of the first group with the
+    motions stacked, (G, ...)): the simulation then runs as one program `vmap`ped over
+    groups and members, instead of one copy of the observer per group (whose compilation
+    grows with the number of groups). None otherwise.
+    """
 
     groups: tuple[Group, ...]
     max_updates: int = eqx.field(static=True)
+    stacked: Group | None = None
 
     @property
     def size(self) -> int:
@@ -72,14 +95,12 @@ class Batch(eqx.Module):
 
     def with_temperature(self, temperature: float | None) -> Batch:
         """The batch with the observer's relaxation temperature set (None: exact)."""
-
-        def relax(group: Group) -> Group:
-            observer = dataclasses.replace(
-                group.scenario.observer, relaxation_temperature=temperature
-            )
-            return eqx.tree_at(lambda g: g.scenario.observer, group, observer)
-
-        return Batch(groups=tuple(relax(g) for g in self.groups), max_updates=self.max_updates)
+        stacked = None if self.stacked is None else _relaxed(self.stacked, temperature)
+        return Batch(
+            groups=tuple(_relaxed(g, temperature) for g in self.groups),
+            max_updates=self.max_updates,
+            stacked=stacked,
+        )
 
 
 class Parametrisation(eqx.Module):
@@ -169,17 +190,66 @@ def _scan_length(counts: list[int]) -> int:
     return max(64, 64 * (-(-most // 64)))
 
 
-def build_batch(config: TuningConfig, draws: Draws, max_updates: int | None = None) -> Batch:
+def cases(config: TuningConfig, heldout: bool = False):
+    """The (motion, faces visible) cases of the training batch, or of the held-out batch
+    (the training cases, then those of `config.extra_heldout_motions`): motions in order,
+    each with every `config.faces_visible`."""
+    motions = config.motions + (config.extra_heldout_motions if heldout else ())
+    return [(motion, faces) for motion in motions for faces in config.cases_faces()]
+
+
+def _stack(groups: list[Group]) -> Group | None:
+    """The groups along a leading axis (`Batch.stacked`), or None where they do not stack."""
+    first = groups[0]
+    for group in groups[1:]:
+        if group.measured.shape != first.measured.shape:
+            return None
+        same_motion = eqx.tree_at(lambda s: s.motion, group.scenario, first.scenario.motion)
+        if not eqx.tree_equal(same_motion, first.scenario):
+            return None
+    arrays = jax.tree.map(
+        lambda *xs: jnp.stack(xs),
+        *[
+            (g.scenario.motion, g.truth, g.measured, g.keys, g.initial_errors, g.normaliser)
+            for g in groups
+        ],
+    )
+    motion, truth, measured, keys, initial_errors, normaliser = arrays
+    return Group(
+        scenario=eqx.tree_at(lambda s: s.motion, first.scenario, motion),
+        truth=truth,
+        measured=measured,
+        keys=keys,
+        initial_errors=initial_errors,
+        normaliser=normaliser,
+        motion="stacked",
+        faces_visible=0,
+    )
+
+
+def build_batch(
+    config: TuningConfig,
+    draws: Draws,
+    max_updates: int | None = None,
+    heldout: bool = False,
+) -> Batch:
     """Draw a batch (keys from `draws.seed`, initial errors from a numpy generator with the
-    same seed) and prepare its ground truth and measured ranges. `max_updates`: the
-    observer's scan length if at least the batch's own (a common length lets batches share
-    compiled functions)."""
+    same seed) of `cases(config, heldout)` and prepare its ground truth and measured ranges.
+    `max_updates`: the observer's scan length if at least the batch's own (a common length
+    lets batches share compiled functions)."""
+    from tuning.config import motion_label
+
     rng = np.random.default_rng(draws.seed)
     root = jax.random.key(draws.seed)
     floors = config.loss
     groups, counts = [], []
-    for motion_index, motion in enumerate(config.motions):
-        scenario, _ = config_lib.build(dataclasses.replace(config.simulation, motion=motion))
+    for motion_index, (motion, faces) in enumerate(cases(config, heldout)):
+        simulation = dataclasses.replace(
+            config.simulation,
+            motion=motion,
+            scene=dataclasses.replace(config.simulation.scene, faces_visible=faces),
+        )
+        scenario, _ = config_lib.build(simulation)
         dtype = scenario.motion.S.dtype
         n = draws.per_motion
         rotation, position, size = draw_initial_errors(draws, n, rng)
@@ -229,18 +299,24 @@ def build_batch(config: TuningConfig, draws: Draws, max_updates: int | None = No
                 keys=keys,
                 initial_errors=initial_errors,
                 normaliser=normaliser,
+                motion=motion_label(motion),
+                faces_visible=faces,
             )
         )
     length = _scan_length(counts)
-    return Batch(groups=tuple(groups), max_updates=max(length, max_updates or 0))
+    return Batch(
+        groups=tuple(groups), max_updates=max(length, max_updates or 0), stacked=_stack(groups)
+    )
 
 
 def build_problem(config: TuningConfig) -> Problem:
     """Both batches, the parametrisation of the tuned gains and the loss weights."""
     training = build_batch(config, config.training)
-    heldout = build_batch(config, config.heldout, training.max_updates)
+    heldout = build_batch(config, config.heldout, training.max_updates, heldout=True)
     if heldout.max_updates > training.max_updates:
-        training = Batch(groups=training.groups, max_updates=heldout.max_updates)
+        training = Batch(
+            groups=training.groups, max_updates=heldout.max_updates, stacked=training.stacked
+        )
     dtype = training.groups[0].measured.dtype
     base = config.base_gains()
     parametrisation = Parametrisation(
@@ -259,9 +335,41 @@ def build_problem(config: TuningConfig) -> Problem:
     )
 
 
-def summaries(gains: Gains, batch: Batch) -> sim.Summary:
+def summaries(gains: Gains, batch: Batch, checkpoint: bool = False) -> sim.Summary:
     """The observer's Summary of every scenario of the batch (leading axis: the batch, the
-    groups in order). Exact or relaxed as the batch's observers say."""
+    groups in order). Exact or relaxed as the batch's observers say. `checkpoint`: for
+    gradients, each update recomputed in the reverse pass (`jaxscan.simulate.observe`)."""
+    if batch.stacked is not None:
+        stacked = batch.stacked
+
+        def group_summaries(motion, truth, measured, keys, initial_errors):
+            def one(measured, key, initial_error):
+                member = eqx.tree_at(
+                    lambda s: (s.key, s.initial_error, s.motion),
+                    stacked.scenario,
+                    (key, initial_error, motion),
+                )
+                result = sim.observe(
+                    member,
+                    gains,
+                    truth,
+                    measured,
+                    save="summary",
+                    max_updates=batch.max_updates,
+                    checkpoint=checkpoint,
+                )
+                return result.summary
+
+            return jax.vmap(one)(measured, keys, initial_errors)
+
+        out = jax.vmap(group_summaries)(
+            stacked.scenario.motion,
+            stacked.truth,
+            stacked.measured,
+            stacked.keys,
+            stacked.initial_errors,
+        )
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
     out = []
     for group in batch.groups:
 
@@ -276,6 +384,7 @@ def summaries(gains: Gains, batch: Batch) -> sim.Summary:
                 measured,
                 save="summary",
                 max_updates=batch.max_updates,
+                checkpoint=checkpoint,
             )
             return result.summary
 
@@ -293,9 +402,11 @@ def normalised_errors(summary: sim.Summary, batch: Batch) -> Float[Array, "N 3"]
     return errors / normaliser
 
 
-def loss(gains: Gains, batch: Batch, weights: Float[Array, "3"]) -> Float[Array, ""]:
+def loss(
+    gains: Gains, batch: Batch, weights: Float[Array, "3"], checkpoint: bool = False
+) -> Float[Array, ""]:
     """The loss of the module doc (weights summing to 1) over the batch."""
-    return jnp.mean(normalised_errors(summaries(gains, batch), batch) @ weights)
+    return jnp.mean(normalised_errors(summaries(gains, batch, checkpoint), batch) @ weights)
 
 
 def losses_from_summaries(summary: sim.Summary, batch: Batch, weights) -> np.ndarray:
@@ -310,6 +421,35 @@ def losses_from_summaries(summary: sim.Summary, batch: Batch, weights) -> np.nda
     )
     normaliser = np.concatenate([np.asarray(group.normaliser) for group in batch.groups])
     return np.mean((errors / normaliser) @ np.asarray(weights), axis=-1)
+
+
+def losses_by_group(summary: sim.Summary, batch: Batch, weights) -> dict[str, dict[str, float]]:
+    """The loss of each motion (over its groups' scenarios) and of each group (case) from
+    one set of gains' Summary (N,) of the batch (host side): {"motion": {label: loss},
+    "case": {label: loss}}."""
+    errors = np.stack(
+        [
+            np.asarray(summary.mean_orientation_error),
+            np.asarray(summary.mean_position_error),
+            np.asarray(summary.mean_size_error),
+        ],
+        axis=-1,
+    )
+    normaliser = np.concatenate([np.asarray(group.normaliser) for group in batch.groups])
+    each = (errors / normaliser) @ np.asarray(weights)
+    by_motion: dict[str, list[float]] = {}
+    by_case: dict[str, float] = {}
+    first = 0
+    for group in batch.groups:
+        n = int(group.measured.shape[0])
+        values = each[first : first + n]
+        first += n
+        by_case[group.label] = float(np.mean(values))
+        by_motion.setdefault(group.motion, []).extend(values.tolist())
+    return {
+        "motion": {label: float(np.mean(v)) for label, v in by_motion.items()},
+        "case": by_case,
+    }
 
 
 @eqx.filter_jit

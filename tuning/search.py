@@ -18,6 +18,13 @@ three tuners spend at most `[method] budget`:
 - `tune_random`: u uniform in the box, evaluated in batches of `[method] population`.
 - `tune_cmaes`: CMA-ES (evosax) on u, mean starting at the initial gains, one batched
   simulation of the population a generation; candidates are clipped into the box.
+- `tune_tpe`: Optuna's TPE sampler (what an ML user reaches for) on u, asked for
+  `[method] population` points at a time (constant liar, so a batch spreads out) and
+  told their losses; a diverged point is told as failed.
+
+`seed` (default `[method] seed`) seeds the draws of random search, CMA-ES and TPE; the
+gradient tuner has none of its own, so seed k > 0 starts it from the initial point moved
+uniformly by up to 0.1 in every u (a multi-start), seed 0 from the initial point itself.
 
 Each returns a `TuneResult` with the best u, its exact training loss, the simulations used
 and a history for the loss plot.
@@ -87,13 +94,27 @@ def _solver(config: TuningConfig):
     return optx.OptaxMinimiser(optax.adam(method.learning_rate), rtol=1e-7, atol=1e-9)
 
 
-def tune_gradient(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+def _seed(config: TuningConfig, seed: int | None) -> int:
+    return config.method.seed if seed is None else seed
+
+
+def tune_gradient(
+    problem: Problem, config: TuningConfig, log=print, seed: int | None = None
+) -> TuneResult:
     """The gradient tuner (module doc)."""
     start = time.perf_counter()
     method = config.method
     parametrisation = problem.parametrisation
     budget = method.budget
     theta = jnp.asarray(parametrisation.theta_of(config.initial), problem.dtype)
+    if _seed(config, seed) != config.method.seed:
+        rng = np.random.default_rng(_seed(config, seed))
+        unit = np.clip(
+            parametrisation.unit_of(config.initial) + rng.uniform(-0.1, 0.1, theta.shape),
+            0.02,
+            0.98,
+        )
+        theta = jnp.asarray(np.log(unit) - np.log1p(-unit), problem.dtype)
     history: list[dict] = []
     used = 1
     start_loss = float(exact_losses(problem, jax.nn.sigmoid(theta))[0])
@@ -113,7 +134,7 @@ def tune_gradient(problem: Problem, config: TuningConfig, log=print) -> TuneResu
             evaluations.append((float(value), np.asarray(theta_value)))
 
         def fn(theta, batch):
-            value = loss(parametrisation.gains(theta), batch, problem.weights)
+            value = loss(parametrisation.gains(theta), batch, problem.weights, checkpoint=True)
             jax.debug.callback(record, theta, value)
             return value, None
 
@@ -178,18 +199,28 @@ def tune_gradient(problem: Problem, config: TuningConfig, log=print) -> TuneResu
     )
 
 
-def tune_random(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+def _padded_losses(problem: Problem, units: np.ndarray, population: int) -> np.ndarray:
+    """`exact_losses` of up to `population` points, padded to `population` (one compiled
+    shape for every batch of points; the padding's losses are dropped)."""
+    n = len(units)
+    padded = np.concatenate([units, np.repeat(units[-1:], population - n, axis=0)])
+    return exact_losses(problem, padded)[:n]
+
+
+def tune_random(
+    problem: Problem, config: TuningConfig, log=print, seed: int | None = None
+) -> TuneResult:
     """Random search: `budget` points uniform in the log-space box (module doc)."""
     start = time.perf_counter()
     method = config.method
     k = len(config.tuned)
-    rng = np.random.default_rng(method.seed)
+    rng = np.random.default_rng(_seed(config, seed))
     units = rng.uniform(size=(method.budget, k))
     losses, history = [], []
     best = np.inf
     for first in range(0, method.budget, method.population):
         chunk = units[first : first + method.population]
-        values = exact_losses(problem, chunk)
+        values = _padded_losses(problem, chunk, method.population)
         for offset, value in enumerate(values):
             best = min(best, float(value))
             history.append(
@@ -209,7 +240,9 @@ def tune_random(problem: Problem, config: TuningConfig, log=print) -> TuneResult
     )
 
 
-def tune_cmaes(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
+def tune_cmaes(
+    problem: Problem, config: TuningConfig, log=print, seed: int | None = None
+) -> TuneResult:
     """CMA-ES (evosax) on the log-space box (module doc)."""
     from evosax.algorithms import CMA_ES
 
@@ -220,7 +253,7 @@ def tune_cmaes(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
     mean = jnp.asarray(problem.parametrisation.unit_of(config.initial), jnp.float32)
     strategy = CMA_ES(population_size=population, solution=jnp.zeros(k, jnp.float32))
     params = strategy.default_params.replace(std_init=jnp.asarray(method.cmaes_sigma))
-    key = jax.random.key(method.seed)
+    key = jax.random.key(_seed(config, seed))
     key, init_key = jax.random.split(key)
     state = strategy.init(init_key, mean, params)
     best_loss, best_unit, used, history = np.inf, np.asarray(mean), 0, []
@@ -252,4 +285,59 @@ def tune_cmaes(problem: Problem, config: TuningConfig, log=print) -> TuneResult:
     )
 
 
-TUNERS = {"gradient": tune_gradient, "random": tune_random, "cmaes": tune_cmaes}
+def tune_tpe(
+    problem: Problem, config: TuningConfig, log=print, seed: int | None = None
+) -> TuneResult:
+    """Optuna's TPE sampler on the log-space box (module doc)."""
+    import optuna
+
+    start = time.perf_counter()
+    method = config.method
+    k = len(config.tuned)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = optuna.samplers.TPESampler(
+        seed=_seed(config, seed), constant_liar=True, n_startup_trials=min(16, method.budget)
+    )
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    space = {f"u{i}": optuna.distributions.FloatDistribution(0.0, 1.0) for i in range(k)}
+    # The first point is the initial gains (as CMA-ES's mean and the gradient's start).
+    study.enqueue_trial(
+        {f"u{i}": float(u) for i, u in enumerate(problem.parametrisation.unit_of(config.initial))}
+    )
+    best_loss, best_unit, used, history = np.inf, None, 0, []
+    while used < method.budget:
+        n = min(method.population, method.budget - used)
+        trials = [study.ask(space) for _ in range(n)]
+        units = np.asarray([[t.params[f"u{i}"] for i in range(k)] for t in trials])
+        values = _padded_losses(problem, units, method.population)
+        for offset, (trial, value) in enumerate(zip(trials, values, strict=True)):
+            if np.isfinite(value):
+                study.tell(trial, float(value))
+            else:
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            if value < best_loss:
+                best_loss, best_unit = float(value), units[offset]
+            history.append(
+                {"simulations": used + offset + 1, "loss": float(value), "kind": "candidate"}
+            )
+            history.append({"simulations": used + offset + 1, "loss": best_loss, "kind": "best"})
+        used += n
+    if best_unit is None:
+        best_unit = problem.parametrisation.unit_of(config.initial)
+    log(f"TPE: {used} points, best training loss {best_loss:.4f}")
+    return TuneResult(
+        method="tpe",
+        unit=np.asarray(best_unit),
+        training_loss=best_loss,
+        simulations=used,
+        wall_time_s=time.perf_counter() - start,
+        history=history,
+    )
+
+
+TUNERS = {
+    "gradient": tune_gradient,
+    "random": tune_random,
+    "cmaes": tune_cmaes,
+    "tpe": tune_tpe,
+}
