@@ -59,14 +59,15 @@ def problem():
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """One `jaxscan tune` run on the tiny configuration (shared by the tests below)."""
+    """One `jaxscan tune --seeds 2` run on the tiny configuration (shared by the tests
+    below)."""
     from jaxscan.cli import main
 
     folder = tmp_path_factory.mktemp("tune")
     path = folder / "tiny.toml"
     path.write_text(tomli_w.dumps(TINY))
     out = folder / "out"
-    assert main(["tune", "--config", str(path), "--out", str(out)]) == 0
+    assert main(["tune", "--config", str(path), "--out", str(out), "--seeds", "2"]) == 0
     return out, json.loads((out / "tuning_report.json").read_text())
 
 
@@ -266,11 +267,25 @@ def test_tune_cli_writes_outputs_and_report(tuned):
     used = report["training_batch_simulations_used"]
     assert set(used) == set(PEERS)
     assert all(max(runs) <= budget for runs in used.values())
-    assert used["random"] == used["tpe"] == [budget] and used["cmaes"] == [budget // 8 * 8]
-    # A gradient counts as three simulations.
+    assert used["random"] == used["tpe"] == [budget] * 2
+    assert used["cmaes"] == [budget // 8 * 8] * 2
+    # A gradient counts as three simulations (the history is the first seed's).
     steps = [h for h in report["history"]["gradient"] if h["kind"] == "relaxed"]
     exact = [h for h in report["history"]["gradient"] if h["kind"] == "exact"]
-    assert used["gradient"] == [3 * len(steps) + len(exact)]
+    assert used["gradient"][0] == 3 * len(steps) + len(exact)
+    # --seeds 2: every tuner twice; medians and ranges of the runs, best_method on medians.
+    assert report["seeds"] == 2
+    by_seed, medians = report["heldout_loss_by_seed"], report["heldout_loss_median"]
+    for name in PEERS:
+        assert len(by_seed[name]) == 2
+        assert medians[name] == pytest.approx(np.median(by_seed[name]))
+        assert report["heldout_loss_range"][name] == [min(by_seed[name]), max(by_seed[name])]
+    assert report["best_method"] == min(medians, key=medians.get)
+    # The gradient at the tuned point against central differences of the exact loss.
+    check = report["gradient_check"]["gains"]
+    assert [c["gain"] for c in check] == ["s"]
+    assert np.isfinite(check[0]["gradient"])
+    assert all(np.isfinite(v) for v in check[0]["central_difference"].values())
     # The held-out loss by motion: the one motion of the tiny configuration.
     assert set(report["heldout_loss_by_motion"]["tuned"]) == {"stationary"}
     np.testing.assert_allclose(

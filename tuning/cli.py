@@ -1,17 +1,21 @@
 """`jaxscan tune`: tune the gains, compare on held-out scenarios, write the results.
 
-`run_tune` runs the chosen tuner (`--method`, default `[method] name`), plus random search
-and CMA-ES at the same budget unless one of them is the chosen tuner (its result is then
-both "tuned" and itself), evaluates the default, tuned, random-search and CMA-ES gains on
-the held-out batch with the *exact* simulation, and writes, each atomically:
+`run_tune` runs the chosen tuner (`--method`, default `[method] name`) and its peers at the
+same budget (`PEERS`: gradient, random search, CMA-ES, Optuna TPE; each `--seeds N` times),
+evaluates the default gains and every run's gains on the held-out batch with the *exact*
+simulation, and writes, each atomically:
 
 - `DIR/tuned_gains.toml`: a [gains] table with all seven gains (the frozen ones included),
-  loadable by `jaxscan simulate --gains` (`jaxscan.config.gains_from_toml`);
+  loadable by `jaxscan simulate --gains` (`jaxscan.config.gains_from_toml`): the chosen
+  tuner's run with the lowest training loss;
 - `DIR/tuning_report.json`: held-out losses (`heldout_loss_default`, `heldout_loss_tuned`,
-  `heldout_loss_random_search`, `heldout_loss_cmaes`), training losses, median settling
-  times on the held-out batch (`settling_time_s`), the gains, `simulations_used`,
-  `best_method` with a sentence saying who won, `wall_time_s`, peak memory;
-- `DIR/loss.png`: loss against simulations used, for every tuner.
+  each peer's median `heldout_loss_random_search`, `heldout_loss_cmaes`, `heldout_loss_tpe`;
+  `heldout_loss_median`, `heldout_loss_range` and `heldout_loss_by_seed` of every tuner;
+  `heldout_loss_by_motion` and `heldout_loss_by_case` of the default and tuned gains, the
+  held-out-only motions named in `unseen_motions`), training losses, median settling times
+  on the held-out batch (`settling_time_s`), the gains, `simulations_used`, `best_method`
+  (decided on the medians) with a sentence saying who won, `wall_time_s`, peak memory;
+- `DIR/loss.png`: loss against simulations used, for every tuner (its first seed).
 
 `--print-config` prints the configuration that would run (`tuning.config.tuning_config_toml`)
 and exits; that file passed back with `--config` runs the same tuning.
@@ -272,6 +276,8 @@ def run_tune(
             f"against {medians[method]:.4f} for the {_NAMES[method]} tuner and "
             f"{default_value:.4f} for the default gains."
         )
+    say("checking the gradient at the tuned gains against central differences")
+    check = search.gradient_check(problem, config, results["gradient"][0].unit)
     training_batch = problem.training.with_temperature(None)
     default_only = Gains(**{n: jnp.asarray([base[n]], problem.dtype) for n in GAIN_NAMES})
     default_training = float(
@@ -311,6 +317,17 @@ def run_tune(
             "tuned": tuned_groups["case"],
         },
         "unseen_motions": [motion_label(m) for m in config.extra_heldout_motions],
+        "gradient_check": {
+            "point": "the gradient tuner's result (its first seed)",
+            "coordinates": "theta = logit(u), u the gain's place in its log-uniform box",
+            "gains": check,
+            "within_5_percent": [
+                c["gain"]
+                for c in check
+                if not c["flat"]
+                and any(e is not None and e <= 0.05 for e in c["relative_error"].values())
+            ],
+        },
         "heldout_improvement_over_default": improvement,
         "best_method": best,
         "conclusion": sentence,

@@ -8,9 +8,10 @@ config = "base.toml"    # optional: a simulate TOML, relative to this file
 [simulation.observer]   # inline sections override it (any simulate section)
 variant = "thesis"
 
-[scenarios]             # the training batch: motions x per_motion draws
+[scenarios]             # the training batch: motions x faces_visible x per_motion draws
 motions = [{ kind = "stationary" }, { kind = "twist", twist = [0, 0, 0.2, 0, 0, 0] }]
-per_motion = 32         # noise key + initial error drawn per scenario
+faces_visible = [1, 2, 3]   # every motion with each (default: the [simulation] scene's)
+per_motion = 32         # noise key + initial error drawn per (motion, faces) case
 rotation_deg = [10.0, 30.0]   # initial rotation error, uniform angle, random axis
 size = [0.1, 0.3]       # |initial relative size error|, uniform; sign: size_sign
 size_sign = "random"    # "random", "positive" or "negative"
@@ -18,6 +19,7 @@ position_m = [0.0, 0.0] # |initial position error|, uniform, random direction
 seed = 0
 
 [heldout]               # the held-out batch: new keys and initial errors
+extra_motions = [{ kind = "twist", twist = [0.26, 0, 0, 0, 0, 0] }]  # held out only
 per_motion = 32
 seed = 1                # must differ from [scenarios] seed; ranges default to [scenarios]'
 
@@ -36,7 +38,7 @@ floor_position_m = 0.005
 floor_size = 0.01
 
 [method]
-name = "gradient"       # "gradient", "cmaes" or "random" (`--method` overrides)
+name = "gradient"       # "gradient", "cmaes", "random" or "tpe" (`--method` overrides)
 optimiser = "bfgs"      # "bfgs" (optimistix.BFGS) or "adam" (optimistix.OptaxMinimiser)
 learning_rate = 0.1     # adam, per step in the normalised parameters
 temperatures = [0.1, 0.03]  # relaxation schedule, one stage each; [] = exact gradients

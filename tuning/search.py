@@ -335,6 +335,64 @@ def tune_tpe(
     )
 
 
+def gradient_check(problem: Problem, config: TuningConfig, unit, steps=(1e-2, 1e-3)) -> list[dict]:
+    """The gradient tuner's gradient at the point u against central differences of the
+    exact training loss, per tuned gain, in the tuner's own coordinates theta = logit(u).
+
+    The gradient is that of the loss the tuner descends (relaxed at the schedule's last
+    temperature, exact without one); each difference (L(theta + h e_i) - L(theta - h e_i))
+    / 2h is of the exact loss, for every h in `steps`. Returns, per gain: `gain`,
+    `gradient`, `central_difference` {h: value}, `relative_error` {h: |g - d| / |d|} and
+    `flat` (|d| below 1e-3 of the largest: the loss does not depend on the gain there, so
+    no relative error is meaningful).
+    """
+    parametrisation = problem.parametrisation
+    unit = np.clip(np.asarray(unit, np.float64), 1e-6, 1 - 1e-6)
+    theta = jnp.asarray(np.log(unit) - np.log1p(-unit), problem.dtype)
+    temperatures = config.method.temperatures
+    batch = problem.training.with_temperature(temperatures[-1] if temperatures else None)
+
+    @eqx.filter_jit
+    def gradient(theta, batch):
+        return jax.grad(
+            lambda t: loss(parametrisation.gains(t), batch, problem.weights, checkpoint=True)
+        )(theta)
+
+    value = np.asarray(gradient(theta, batch))
+    k = len(config.tuned)
+    differences = {}
+    for h in steps:
+        shifts = np.concatenate([np.eye(k), -np.eye(k)]) * h
+        thetas = np.asarray(theta)[None, :] + shifts
+        units = 1 / (1 + np.exp(-thetas))
+        losses = np.concatenate(
+            [
+                _padded_losses(
+                    problem, units[i : i + config.method.population], config.method.population
+                )
+                for i in range(0, len(units), config.method.population)
+            ]
+        )
+        differences[h] = (losses[:k] - losses[k:]) / (2 * h)
+    largest = max(float(np.max(np.abs(d))) for d in differences.values())
+    out = []
+    for i, name in enumerate(config.tuned):
+        central = {str(h): float(d[i]) for h, d in differences.items()}
+        out.append(
+            {
+                "gain": name,
+                "gradient": float(value[i]),
+                "central_difference": central,
+                "relative_error": {
+                    str(h): float(abs(value[i] - d[i]) / abs(d[i])) if d[i] != 0 else None
+                    for h, d in differences.items()
+                },
+                "flat": all(abs(v) < 1e-3 * largest for v in central.values()),
+            }
+        )
+    return out
+
+
 TUNERS = {
     "gradient": tune_gradient,
     "random": tune_random,
