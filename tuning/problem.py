@@ -1,10 +1,12 @@
 """The tuning problem: scenario batches, the loss, and the log-space parametrisation.
 
-Scenarios. A batch is a set of groups, one per motion; a group's scenarios share the
-ground truth (cast once) and differ in noise key and initial error. Measured ranges and the
-target flags of Algorithm 3 depend only on the truth and the key, never on the gains, so they
-are computed once when the batch is built; each loss evaluation runs only the observer
-(`jaxscan.simulate.observe`), `vmap`ped over the group.
+Scenarios. A batch is a set of groups, one per case (a motion and a number of visible
+faces, `cases`); a group's scenarios share the ground truth (cast once) and differ in noise
+key and initial error. Measured ranges and the target flags of Algorithm 3 depend only on the
+truth and the key, never on the gains, so they are computed once when the batch is built;
+each loss evaluation runs only the observer (`jaxscan.simulate.observe`), `vmap`ped over the
+members and, where the cases differ in their motion only (`Batch.stacked`), over the groups:
+one compiled program whatever the number of cases.
 
 Loss. For scenario i with Summary time-averaged errors (orientation e_o in rad, position e_p
 in m, relative size e_s) and initial errors E_o, E_p, E_s:
