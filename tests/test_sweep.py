@@ -13,6 +13,10 @@ from jaxscan import batch
 from jaxscan import config as config_lib
 from jaxscan import simulate as sim
 
+# The module fixture below is expensive: all of this module's tests run on one
+# pytest-xdist worker (`--dist loadgroup`), so that it is computed once, not once a worker.
+pytestmark = pytest.mark.xdist_group("sweep")
+
 DATA = {
     "sweep": {"angles_deg": [10.0, 25.0, 40.0], "size_errors": [-0.2, 0.3], "chunk_size": 2},
     "scanner": {"sweep_time": 0.25},

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import tomli_w
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxscan import config as config_lib
 from jaxscan import observer as obs
@@ -28,6 +30,10 @@ from tuning import search
 from tuning.cli import PEERS, REPORT_KEYS
 from tuning.config import load_tuning_config, tuning_config_from_dict
 from tuning.problem import build_problem, loss
+
+# The module fixture below is expensive: all of this module's tests run on one
+# pytest-xdist worker (`--dist loadgroup`), so that it is computed once, not once a worker.
+pytestmark = pytest.mark.xdist_group("tuning")
 
 TINY = {
     "simulation": {
@@ -518,3 +524,42 @@ def test_groups_run_stacked_as_one_program_like_one_program_each():
     assert by_group["motion"] == pytest.approx(
         {"stationary": np.mean(each[:2]), "rotating 11.5 deg/s about z": np.mean(each[2:])}
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    tuned=st.lists(st.sampled_from(obs.Gains.names()), min_size=1, max_size=7, unique=True),
+    low_exponent=st.floats(-6.0, -1.0),
+    decades=st.floats(0.5, 4.0),
+    place=st.floats(0.0, 1.0),
+)
+def test_log_space_parametrisation_round_trips(tuned, low_exponent, decades, place):
+    """u <-> gains <-> theta: a gain inside its bounds comes back from its u and its theta
+    (float64); the frozen gains keep their values; theta = logit(u) inverts the sigmoid."""
+    from tuning.config import GAIN_NAMES
+    from tuning.problem import Parametrisation, gains_dict, logit
+
+    low, high = 10.0**low_exponent, 10.0 ** (low_exponent + decades)
+    fixed = np.arange(1.0, 8.0) * 1e-3
+    parametrisation = Parametrisation(
+        tuned=tuple(tuned),
+        log_low=jnp.full(len(tuned), np.log(low)),
+        log_high=jnp.full(len(tuned), np.log(high)),
+        fixed=jnp.asarray(fixed),
+    )
+    # Values spread over the box: the i-th tuned gain at (place + i / 7) mod 1 of its decades.
+    unit = (place + np.arange(len(tuned)) / 7.0) % 1.0
+    values = {name: float(low * (high / low) ** u) for name, u in zip(tuned, unit, strict=True)}
+    np.testing.assert_allclose(parametrisation.unit_of(values), unit, atol=1e-12)
+    back = gains_dict(parametrisation.gains_from_unit(jnp.asarray(unit)))
+    for name in GAIN_NAMES:
+        expected = values[name] if name in tuned else fixed[GAIN_NAMES.index(name)]
+        np.testing.assert_allclose(back[name], expected, rtol=1e-12)
+    inside = np.clip(unit, 0.02, 0.98)
+    theta = parametrisation.theta_of(values)
+    np.testing.assert_allclose(theta, logit(inside), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(jnp.asarray(theta))), inside, atol=1e-12)
+    through_theta = gains_dict(parametrisation.gains(jnp.asarray(theta)))
+    for name in tuned:
+        expected = low * (high / low) ** inside[tuned.index(name)]
+        np.testing.assert_allclose(through_theta[name], expected, rtol=1e-10)

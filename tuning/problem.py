@@ -140,8 +140,14 @@ class Parametrisation(eqx.Module):
     def theta_of(self, values: dict[str, float], margin: float = 0.02) -> np.ndarray:
         """theta of the values, with u kept `margin` inside the box (logit is infinite on
         its faces; a gain starting on its lower bound starts just above it)."""
-        unit = np.clip(self.unit_of(values), margin, 1 - margin)
-        return np.log(unit) - np.log1p(-unit)
+        return logit(np.clip(self.unit_of(values), margin, 1 - margin))
+
+
+def logit(unit) -> np.ndarray:
+    """theta = log(u / (1 - u)), the inverse of the sigmoid that maps theta to u (host side,
+    float64)."""
+    unit = np.asarray(unit, np.float64)
+    return np.log(unit) - np.log1p(-unit)
 
 
 def gains_dict(gains: Gains) -> dict[str, float]:
@@ -411,8 +417,9 @@ def loss(
     return jnp.mean(normalised_errors(summaries(gains, batch, checkpoint), batch) @ weights)
 
 
-def losses_from_summaries(summary: sim.Summary, batch: Batch, weights) -> np.ndarray:
-    """(P,) losses from stacked Summaries (P, N) of the batch (host side)."""
+def _scenario_losses(summary: sim.Summary, batch: Batch, weights) -> np.ndarray:
+    """(..., N) each scenario's weighted normalised error (host side; `normalised_errors`
+    in NumPy, for summaries of any leading shape)."""
     errors = np.stack(
         [
             np.asarray(summary.mean_orientation_error),
@@ -422,23 +429,19 @@ def losses_from_summaries(summary: sim.Summary, batch: Batch, weights) -> np.nda
         axis=-1,
     )
     normaliser = np.concatenate([np.asarray(group.normaliser) for group in batch.groups])
-    return np.mean((errors / normaliser) @ np.asarray(weights), axis=-1)
+    return (errors / normaliser) @ np.asarray(weights)
+
+
+def losses_from_summaries(summary: sim.Summary, batch: Batch, weights) -> np.ndarray:
+    """(P,) losses from stacked Summaries (P, N) of the batch (host side)."""
+    return np.mean(_scenario_losses(summary, batch, weights), axis=-1)
 
 
 def losses_by_group(summary: sim.Summary, batch: Batch, weights) -> dict[str, dict[str, float]]:
     """The loss of each motion (over its groups' scenarios) and of each group (case) from
     one set of gains' Summary (N,) of the batch (host side): {"motion": {label: loss},
     "case": {label: loss}}."""
-    errors = np.stack(
-        [
-            np.asarray(summary.mean_orientation_error),
-            np.asarray(summary.mean_position_error),
-            np.asarray(summary.mean_size_error),
-        ],
-        axis=-1,
-    )
-    normaliser = np.concatenate([np.asarray(group.normaliser) for group in batch.groups])
-    each = (errors / normaliser) @ np.asarray(weights)
+    each = _scenario_losses(summary, batch, weights)
     by_motion: dict[str, list[float]] = {}
     by_case: dict[str, float] = {}
     first = 0

@@ -14,7 +14,9 @@ three tuners spend at most `[method] budget`:
   stages), or when its share of the budget is spent. The exact (unrelaxed) loss of the
   start and of each stage's best point is evaluated (1 each) and the best of them under
   the *exact* loss is the result, so it is never worse on the training batch than the
-  start.
+  start. The loss and its gradient are one compiled program (`value_and_gradient`) that
+  every seed, stage and solver step and `gradient_check` share; the solver's own steps run
+  eagerly around it (`_host_loss` says why).
 - `tune_random`: u uniform in the box, evaluated in batches of `[method] population`.
 - `tune_cmaes`: CMA-ES (evosax) on u, mean starting at the initial gains, one batched
   simulation of the population a generation; candidates are clipped into the box.
@@ -41,9 +43,18 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import optimistix as optx
+from jaxtyping import Array, Float
 
 from tuning.config import TuningConfig
-from tuning.problem import Problem, loss, losses_from_summaries, population_summaries
+from tuning.problem import (
+    Batch,
+    Parametrisation,
+    Problem,
+    logit,
+    loss,
+    losses_from_summaries,
+    population_summaries,
+)
 
 
 @dataclass
@@ -98,6 +109,49 @@ def _seed(config: TuningConfig, seed: int | None) -> int:
     return config.method.seed if seed is None else seed
 
 
+@eqx.filter_jit
+def value_and_gradient(
+    theta: Float[Array, " k"], batch: Batch, parametrisation: Parametrisation, weights
+) -> tuple[Float[Array, ""], Float[Array, " k"]]:
+    """The loss on `batch` (relaxed or exact as its observers say) and its gradient with
+    respect to theta = logit(u), each update checkpointed (memory O(carry) a scan step).
+
+    One compiled program per batch structure and temperature, whoever calls it: every seed
+    of the gradient tuner, every step of its solver and `gradient_check` reuse it."""
+    return jax.value_and_grad(
+        lambda t: loss(parametrisation.gains(t), batch, weights, checkpoint=True)
+    )(theta)
+
+
+def _host_loss(problem: Problem, batch: Batch, evaluations: list):
+    """The solver's objective fn(theta, args) -> (loss, None), for solver steps run eagerly.
+
+    Why eagerly: a `jit`-compiled solver step would compile the simulation into its own
+    program (again for every seed, and once more for `gradient_check`), at 10-60 s each.
+    Here the loss is a `custom_vjp` whose forward pass calls the one compiled
+    `value_and_gradient` program and keeps the gradient as its residual, so that
+    `jax.linearize` and the transpose inside the solver's step read it back; the step's
+    own arithmetic (a k-vector line search and a k x k inverse Hessian) runs op by op.
+    Every evaluation is appended to `evaluations` as (loss, theta)."""
+
+    @jax.custom_vjp
+    def value(theta):
+        return value_and_gradient(theta, batch, problem.parametrisation, problem.weights)[0]
+
+    def forward(theta):
+        loss_value, gradient = value_and_gradient(
+            theta, batch, problem.parametrisation, problem.weights
+        )
+        evaluations.append((float(loss_value), np.asarray(theta)))
+        return loss_value, gradient
+
+    def backward(gradient, cotangent):
+        return (gradient * cotangent,)
+
+    value.defvjp(forward, backward)
+    return lambda theta, args: (value(theta), None)
+
+
 def tune_gradient(
     problem: Problem, config: TuningConfig, log=print, seed: int | None = None
 ) -> TuneResult:
@@ -114,7 +168,7 @@ def tune_gradient(
             0.02,
             0.98,
         )
-        theta = jnp.asarray(np.log(unit) - np.log1p(-unit), problem.dtype)
+        theta = jnp.asarray(logit(unit), problem.dtype)
     history: list[dict] = []
     used = 1
     start_loss = float(exact_losses(problem, jax.nn.sigmoid(theta))[0])
@@ -123,36 +177,19 @@ def tune_gradient(
     log(f"gradient: start, exact training loss {start_loss:.4f}")
     stages = method.temperatures or (None,)
     solver = _solver(config)
+    f_struct = jax.ShapeDtypeStruct((), problem.dtype)
     for index, temperature in enumerate(stages):
         steps = ((budget - used) // (len(stages) - index) - 1) // 3
         if steps < 1:
             break
         batch = problem.training.with_temperature(temperature)
         evaluations: list[tuple[float, np.ndarray]] = []
-
-        def record(theta_value, value, evaluations=evaluations):
-            evaluations.append((float(value), np.asarray(theta_value)))
-
-        def fn(theta, batch):
-            value = loss(parametrisation.gains(theta), batch, problem.weights, checkpoint=True)
-            jax.debug.callback(record, theta, value)
-            return value, None
-
-        f_struct = jax.ShapeDtypeStruct((), problem.dtype)
-        state = solver.init(fn, theta, batch, {}, f_struct, None, frozenset())
-        step = eqx.filter_jit(
-            lambda theta, state, batch, fn=fn: solver.step(fn, theta, batch, {}, state, frozenset())
-        )
-        terminate = eqx.filter_jit(
-            lambda theta, state, batch, fn=fn: solver.terminate(
-                fn, theta, batch, {}, state, frozenset()
-            )[0]
-        )
+        fn = _host_loss(problem, batch, evaluations)
+        state = solver.init(fn, theta, None, {}, f_struct, None, frozenset())
         stage_start = time.perf_counter()
         stage_best, stale = np.inf, 0
         for _ in range(steps):
-            theta, state, _ = step(theta, state, batch)
-            jax.block_until_ready(theta)
+            theta, state, _ = solver.step(fn, theta, None, {}, state, frozenset())
             used += 3
             value = evaluations[-1][0] if evaluations else float("nan")
             if value < stage_best * (1 - 1e-4):
@@ -170,7 +207,8 @@ def tune_gradient(
             # Converged, or stuck (the line search finds no descent: on these losses the
             # local gradient can be dominated by fine-scale structure): the rest of the
             # budget goes to the next stages.
-            if bool(terminate(theta, state, batch)) or stale >= _PATIENCE:
+            terminate = solver.terminate(fn, theta, None, {}, state, frozenset())[0]
+            if bool(terminate) or stale >= _PATIENCE:
                 break
         finite = [(v, t) for v, t in evaluations if np.isfinite(v)]
         best_theta = min(finite, key=lambda e: e[0])[1] if finite else np.asarray(theta)
@@ -348,17 +386,12 @@ def gradient_check(problem: Problem, config: TuningConfig, unit, steps=(1e-2, 1e
     """
     parametrisation = problem.parametrisation
     unit = np.clip(np.asarray(unit, np.float64), 1e-6, 1 - 1e-6)
-    theta = jnp.asarray(np.log(unit) - np.log1p(-unit), problem.dtype)
+    theta = jnp.asarray(logit(unit), problem.dtype)
     temperatures = config.method.temperatures
     batch = problem.training.with_temperature(temperatures[-1] if temperatures else None)
 
-    @eqx.filter_jit
-    def gradient(theta, batch):
-        return jax.grad(
-            lambda t: loss(parametrisation.gains(t), batch, problem.weights, checkpoint=True)
-        )(theta)
-
-    value = np.asarray(gradient(theta, batch))
+    # The tuner's own compiled program (no new compile when the tuner ran on this batch).
+    value = np.asarray(value_and_gradient(theta, batch, parametrisation, problem.weights)[1])
     k = len(config.tuned)
     differences = {}
     for h in steps:
