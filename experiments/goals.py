@@ -229,6 +229,10 @@ COMPARISON_MOTIONS = {
     "translating": {"kind": "twist", "twist": TRANSLATION_5MM_S},
 }
 COMPARISON_DURATION = 3.0
+# --quick (CI's smoke run): 3 faces only and 1-s runs. Every observer runs each case twice (the
+# first call compiles, the second is timed), and the windowed ones cost 2-2.5 s a simulated
+# second, so at 3 s the six windowed runs alone took about 80 of CI's reproduce --quick's 420 s.
+QUICK_COMPARISON_DURATION = 1.0
 # Pose and size through the screw for every observer; the EKF (its constant-velocity model),
 # robust (its plane rates, `robust.fit_rates`) and recursive (the same rates from its
 # statistics, at `recursive.TWIST_GAIN`) also estimate the twist. Gauss-Newton's
@@ -249,9 +253,11 @@ COMPARISON_GAINS = {
 }
 
 
-def comparison_config(faces: int, motion: str, variant: str) -> config_lib.SimulationConfig:
+def comparison_config(
+    faces: int, motion: str, variant: str, duration: float = COMPARISON_DURATION
+) -> config_lib.SimulationConfig:
     """Issue 9's comparison case: noise, from 20 deg, 2 cm, +30 %, the observer not told the
-    motion; Gauss-Newton uses a window of 128 rays on moving cases."""
+    motion, `duration` s; Gauss-Newton uses a window of 128 rays on moving cases."""
     data = _base(
         faces=faces,
         motion=COMPARISON_MOTIONS[motion],
@@ -266,7 +272,7 @@ def comparison_config(faces: int, motion: str, variant: str) -> config_lib.Simul
         data["observer"]["window_size"] = 128
     gains = {"alpha": 0.0, "a": 0.0, **COMPARISON_GAINS[variant]}
     data["gains"] = gains
-    data["run"] = {"duration": COMPARISON_DURATION, "save": "decimated", "save_every": 64}
+    data["run"] = {"duration": duration, "save": "decimated", "save_every": 64}
     return config_lib.config_from_dict(data)
 
 
@@ -287,15 +293,17 @@ def _timed(function):
 
 
 def run_comparison(quick: bool = False) -> list[dict[str, Any]]:
-    """Every observer and ICP on 1-3 faces x stationary/rotating/translating, with noise."""
+    """Every observer and ICP on 1-3 faces x stationary/rotating/translating, with noise,
+    `COMPARISON_DURATION` s (`quick`: 3 faces only, `QUICK_COMPARISON_DURATION` s)."""
     import jax
 
     records = []
     faces_list = (3,) if quick else (1, 2, 3)
+    duration = QUICK_COMPARISON_DURATION if quick else COMPARISON_DURATION
     for faces in faces_list:
         for motion in COMPARISON_MOTIONS:
             for variant in _available_variants():
-                config = comparison_config(faces, motion, variant)
+                config = comparison_config(faces, motion, variant, duration)
                 scenario, gains = config_lib.build(config)
 
                 def go(scenario=scenario, gains=gains):
@@ -310,34 +318,36 @@ def run_comparison(quick: bool = False) -> list[dict[str, Any]]:
                         "faces": faces,
                         "motion": motion,
                         "method": variant,
+                        "duration_s": duration,
                         "final_orientation_deg": summary["final_orientation_error_deg"],
                         "final_position_mm": 1e3 * summary["final_position_error_m"],
                         "final_size_pct": 100 * summary["final_size_error_rel"],
                         "settling_s": summary["settling_time_s"],
-                        "runtime_per_simulated_s": wall / COMPARISON_DURATION,
+                        "runtime_per_simulated_s": wall / duration,
                     }
                 )
                 print(f"  comparison {records[-1]}", file=sys.stderr, flush=True)
-            icp = _icp(faces, motion)
+            icp = _icp(faces, motion, duration)
             if icp is not None:
                 records.append(icp)
                 print(f"  comparison {records[-1]}", file=sys.stderr, flush=True)
     return records
 
 
-def _icp(faces: int, motion: str) -> dict[str, Any] | None:
+def _icp(faces: int, motion: str, duration: float) -> dict[str, Any] | None:
     """Sweep-wise point-to-plane ICP (Open3D, bias compensated, true size), if installed."""
     from experiments import icp_baseline
 
     if icp_baseline.open3d_problem() is not None:
         return None
 
-    scenario, _ = config_lib.build(comparison_config(faces, motion, "robust"))
+    scenario, _ = config_lib.build(comparison_config(faces, motion, "robust", duration))
     result = icp_baseline.run_icp(scenario, bias_compensation=True)
     return {
         "faces": faces,
         "motion": motion,
         "method": "icp (true size)",
+        "duration_s": duration,
         "final_orientation_deg": result["final_orientation_error_deg"],
         "final_position_mm": 1e3 * result["final_position_error_m"],
         "final_size_pct": 0.0,
@@ -347,10 +357,13 @@ def _icp(faces: int, motion: str) -> dict[str, Any] | None:
 
 
 def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
+    # The runs' duration, as recorded (records written before it was recorded: 3 s).
+    durations = sorted({r.get("duration_s", COMPARISON_DURATION) for r in records})
+    duration_text = " / ".join(f"{d:g}" for d in durations)
     lines = [
         "## Issue 9: thesis / recursive / robust / Gauss-Newton / EKF / ICP",
         "",
-        f"Noise (no walk), {COMPARISON_DURATION:g} s, from 20 deg, 2 cm, +30 %; pose and size "
+        f"Noise (no walk), {duration_text} s, from 20 deg, 2 cm, +30 %; pose and size "
         "corrected through the screw, the motion unknown to the observers (the EKF, robust and "
         "recursive also estimate the twist); rotating 10 deg/s about the body z axis, "
         "translating 5 mm/s along body y. "

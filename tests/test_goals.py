@@ -60,3 +60,24 @@ def test_one_row_runs_and_writes_the_table(tmp_path):
         goals.run(tmp_path, only=["nope"], comparison=False)
     with pytest.raises(ValueError, match=r"variants: \['kalman'\] not in"):
         goals.run(tmp_path, only=["size_3faces_noise"], comparison=False, variants=["kalman"])
+
+
+def test_comparison_runs_for_its_duration_and_the_table_says_it():
+    assert goals.comparison_config(3, "rotating", "recursive").run.duration == 3.0
+    quick = goals.comparison_config(3, "rotating", "robust", goals.QUICK_COMPARISON_DURATION)
+    assert quick.run.duration == goals.QUICK_COMPARISON_DURATION == 1.0
+    record = {
+        "faces": 3,
+        "motion": "rotating",
+        "method": "robust",
+        "final_orientation_deg": 1.0,
+        "final_position_mm": 2.0,
+        "final_size_pct": 0.5,
+        "settling_s": {"orientation": 0.5, "position": None, "size": 0.7},
+        "runtime_per_simulated_s": 2.0,
+    }
+    # Records written before the duration was recorded ran COMPARISON_DURATION (3 s).
+    assert "Noise (no walk), 3 s," in "\n".join(goals.comparison_markdown([record]))
+    text = "\n".join(goals.comparison_markdown([{**record, "duration_s": 1.0}]))
+    assert "Noise (no walk), 1 s," in text
+    assert "| 3 | rotating | robust | 1 | 2 | 0.5 | 0.50/never/0.70 | 2 |" in text
