@@ -563,3 +563,25 @@ def test_log_space_parametrisation_round_trips(tuned, low_exponent, decades, pla
     for name in tuned:
         expected = low * (high / low) ** inside[tuned.index(name)]
         np.testing.assert_allclose(through_theta[name], expected, rtol=1e-10)
+
+
+def test_adam_steps_share_the_gradient_program_and_descend(problem):
+    """`optimiser = "adam"` (optimistix.OptaxMinimiser) runs eagerly around the same compiled
+    loss-and-gradient program as BFGS (`search.value_and_gradient`): within the budget, it
+    ends below the start's exact loss."""
+    data = copy.deepcopy(TINY)
+    data["method"].update(optimiser="adam", learning_rate=0.3)
+    config = tuning_config_from_dict(data)
+    result = search.tune_gradient(problem, config, log=lambda message: None)
+    start = result.history[0]
+    assert start["kind"] == "exact" and result.simulations <= config.method.budget
+    assert result.training_loss < 0.5 * start["loss"]
+    steps = [h for h in result.history if h["kind"] == "relaxed"]
+    assert len(steps) >= 3 and all(np.isfinite(h["loss"]) for h in steps)
+    # The program is public: gradient_check and users call it directly.
+    theta = jnp.asarray(problem.parametrisation.theta_of({"s": 0.003}))
+    batch = problem.training.with_temperature(0.01)
+    value, gradient = search.value_and_gradient(
+        theta, batch, problem.parametrisation, problem.weights
+    )
+    assert np.isfinite(float(value)) and gradient.shape == (1,)
