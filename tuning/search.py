@@ -3,7 +3,7 @@
 One *simulation* is one evaluation of the loss over the whole training batch (each of its
 scenarios simulated once); a gradient evaluation counts as 3 (the convention of issue 6; in
 wall time a relaxed gradient costs more, see `wall_time_by_method_s` in the report). All
-three tuners spend at most `[method] budget`:
+four tuners spend at most `[method] budget`:
 
 - `tune_gradient`: the relaxed loss (`ObserverConfig.relaxation_temperature`) minimised by
   an optimistix minimiser (`optimistix.BFGS`, or `optimistix.OptaxMinimiser(optax.adam)`
@@ -62,7 +62,7 @@ class TuneResult:
     """The outcome of one tuner.
 
     Arguments:
-        method: "gradient", "random" or "cmaes".
+        method: "gradient", "random", "cmaes" or "tpe".
         unit: (k,) the best point u of the box.
         training_loss: its exact loss on the training batch.
         simulations: training-batch simulations used (a gradient counts 3).
