@@ -231,7 +231,8 @@ COMPARISON_MOTIONS = {
 COMPARISON_DURATION = 3.0
 # --quick (CI's smoke run): 3 faces only and 1-s runs. Every observer runs each case twice (the
 # first call compiles, the second is timed), and the windowed ones cost 2-2.5 s a simulated
-# second, so at 3 s the six windowed runs alone took about 80 of CI's reproduce --quick's 420 s.
+# second: measured on the 2-core machine, cache off, the 15 quick runs took 236 s at 3 s and
+# 175 s at 1 s (CI's reproduce --quick 419 -> 360 s).
 QUICK_COMPARISON_DURATION = 1.0
 # Pose and size through the screw for every observer; the EKF (its constant-velocity model),
 # robust (its plane rates, `robust.fit_rates`) and recursive (the same rates from its
