@@ -15,10 +15,16 @@ Which folder, first match wins:
 4. `JAXSCAN_COMPILATION_CACHE=DIR`: that folder.
 5. `$XDG_CACHE_HOME/jaxscan/jax`, or `~/.cache/jaxscan/jax` without `XDG_CACHE_HOME`.
 
-Programs that compile in less than `MIN_COMPILE_TIME_S` are not written (loading them would
-save little); `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`, when set, is respected instead.
-The folder is safe to delete at any time; JAX rebuilds it. This module imports jax only in
-`configure`.
+Every program is written, however fast it compiles (`MIN_COMPILE_TIME_S` = 0): a command's
+start runs dozens of small programs (the configuration's mesh and rotations, one per eager
+operation, 10-30 ms of compile each), and loading them is faster (measured, second run of a
+0.2-s default `jaxscan simulate`, 2-core machine: 89 programs, backend compile 2.4 s with a
+0.5-s minimum, 0.2 s with none; the run 8.5 -> 5.3 s inside the command; the first run's
+writes cost nothing measurable). `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`, when set, is
+respected instead. The command line (`jaxscan.cli.main`) also keeps, in the subfolder
+`jaxscan-executables`, the large programs' executables under keys that need no tracing
+(`jaxscan._executables`). The folder is safe to delete at any time; JAX rebuilds it. This
+module imports jax only in `configure`.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ ENV = "JAXSCAN_COMPILATION_CACHE"
 JAX_ENV = "JAX_COMPILATION_CACHE_DIR"
 MIN_TIME_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
 OPTION = "--no-compilation-cache"
-MIN_COMPILE_TIME_S = 0.5
+MIN_COMPILE_TIME_S = 0.0
 _OFF = ("off", "0", "false", "no")
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -50,10 +51,12 @@ def write_npz(path: str | Path, **arrays: Any) -> Path:
 
 
 def write_figure(path: str | Path, figure) -> Path:
-    """Save a matplotlib figure atomically and close it."""
-    import matplotlib.pyplot as plt
-
+    """Save a matplotlib figure atomically and close it (in pyplot, if pyplot made it)."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format=Path(path).suffix.lstrip(".") or "png", dpi=120)
-    plt.close(figure)
+    # A figure made without pyplot (`plotting.error_axes`) has nothing to close; importing
+    # pyplot only to close nothing costs about 0.4 s of a command's start.
+    pyplot = sys.modules.get("matplotlib.pyplot")
+    if pyplot is not None:
+        pyplot.close(figure)
     return write_bytes(path, buffer.getvalue())

@@ -140,7 +140,7 @@ def _write_run(out: Path, result, summary: dict, title: str) -> None:
         if result.measured is not None:
             arrays["measured"] = np.asarray(result.measured)
             arrays["is_target"] = np.asarray(result.is_target)
-        figure = plotting.plot_errors(history, title=title)
+        figure = plotting.plot_errors(history, title=title, axes=plotting.error_axes())
     out.mkdir(parents=True, exist_ok=True)
     if arrays:
         _files.write_npz(out / "result.npz", **arrays)
@@ -301,13 +301,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from jaxscan import _cache, _interrupt
+    from jaxscan import _cache, _executables, _interrupt
 
     # JAX's persistent compilation cache, before anything compiles (`jaxscan._cache`).
     args.compilation_cache = _cache.setup(args).folder
+    # Beside it, the executables of the large programs under keys that need no tracing
+    # (`jaxscan._executables`); off with the cache.
+    store = None
+    if args.compilation_cache is not None:
+        store = Path(args.compilation_cache) / _executables.FOLDER_NAME
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (`jaxscan._interrupt`).
-    return _interrupt.run(args.func, args)
+    with _executables.enabled(store):
+        return _interrupt.run(args.func, args)
 
 
 if __name__ == "__main__":

@@ -74,7 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from jaxscan import _files, lie
+from jaxscan import _files
 from jaxscan import scanner as scanner_lib
 from jaxscan.scanner import ScannerConfig
 
@@ -500,9 +500,9 @@ def recording_rays(
 ) -> tuple[Float[Array, "n 3"], Float[Array, "n 3"], Bool[Array, " n"]]:
     """Beam origins, directions and field-of-view mask of every step, in {F}.
 
-    direction = R(q) (cos psi, -sin psi, 0) with q the step's sensor quaternion, evaluated with
-    the same operations as `jaxscan.scanner.rays`, so a recording made by
-    `recording_from_scanner` gives bit-identical rays in the same dtype.
+    direction = R(q) (cos psi, -sin psi, 0) with q the step's sensor quaternion, evaluated by
+    the program `jaxscan.scanner.rays` uses (`scanner.beam_directions`), so a recording made
+    by `recording_from_scanner` gives bit-identical rays in the same dtype.
 
     Args:
         recording: the recording.
@@ -517,10 +517,10 @@ def recording_rays(
             recording.scan_angle, recording.sensor_position, recording.sensor_quaternion
         )
     psi = jnp.asarray(recording.scan_angle, dtype=dtype)
-    direction = jnp.stack([jnp.cos(psi), -jnp.sin(psi), jnp.zeros_like(psi)], axis=-1)
     quaternion = jnp.asarray(recording.sensor_quaternion, dtype=dtype)
     origins = jnp.asarray(recording.sensor_position, dtype=dtype)
-    return origins, lie.quat_rotate(quaternion, direction), jnp.asarray(recording.in_view)
+    directions = scanner_lib.beam_directions(quaternion, psi)
+    return origins, directions, jnp.asarray(recording.in_view)
 
 
 def recording_from_scanner(

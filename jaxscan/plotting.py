@@ -15,12 +15,11 @@ def plot_errors(history, *, title: str | None = None, axes=None):
         history: a `simulate.History` (or a mapping with the same keys, e.g. a loaded
             result.npz) with `times`, `orientation_error` (rad), `position_error` (m) and
             `size_error` (relative).
-        axes: three matplotlib Axes to draw on; new ones when None.
+        axes: three matplotlib Axes to draw on; new ones (a pyplot figure, shown in
+            notebooks) when None.
     Returns:
         The matplotlib Figure.
     """
-    import matplotlib.pyplot as plt
-
     get = history.__getitem__ if isinstance(history, dict) else lambda k: getattr(history, k)
     times = np.asarray(get("times"))
     series = [
@@ -29,6 +28,8 @@ def plot_errors(history, *, title: str | None = None, axes=None):
         ("size error (%)", 100 * np.asarray(get("size_error"))),
     ]
     if axes is None:
+        import matplotlib.pyplot as plt
+
         figure, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True, layout="constrained")
     else:
         figure = axes[0].figure
@@ -41,6 +42,15 @@ def plot_errors(history, *, title: str | None = None, axes=None):
     if title:
         axes[0].set_title(title)
     return figure
+
+
+def error_axes():
+    """Three stacked Axes for `plot_errors` on a figure made without pyplot (for files: no
+    GUI backend, nothing to close, and about 0.4 s less to import than pyplot)."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(7, 7), layout="constrained")
+    return figure.subplots(3, 1, sharex=True)
 
 
 def save_figure(figure, path: str | Path) -> Path:

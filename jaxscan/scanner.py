@@ -15,10 +15,12 @@ default JAX float) for its floating outputs.
 """
 
 import dataclasses
+import functools
 import math
 import numbers
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
@@ -26,6 +28,7 @@ from jaxscan import kinematics, lie
 
 __all__ = [
     "ScannerConfig",
+    "beam_directions",
     "direction_sensor",
     "direction_world",
     "PRESETS",
@@ -347,8 +350,17 @@ def scan_angle(
     Returns:
         (...) angles in [-theta, 2 pi - theta) rad.
     """
+    return _scan_angle(config, step, _float_dtype(dtype))
+
+
+# The per-step functions that `rays` and a recording (`jaxscan.io`) share run as one compiled
+# program each, also when called op by op: the same program gives the same bits on both
+# sides, and one program costs a few ms where their dozens of eager operations cost about
+# 0.5 s of a command's start (measured: a 0.2-s `jaxscan simulate`, warm caches).
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _scan_angle(config: ScannerConfig, step, dtype) -> Array:
     j = jnp.mod(_steps(step), config.n_scans)
-    return j.astype(_float_dtype(dtype)) * config.d_theta - config.half_fov
+    return j.astype(dtype) * config.d_theta - config.half_fov
 
 
 def in_view(
@@ -368,6 +380,11 @@ def in_view(
     Returns:
         (...) bool mask.
     """
+    return _in_view(config, step)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _in_view(config: ScannerConfig, step) -> Array:
     return jnp.mod(_steps(step), config.n_scans) < config.in_view_per_rev
 
 
@@ -418,8 +435,12 @@ def sensor_pose(
     Returns:
         Pose with position (..., 3) in m and quaternion (..., 4) (w, x, y, z), {F}<-{A}.
     """
+    return _sensor_pose(config, step, _float_dtype(dtype))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _sensor_pose(config: ScannerConfig, step, dtype) -> kinematics.Pose:
     k = _steps(step)
-    dtype = _float_dtype(dtype)
     m = config.steps_per_sweep
     j = jnp.mod(k, 2 * m)
     i = jnp.where(j < m, j, 2 * m - 1 - j)
@@ -461,5 +482,20 @@ def rays(
         origins (..., 3) in m in {F}, unit directions (..., 3) in {F}, in_view (...) bool.
     """
     pose = sensor_pose(config, step, dtype=dtype)
-    directions = lie.quat_rotate(pose.quaternion, direction_sensor(config, step, dtype=dtype))
+    directions = beam_directions(pose.quaternion, scan_angle(config, step, dtype=dtype))
     return pose.position, directions, in_view(config, step)
+
+
+@jax.jit
+def beam_directions(
+    quaternion: Float[ArrayLike, "*batch 4"], scan_angle: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch 3"]:
+    """Unit beam directions R(q) (cos psi, -sin psi, 0) in {F} from the sensor orientations
+    q (..., 4) (w, x, y, z) and the mirror angles psi (...) in rad (eq. 4.15, 4.17).
+
+    One compiled program, shared by `rays` and `jaxscan.io.recording_rays`, so that a
+    recording of the simulated scanner gives its rays bit for bit.
+    """
+    psi = jnp.asarray(scan_angle)
+    direction = jnp.stack([jnp.cos(psi), -jnp.sin(psi), jnp.zeros_like(psi)], axis=-1)
+    return lie.quat_rotate(jnp.asarray(quaternion), direction)

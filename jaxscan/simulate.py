@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
-from jaxscan import engine, lanes, segmented
+from jaxscan import _executables, engine, lanes, segmented
 from jaxscan import gated as gated_lib
 from jaxscan import observer as obs
 from jaxscan import scanner as scanner_lib
@@ -103,7 +103,7 @@ def _prepare_impl(scenario: Scenario, rays=None):
     return truth, measured, identify(scenario, measured)
 
 
-_prepare = eqx.filter_jit(_prepare_impl)
+_prepare = _executables.filter_jit(_prepare_impl)
 
 
 def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[Array, " n"]]:
@@ -218,7 +218,7 @@ def observe(
     )
 
 
-_identify_jit = eqx.filter_jit(identify)
+_identify_jit = _executables.filter_jit(identify)
 
 
 def _run(
@@ -245,7 +245,7 @@ def _run(
     return result
 
 
-_observe_jit = eqx.filter_jit(engine.run_member)
+_observe_jit = _executables.filter_jit(engine.run_member)
 
 
 def simulate_batch(
@@ -396,10 +396,10 @@ def _simulate_batch_lanes(
     return SimResult(summary, final, None, None, None, None)
 
 
-_ground_truth_jit = eqx.filter_jit(ground_truth)
+_ground_truth_jit = _executables.filter_jit(ground_truth)
 
 
-@eqx.filter_jit
+@_executables.filter_jit
 def _measure_gated_batch(scenario, truth, gated, keys):
     def one(key):
         measured = gated_lib.measure_gated(scenario, truth, gated, key)
@@ -429,7 +429,7 @@ def _observe_lanes(
     )
 
 
-@eqx.filter_jit
+@_executables.filter_jit
 def _observe_lanes_jit(
     scenario,
     constants,
@@ -451,7 +451,7 @@ def _observe_lanes_jit(
     )
 
 
-@eqx.filter_jit
+@_executables.filter_jit
 def _prepare_batch(scenario, keys, rays=None):
     truth = ground_truth(scenario, rays)
 
@@ -462,7 +462,7 @@ def _prepare_batch(scenario, keys, rays=None):
     return (truth, *jax.vmap(one)(keys))
 
 
-@eqx.filter_jit
+@_executables.filter_jit
 def _observe_batch(
     scenario,
     gains,

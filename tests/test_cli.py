@@ -269,7 +269,11 @@ def test_compilation_cache_folder_choice():
 
 def test_compilation_cache_is_made_and_filled(tmp_path):
     # A tiny thesis run of `jaxscan simulate` in a subprocess with JAX's cache variables
-    # cleared (the test suite sets them) and JAXSCAN_COMPILATION_CACHE pointing at a folder.
+    # cleared (the test suite sets them) and JAXSCAN_COMPILATION_CACHE pointing at a folder;
+    # two runs: the second loads the observer's and the ground truth's programs from the
+    # executable store (`jaxscan._executables`) without tracing them.
+    from jaxscan import _executables
+
     path = tmp_path / "tiny.toml"
     path.write_text(
         "[scanner]\nsweep_time = 0.25\n[run]\nduration = 0.1\nsave = 'summary'\n"
@@ -278,16 +282,29 @@ def test_compilation_cache_is_made_and_filled(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "JAXSCAN_"))}
     env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), HOME=str(tmp_path / "home"))
     env["JAXSCAN_COMPILATION_CACHE"] = str(tmp_path / "cache")
+    env["JAX_LOG_COMPILES"] = "1"
     jaxscan = os.path.join(os.path.dirname(sys.executable), "jaxscan")
-    command = [jaxscan, "simulate", "--config", str(path), "--out", str(tmp_path / "out")]
-    done = subprocess.run(command, capture_output=True, text=True, env=env)
-    assert done.returncode == 0, done.stderr
-    assert (tmp_path / "out" / "summary.json").exists()
-    names = os.listdir(tmp_path / "cache")
-    # The observer's program (engine.run_member) too: the progress bar (on here) puts no host
-    # callback in it, and it compiles for longer than the 0.5 s minimum.
-    assert any(name.startswith("jit_run_member-") for name in names), names
+
+    def run(name):
+        out = tmp_path / name
+        command = [jaxscan, "simulate", "--config", str(path), "--out", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True, env=env)
+        assert done.returncode == 0, done.stderr
+        summary = (out / "summary.json").read_text().splitlines()
+        return done.stderr, [line for line in summary if "wall_time_s" not in line]
+
+    first_log, first = run("first")
+    # JAX's cache holds the small programs (every compile is kept, `_cache.MIN_COMPILE_TIME_S`)
+    # and the store the large ones, the observer's included: the progress bar (on here) puts
+    # no host callback in it.
+    assert any(name.endswith("-cache") for name in os.listdir(tmp_path / "cache"))
+    assert len(list((tmp_path / "cache" / _executables.FOLDER_NAME).glob("*.bin"))) >= 2
     assert not (tmp_path / "xdg").exists() and not (tmp_path / "home").exists()
+    second_log, second = run("second")
+    for name in ("run_member", "_prepare_impl"):
+        assert f"Finished tracing {name} " in first_log
+        assert f"Finished tracing {name} " not in second_log
+    assert first == second
 
 
 _JAX_CACHE_SETTINGS = (
@@ -335,14 +352,14 @@ def test_compilation_cache_off_leaves_no_folder(tmp_path, monkeypatch):
         assert jax_settings["jax_enable_compilation_cache"] is False
         assert jax_settings["jax_compilation_cache_dir"] is None
         assert not (tmp_path / "xdg").exists()
-    # The default: the folder is made, JAX pointed at it, programs of 0.5 s and more kept.
+    # The default: the folder is made, JAX pointed at it, every program kept.
     choice, jax_settings = _cache_setup_in_process(monkeypatch, xdg)
     folder = tmp_path / "xdg" / "jaxscan" / "jax"
     assert choice == _cache.CacheChoice(str(folder), "default") and folder.is_dir()
     assert jax_settings == {
         "jax_enable_compilation_cache": True,
         "jax_compilation_cache_dir": str(folder),
-        "jax_persistent_cache_min_compile_time_secs": 0.5,
+        "jax_persistent_cache_min_compile_time_secs": 0.0,
     }
 
 
