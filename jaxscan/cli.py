@@ -3,15 +3,17 @@
 Every subcommand turns on JAX's persistent compilation cache first (`jaxscan._cache`: the
 folder `$XDG_CACHE_HOME/jaxscan/jax` or `~/.cache/jaxscan/jax`; `JAXSCAN_COMPILATION_CACHE=DIR`
 moves it, `=off` or `--no-compilation-cache` turns it off, `JAX_COMPILATION_CACHE_DIR` is
-respected; programs compiling for 0.5 s or more are kept). Measured on a shared 2-core
-machine under load 4.5-7 (so times are inflated and noisy): the second run of a 0.2-s default
-simulation took 13.6-25.8 s of wall time (10.8-22.9 s before the observer starts) against
-58 s without the cache, which had compiled the observer for 13-29 s and the ground truth for
-12-20 s; the cache held 0.7 MB, and a first run writing it cost nothing measurable beside
-that noise. What is left is importing, tracing and lowering (about 3 s of tracing and
-lowering, 3 s of small uncached programs) and running. `simulate`'s step bar is a host
-callback inside the observer's program, which JAX never writes to the cache, so with the
-cache on the bar counts seconds instead.
+respected; every program is kept) and, in its subfolder `jaxscan-executables`, the store of
+the large programs' executables under keys that need no tracing (`jaxscan._executables`:
+simulate's ground truth, noise and separation, the observer's scan, the batch paths).
+Measured (2-core machine, fresh cache folder, six runs each, A/B in one session): the second
+run of a 0.2-s default simulation took 8.5-9.4 s (median 8.9) with JAX's cache alone (e05c585:
+tracing and lowering the observer and the ground truth, about 3 s, and 89 small programs
+under the cache's old 0.5-s minimum, 2.4 s) and 3.9-4.4 s (median 4.2) with the store and
+every program cached; 2.4-2.9 s of it (median 2.6) before the observer starts, about 1.8 of
+them importing jax and jaxscan; peak memory 583 -> 448 MB; the first run 16.0 -> 14.8 s.
+`simulate`'s step bar is a host callback inside the observer's program, which neither cache
+can keep, so with the cache on the bar counts seconds instead.
 """
 
 from __future__ import annotations
