@@ -127,9 +127,14 @@ def _eager_rays(scenario: Scenario):
 
 @functools.lru_cache(maxsize=8)
 def _cached_rays(scanner: scanner_lib.ScannerConfig, n_steps: int, dtype):
-    """`scenario_rays` of any scenario with this scanner, n_steps and dtype (memoised)."""
-    steps = jnp.arange(n_steps, dtype=jnp.int32)
-    return scanner_lib.rays(scanner, steps, dtype=dtype)
+    """`scenario_rays` of any scenario with this scanner, n_steps and dtype (memoised).
+
+    Evaluated now whatever transformation is being traced around the call (a `grad` or `jit`
+    of a function that closes over the scenario): the memo must hold arrays, never tracers.
+    """
+    with jax.ensure_compile_time_eval():
+        steps = jnp.arange(n_steps, dtype=jnp.int32)
+        return scanner_lib.rays(scanner, steps, dtype=dtype)
 
 
 def _static_length(max_updates, is_target, name: str, *trees) -> int:

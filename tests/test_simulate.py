@@ -454,3 +454,24 @@ def test_checkpointed_updates_give_the_same_gradient():
             float(getattr(recomputed, name)), float(getattr(stored, name)), rtol=1e-9, atol=1e-15
         )
     assert float(recomputed.s) != 0 and float(recomputed.R) != 0
+
+
+def test_the_rays_memo_holds_arrays_after_a_traced_call():
+    # A `jit` or `grad` of a function that closes over the scenario computes its rays inside
+    # the trace; what the memo keeps must be arrays all the same (a tracer kept there leaks
+    # into the next simulation of the same scanner).
+    scenario = _scenario(noise=False)
+    sim._cached_rays.cache_clear()
+    try:
+        dtype = jnp.dtype(scenario.motion.S.dtype)
+        traced = jax.jit(lambda x: sim._cached_rays(scenario.scanner, 100, dtype)[1] * x)
+        traced(2.0)
+        jax.grad(lambda x: jnp.sum(sim._cached_rays(scenario.scanner, 101, dtype)[1] * x))(2.0)
+        for n in (100, 101):
+            leaves = jax.tree.leaves(sim._cached_rays(scenario.scanner, n, dtype))
+            assert not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+            want = sim.scenario_rays(dataclasses.replace(scenario, n_steps=n))
+            for got, expected in zip(leaves, want, strict=True):
+                np.testing.assert_array_equal(got, expected)
+    finally:
+        sim._cached_rays.cache_clear()
