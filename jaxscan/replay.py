@@ -5,10 +5,12 @@ the simulation's observer (`engine.run_member`), so a simulated run written with
 `jaxscan simulate --save-recording` and replayed gives the same estimates as the direct run.
 Errors are reported against the recording's ground truth where it has one (NaN otherwise).
 
-The initial estimate is, by default ("auto"), made from the target points of the first
-revolution that has any: their centroid pushed back along the mean ray by half the nominal
-size (the points lie on the near surface; the centre is behind it), axis-aligned in {F}, at
-the nominal size. With `initial="truth"` it is the recording's first true pose and size
+The initial estimate is, by default ("auto"), fitted to the target points of the first pan
+sweep (`jaxscan.first_estimate`: the visible faces' planes give the orientation modulo the
+target's symmetry, the planes and the faces' extents the position and the size); where they
+do not determine it (a scanner that does not pan), the centroid of the first revolution's
+target points pushed back along the mean ray by half the nominal size, axis-aligned, at the
+nominal size. With `initial="truth"` it is the recording's first true pose and size
 perturbed by an `InitialError`, as in a simulation.
 """
 
@@ -21,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxscan import metrics
+from jaxscan import first_estimate, metrics
 from jaxscan import observer as obs
 from jaxscan import simulate as sim
 from jaxscan.io import Recording, read_recording, recording_rays
@@ -41,11 +43,15 @@ def load(path: str | Path, **bag_options) -> Recording:
     return read_bag(path, **bag_options)
 
 
-def auto_initial_pose(
+def auto_initial_estimate(
     recording: Recording, observer: obs.ObserverConfig, nominal_size: float
-) -> np.ndarray:
-    """The default initial pose (4,4): centroid of the first revolution's target points pushed
-    back along their mean ray by half the nominal size, axis-aligned."""
+) -> tuple[np.ndarray, float, str]:
+    """The default initial estimate: pose (4, 4), size (m) and how it was made.
+
+    `first_estimate.fit` on the target points of the first sweep ("planes"); where they do
+    not determine it (too few points, no plane: a scanner that does not pan), the centroid of
+    the first revolution's target points pushed back along their mean ray by half the nominal
+    size, axis-aligned, at the nominal size ("centroid")."""
     origins, directions, in_view = (np.asarray(a) for a in recording_rays(recording))
     measured = jnp.asarray(recording.ranges)
     flags = np.asarray(
@@ -62,15 +68,56 @@ def auto_initial_pose(
             "replay: no measurement of the recording is identified as the target; give the "
             "initial estimate in the config ([replay] initial = 'truth') or check [observer]"
         )
+    ranges = np.asarray(recording.ranges)
+    first = int(np.argmax(flags))
+    window = first_estimate.sweep_window(np.asarray(recording.sensor_quaternion), first)
+    if window is not None:
+        chosen = np.zeros_like(flags)
+        chosen[window] = flags[window]
+        try:
+            fitted = _fit_first_sweep(
+                origins[chosen], directions[chosen], ranges[chosen], observer, nominal_size
+            )
+            return fitted.pose, fitted.size, "planes"
+        except first_estimate.FitError:
+            pass
     n_scans = recording.scanner.n_scans
     revolution = np.arange(recording.n_steps) // n_scans
-    first = revolution[np.argmax(flags)]
-    chosen = flags & (revolution == first)
-    points = origins[chosen] + directions[chosen] * np.asarray(recording.ranges)[chosen, None]
+    chosen = flags & (revolution == revolution[first])
+    points = origins[chosen] + directions[chosen] * ranges[chosen, None]
     mean_ray = directions[chosen].mean(axis=0)
     mean_ray /= np.linalg.norm(mean_ray)
     centre = points.mean(axis=0) + 0.5 * nominal_size * mean_ray
-    return np.asarray(make_pose(np.eye(3), centre))
+    return np.asarray(make_pose(np.eye(3), centre)), float(nominal_size), "centroid"
+
+
+def _fit_first_sweep(origins, directions, ranges, observer, nominal_size):
+    """`first_estimate.fit` of the rays' points; with the observer's `bias_model`, fitted again
+    on ranges less the model's mean bias at each point's incidence on its fitted face (the
+    observer subtracts it too; table 5.1's bias, -18 mm head-on at 0.5 m, would otherwise
+    move the first estimate along the rays by about as much)."""
+    sensor = origins.mean(axis=0)
+    fitted = first_estimate.fit(
+        origins + directions * ranges[:, None], sensor, observer.target, nominal_size
+    )
+    if observer.bias_model is None:
+        return fitted
+    incidence = np.full(len(ranges), np.nan)
+    for normal, members in zip(fitted.normals, fitted.members, strict=True):
+        incidence[members] = np.arccos(np.clip(np.abs(directions[members] @ normal), 0.0, 1.0))
+    corrected = np.asarray(
+        obs.compensate_bias(jnp.asarray(ranges), jnp.asarray(incidence), observer.bias_model)
+    )
+    return first_estimate.fit(
+        origins + directions * corrected[:, None], sensor, observer.target, nominal_size
+    )
+
+
+def auto_initial_pose(
+    recording: Recording, observer: obs.ObserverConfig, nominal_size: float
+) -> np.ndarray:
+    """The pose (4, 4) of `auto_initial_estimate`."""
+    return auto_initial_estimate(recording, observer, nominal_size)[0]
 
 
 def default_observer(target: Mesh | None = None) -> obs.ObserverConfig:
@@ -108,10 +155,11 @@ def replay(
             default observer of `jaxscan simulate`: variant "recursive" on a unit cube, the
             Hokuyo noise model's bias subtracted, `config.SimulationConfig()`).
         target, symmetry: the unit target mesh and its rotation group (default: the cube).
-        nominal_size: the size the default initial estimate assumes, m (and the size error's
-            reference when the recording has no target size).
-        initial: "auto" (from the first revolution's target points) or "truth" (the
-            recording's first true pose and size perturbed by `initial_error`).
+        nominal_size: the size the default initial estimate expects, m (its plane fit's scale;
+            the fallback's size), and the size error's reference when the recording has no
+            target size.
+        initial: "auto" (fitted to the first sweep's target points, module docstring) or
+            "truth" (the recording's first true pose and size perturbed by `initial_error`).
     """
     scanner = recording.scanner
     target = cube(1.0) if target is None else target
@@ -136,8 +184,8 @@ def replay(
         start = np.asarray(recording.target_pose[0])
         error = sim.InitialError() if initial_error is None else initial_error
     elif initial == "auto":
-        start = auto_initial_pose(recording, observer, nominal_size)
-        error = sim.InitialError(size=nominal_size / true_size - 1.0)
+        start, size, _ = auto_initial_estimate(recording, observer, nominal_size)
+        error = sim.InitialError(size=size / true_size - 1.0)
     else:
         raise ValueError(f"replay: initial = {initial!r}: allowed 'auto', 'truth'")
     zeros = jnp.zeros(6, dtype)

@@ -59,15 +59,40 @@ def test_replay_of_a_written_recording_equals_the_direct_run(direct, tmp_path):
 
 
 def test_auto_initial_estimate_is_near_the_cube(direct):
+    # The first sweep's points, with the Hokuyo noise: fitted planes (three faces here), the
+    # default observer's bias model subtracted.
+    from jaxscan import metrics
+
     scenario, _, recording = direct
-    pose = replay.auto_initial_pose(recording, scenario.observer, 0.1)
-    true_centre = np.asarray(scenario.motion.S[:3, 3])
-    # The first revolution that sees the cube crosses it near an edge (the pan comes from
-    # above), so only its range and lateral position are close (within half a size, the
-    # points being near an edge); the height is within a size.
-    offset = pose[:3, 3] - true_centre
-    assert np.linalg.norm(offset[:2]) < 0.05
-    assert abs(offset[2]) < 0.1
+    observer = replay.default_observer()
+    pose, size, how = replay.auto_initial_estimate(recording, observer, 0.1)
+    assert how == "planes"
+    truth = np.asarray(scenario.motion.S)
+    assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.01
+    error = metrics.orientation_error(
+        jax.numpy.asarray(pose[:3, :3]), jax.numpy.asarray(truth[:3, :3]), scenario.symmetry
+    )
+    assert np.rad2deg(float(error)) < 10.0
+    # A quarter-second sweep: nine scan lines across the cube, so the size is rough.
+    assert abs(size / 0.1 - 1.0) < 0.15
+    np.testing.assert_array_equal(replay.auto_initial_pose(recording, observer, 0.1), pose)
+
+
+def test_a_recording_that_does_not_pan_falls_back_to_the_centroid(direct):
+    # One revolution repeated: every line the same, no plane to fit.
+    scenario, _, recording = direct
+    n_scans = recording.scanner.n_scans
+    steps = np.arange(recording.n_steps)
+    same = steps % n_scans + n_scans * 2
+    still = dataclasses.replace(
+        recording,
+        ranges=recording.ranges[same],
+        sensor_quaternion=np.tile(recording.sensor_quaternion[2 * n_scans], (len(steps), 1)),
+    )
+    pose, size, how = replay.auto_initial_estimate(still, scenario.observer, 0.1)
+    assert how == "centroid" and size == 0.1
+    np.testing.assert_array_equal(pose[:3, :3], np.eye(3))
+    assert np.linalg.norm(pose[:3, 3] - np.asarray(scenario.motion.S[:3, 3])) < 0.1
 
 
 def test_recording_without_truth_runs_with_nan_errors(direct):

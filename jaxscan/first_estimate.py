@@ -1,0 +1,425 @@
+"""A global first estimate of the target's pose and size from the points of one pan sweep:
+what `jaxscan replay` starts the observer from (`initial = "auto"`).
+
+A convex target shows at most three faces to a scanner (a cube: one, two or three), and each
+visible face is seen whole. So, on the target points of the first sweep, in {F}:
+
+1. **Planes.** RANSAC finds the plane with the most points within `threshold` (default 5 % of
+   the nominal size), least squares refits it on those points (twice), and the search goes on
+   among the points left, for up to three planes of at least `min_fraction` of the points;
+   a plane whose points are less than a fifth of the nominal size across (one scan line, a
+   face seen edge-on) is set aside.
+   Each normal is turned to face the sensor: a visible face's outward normal does.
+2. **Orientation.** The fitted normals are matched to the mesh's faces (`faces.mesh_faces`):
+   over every ordered tuple of distinct faces, the rotation that best maps the faces' normals
+   onto the fitted ones (Kabsch) and its misfit; the best tuple wins. With one plane the
+   rotation about its normal comes from the points' minimum-area rectangle, matched to the
+   face polygon's. For a symmetric target (the cube) the tuples give the same rotation modulo
+   the symmetry group, which is all the observer needs.
+3. **Size.** Along each face's rectangle axes, the extent of its points over the face
+   polygon's extent at unit size, the smaller of two estimates: from the points' 1 % and 99 %
+   quantiles, widened as for an even spread (a stray point moves it little), and from their
+   variance less the range noise's share (noise along the rays, its size read off the scatter
+   across the plane); the largest over the faces and axes (a face cut by the field of view
+   only shrinks). Measured: the tests' 60 noise-free sweeps -1.0..+1.8 % (the quantiles alone
+   the same; the extremes -2.6..+0.7 %); the default scene with the Hokuyo noise, 4 keys,
+   +1.6..+6.7 % (quantiles alone +11..+17 %, variance alone +4.8..+12.7 %).
+4. **Position.** Least squares of the plane equations n . c = d - s h (h: the face's offset at
+   unit size) and, with a smaller weight, the points' midpoints along the faces' rectangle
+   axes.
+
+Everything is NumPy on the host: it runs once, before the observer, on a few thousand points.
+Where fewer than `min_points` points or no plane is found (a scanner that does not pan sees
+one line per revolution), `fit` raises `FitError` and replay falls back to the centroid guess.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+
+from jaxscan.faces import mesh_faces
+from jaxscan.mesh import Mesh
+
+__all__ = ["FirstEstimate", "FitError", "fit", "sweep_window"]
+
+
+class FitError(ValueError):
+    """The points do not determine a first estimate (too few, or no plane among them)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FirstEstimate:
+    """The fitted pose and size.
+
+    Attributes:
+        pose: (4, 4) {F}<-{B}, the target's centre and orientation (one of the symmetric ones).
+        size: the target's size, m (its scale at unit mesh size).
+        n_planes: how many faces were fitted (1-3).
+        n_points: the target points used (the finite ones of those given).
+        inliers: how many points each fitted face has.
+        normals: (n_planes, 3) the fitted faces' outward unit normals in {F}.
+        members: for each fitted face, the indices of its points among those given.
+    """
+
+    pose: np.ndarray
+    size: float
+    n_planes: int
+    n_points: int
+    inliers: tuple[int, ...]
+    normals: np.ndarray
+    members: tuple[np.ndarray, ...]
+
+
+def sweep_window(quaternions: np.ndarray, first: int) -> slice | None:
+    """Steps from `first` until the sensor has panned over its whole range (both ends of the
+    recording's pan seen since `first`): one sweep, up to one and a half; None when the
+    sensor does not turn (its scan lines all lie in one plane: no face can be fitted).
+
+    The pan is read from the per-step sensor orientations (w, x, y, z) (n, 4), so it needs no
+    scanner configuration (a ROS bag's pan is unknown). A pan whose ends are not both seen
+    after `first` gives everything from `first`.
+    """
+    q = np.asarray(quaternions, dtype=np.float64)
+    relative = _quat_multiply(_quat_conjugate(q[0]), q)
+    rotvec = _rotvec(relative)
+    if not np.any(np.linalg.norm(rotvec, axis=-1) > 1e-6):
+        return None
+    # The pan's axis: the principal direction of the rotation vectors.
+    _, _, vt = np.linalg.svd(rotvec - rotvec.mean(axis=0), full_matrices=False)
+    signed = rotvec @ vt[0]
+    low, high = signed.min(), signed.max()
+    tolerance = 0.02 * (high - low)
+    after = signed[first:]
+    low_seen = np.flatnonzero(after <= low + tolerance)
+    high_seen = np.flatnonzero(after >= high - tolerance)
+    if low_seen.size == 0 or high_seen.size == 0:
+        return slice(first, len(q))
+    return slice(first, first + max(low_seen[0], high_seen[0]) + 1)
+
+
+def fit(
+    points: np.ndarray,
+    sensor: np.ndarray,
+    mesh: Mesh,
+    nominal_size: float,
+    *,
+    threshold: float | None = None,
+    min_points: int = 30,
+    min_fraction: float = 0.08,
+    iterations: int = 256,
+    seed: int = 0,
+) -> FirstEstimate:
+    """The first estimate from target points (N, 3) in {F}, m, seen from `sensor` (3,) in {F}.
+
+    Arguments:
+        points: the target points of one sweep.
+        sensor: where the scanner is (the points' mean ray origin).
+        mesh: the target at unit size (convex).
+        nominal_size: the expected size, m: scales the default `threshold`.
+        threshold: RANSAC inlier distance, m (default 5 % of `nominal_size`).
+        min_points, min_fraction: a plane needs this many points and this share of them.
+        iterations: RANSAC samples a plane; seed: its random generator's seed.
+    Returns:
+        FirstEstimate.
+    Raises:
+        FitError: fewer than `min_points` points, or no plane found.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    sensor = np.asarray(sensor, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"first_estimate.fit: points must be (N, 3), got {points.shape}")
+    finite = np.flatnonzero(np.all(np.isfinite(points), axis=1))
+    points = points[finite]
+    if len(points) < min_points:
+        raise FitError(f"first estimate: {len(points)} target points, need >= {min_points}")
+    if not (nominal_size > 0):
+        raise ValueError(f"first_estimate.fit: nominal_size = {nominal_size!r}: must be > 0")
+    threshold = 0.05 * nominal_size if threshold is None else float(threshold)
+    rng = np.random.default_rng(seed)
+    least = max(min_points, min_fraction * len(points))
+    # A face is at least a fifth of the size across (a scan line or a grazing sliver is not).
+    planes = _planes(points, threshold, least, iterations, rng, 0.2 * nominal_size)
+    if not planes:
+        raise FitError("first estimate: no plane among the target points")
+    normals = []
+    for normal, offset, members in planes:
+        # A visible face's outward normal points towards the sensor.
+        if normal @ (sensor - points[members].mean(axis=0)) < 0:
+            normal, offset = -normal, -offset
+        normals.append((normal, offset, members))
+    faces = _mesh_faces(mesh)
+    rotation, matched = _orientation(points, normals, faces)
+    size = _size(points, sensor, normals, matched, rotation, faces)
+    centre = _position(points, normals, matched, rotation, faces, size)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = centre
+    return FirstEstimate(
+        pose=pose,
+        size=float(size),
+        n_planes=len(planes),
+        n_points=len(points),
+        inliers=tuple(int(len(m)) for _, _, m in planes),
+        normals=np.stack([n for n, _, _ in normals]),
+        members=tuple(finite[m] for _, _, m in normals),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Face:
+    normal: np.ndarray  # (3,) outward, body frame
+    offset: float  # n . x = offset at unit size
+    axes: np.ndarray  # (2, 3) the polygon's minimum-area rectangle axes, body frame
+    extent: np.ndarray  # (2,) the polygon's extent along the axes at unit size
+    middle: np.ndarray  # (2,) the polygon's midpoint along the axes at unit size
+
+
+def _mesh_faces(mesh: Mesh) -> list[_Face]:
+    faces = mesh_faces(mesh)
+    labels = np.asarray(faces.label)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    triangles = np.asarray(mesh.triangles)
+    out = []
+    for label in np.unique(labels):
+        normal = np.asarray(faces.normal[label], dtype=np.float64)
+        corners = vertices[triangles[labels == label]].reshape(-1, 3)
+        basis = _tangent_basis(normal)
+        flat = corners @ basis.T
+        angle = _min_area_angle(flat)
+        axes2 = _rotation_2d(angle)
+        axes = axes2 @ basis
+        along = corners @ axes.T
+        out.append(
+            _Face(
+                normal=normal,
+                offset=float(faces.offset[label]),
+                axes=axes,
+                extent=along.max(axis=0) - along.min(axis=0),
+                middle=0.5 * (along.max(axis=0) + along.min(axis=0)),
+            )
+        )
+    return out
+
+
+def _narrow(points, normal, min_width) -> bool:
+    """Whether the points span less than `min_width` across their longest in-plane direction."""
+    flat = (points - points.mean(axis=0)) @ _tangent_basis(normal).T
+    _, _, vt = np.linalg.svd(flat, full_matrices=False)
+    low, high = _span(flat @ vt[1])
+    return high - low < min_width
+
+
+def _planes(points, threshold, min_points, iterations, rng, min_width):
+    remaining = np.arange(len(points))
+    planes = []
+    for _ in range(6):
+        if len(planes) == 3:
+            break
+        if len(remaining) < min_points:
+            break
+        candidates = points[remaining]
+        samples = rng.integers(0, len(candidates), size=(iterations, 3))
+        a, b, c = (candidates[samples[:, i]] for i in range(3))
+        normal = np.cross(b - a, c - a)
+        length = np.linalg.norm(normal, axis=1)
+        good = length > 1e-12
+        if not np.any(good):
+            break
+        normal = normal[good] / length[good, None]
+        offset = np.sum(normal * a[good], axis=1)
+        distance = np.abs(candidates @ normal.T - offset)
+        counts = np.sum(distance < threshold, axis=0)
+        best = int(np.argmax(counts))
+        members = np.flatnonzero(distance[:, best] < threshold)
+        for _ in range(2):
+            if len(members) < 3:
+                break
+            normal_fit, offset_fit = _least_squares_plane(candidates[members])
+            members = np.flatnonzero(np.abs(candidates @ normal_fit - offset_fit) < threshold)
+        if len(members) < min_points:
+            break
+        normal_fit, offset_fit = _least_squares_plane(candidates[members])
+        if _narrow(candidates[members], normal_fit, min_width):
+            # The points of one scan line, or a sliver: no face's plane; set them aside.
+            remaining = np.delete(remaining, members)
+            continue
+        planes.append((normal_fit, offset_fit, remaining[members]))
+        remaining = np.delete(remaining, members)
+    return planes
+
+
+def _least_squares_plane(points):
+    centroid = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    normal = vt[-1]
+    return normal, float(normal @ centroid)
+
+
+def _orientation(points, normals, faces):
+    """The rotation {F}<-{B} and, per fitted plane, the index of its mesh face."""
+    fitted = np.stack([n for n, _, _ in normals])
+    best = None
+    for matched in itertools.permutations(range(len(faces)), len(fitted)):
+        body = np.stack([faces[j].normal for j in matched])
+        if len(fitted) >= 2:
+            rotation = _kabsch(body, fitted)
+        else:
+            rotation = _one_face_rotation(points[normals[0][2]], fitted[0], faces[matched[0]])
+        misfit = float(np.sum((body @ rotation.T - fitted) ** 2))
+        if len(fitted) == 1:
+            # Between faces, one plane says only how well the polygon's rectangle fits.
+            misfit += _rectangle_misfit(points[normals[0][2]], rotation, faces[matched[0]])
+        if best is None or misfit < best[0] - 1e-12:
+            best = (misfit, rotation, matched)
+    return best[1], best[2]
+
+
+def _kabsch(body, world):
+    """The rotation R minimising sum |R b_i - w_i|^2 (rows b_i, w_i)."""
+    u, _, vt = np.linalg.svd(world.T @ body)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def _one_face_rotation(points, normal, face):
+    """The rotation taking the face's normal to `normal` and its rectangle axes to the points'."""
+    basis = _tangent_basis(normal)
+    angle = _min_area_angle((points - points.mean(axis=0)) @ basis.T)
+    world_axes = _rotation_2d(angle) @ basis
+    body = np.stack([face.normal, face.axes[0], face.axes[1]])
+    world = np.stack([normal, world_axes[0], world_axes[1]])
+    # The rectangle's longer side to the longer side (a square: any).
+    along = (points - points.mean(axis=0)) @ world_axes.T
+    spans = along.max(axis=0) - along.min(axis=0)
+    if (spans[0] >= spans[1]) != (face.extent[0] >= face.extent[1]):
+        world = np.stack([normal, world_axes[1], -world_axes[0]])
+    return _kabsch(body, world)
+
+
+def _rectangle_misfit(points, rotation, face):
+    axes = face.axes @ rotation.T
+    along = (points - points.mean(axis=0)) @ axes.T
+    spans = along.max(axis=0) - along.min(axis=0)
+    ratio = spans / max(np.max(spans), 1e-12)
+    return float(np.sum((ratio - face.extent / np.max(face.extent)) ** 2))
+
+
+# The share of a face's points beyond each end of its span that `_span` ignores.
+_TAIL = 0.01
+
+
+def _span(values: np.ndarray) -> tuple[float, float]:
+    """The ends of the points' extent along one axis, from their `_TAIL` and 1 - `_TAIL`
+    quantiles, widened as for points spread evenly (the quantile range of an even spread is
+    1 - 2 `_TAIL` of its extent): range noise and a stray point that passed the plane test move
+    quantiles little and the extremes a lot."""
+    low, high = np.quantile(values, [_TAIL, 1.0 - _TAIL])
+    widen = _TAIL / (1.0 - 2.0 * _TAIL) * (high - low)
+    return float(low - widen), float(high + widen)
+
+
+def _spans(along: np.ndarray) -> np.ndarray:
+    """(lower, upper) ends of the points' runs along each axis (columns of `along`), (2, k)."""
+    return np.asarray([_span(along[:, k]) for k in range(along.shape[1])]).T
+
+
+def _size(points, sensor, normals, matched, rotation, faces):
+    sizes = []
+    for (_, _, members), j in zip(normals, matched, strict=True):
+        face = points[members]
+        axes = faces[j].axes @ rotation.T
+        normal = rotation @ faces[j].normal
+        low, high = _spans(face @ axes.T)
+        quantile = high - low
+        # Range noise moves a point along its ray: across the face by e (d . a), off it by
+        # e (d . n), so the off-plane scatter gives the noise's share of the in-plane variance;
+        # the rest is the even spread's L^2 / 12.
+        rays = face - sensor
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        centred = face - face.mean(axis=0)
+        off_plane = np.var(centred @ normal) / max(np.mean((rays @ normal) ** 2), 1e-6)
+        noise = off_plane * np.mean((rays @ axes.T) ** 2, axis=0)
+        spread = np.sqrt(np.maximum(12.0 * (np.var(centred @ axes.T, axis=0) - noise), 0.0))
+        # Each alone overshoots where the other does not (noise-free sweeps: the variance;
+        # noisy ones: the quantiles), so the smaller of the two.
+        sizes.extend(np.minimum(spread, quantile) / faces[j].extent)
+    # The largest over the faces and axes: a face cut by the field of view only shrinks (their
+    # median came out 3-7 % small on the tests' noise-free sweeps).
+    return max(sizes)
+
+
+def _position(points, normals, matched, rotation, faces, size):
+    rows, values, weights = [], [], []
+    for (_, _, members), j in zip(normals, matched, strict=True):
+        face = faces[j]
+        world_normal = rotation @ face.normal
+        # The face's plane, with the matched (orthogonalised) normal, through its points.
+        rows.append(world_normal)
+        values.append(float(world_normal @ points[members].mean(axis=0)) - size * face.offset)
+        weights.append(1.0)
+        axes = face.axes @ rotation.T
+        low, high = _spans(points[members] @ axes.T)
+        middle = 0.5 * (low + high)
+        for k in range(2):
+            rows.append(axes[k])
+            values.append(middle[k] - size * face.middle[k])
+            weights.append(0.3)
+    w = np.sqrt(np.asarray(weights))
+    solution, *_ = np.linalg.lstsq(np.stack(rows) * w[:, None], np.asarray(values) * w, rcond=None)
+    return solution
+
+
+def _tangent_basis(normal):
+    axis = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    first = np.cross(normal, axis)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(normal, first)])
+
+
+def _rotation_2d(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, s], [-s, c]])
+
+
+def _min_area_angle(flat):
+    """The angle in [0, pi/2) of the minimum-area rectangle of 2-D points (N, 2)."""
+
+    def areas(angles):
+        c, s = np.cos(angles), np.sin(angles)
+        u = flat @ np.stack([c, s])
+        v = flat @ np.stack([-s, c])
+        return (u.max(axis=0) - u.min(axis=0)) * (v.max(axis=0) - v.min(axis=0))
+
+    coarse = np.linspace(0.0, np.pi / 2, 180, endpoint=False)
+    angle = coarse[int(np.argmin(areas(coarse)))]
+    fine = angle + np.linspace(-np.pi / 360, np.pi / 360, 41)
+    return float(np.mod(fine[int(np.argmin(areas(fine)))], np.pi / 2))
+
+
+def _quat_conjugate(q):
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_multiply(p, q):
+    w1, x1, y1, z1 = np.moveaxis(np.broadcast_to(p, np.shape(q)), -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
+
+
+def _rotvec(q):
+    q = np.where(q[..., :1] < 0, -q, q)
+    vector = q[..., 1:]
+    norm = np.linalg.norm(vector, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(norm, q[..., :1])
+    return np.where(norm > 1e-15, vector / np.where(norm > 0, norm, 1.0) * angle, 2.0 * vector)
