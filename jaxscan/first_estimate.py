@@ -5,7 +5,9 @@ A convex target shows at most three faces to a scanner (a cube: one, two or thre
 visible face is seen whole. So, on the target points of the first sweep, in {F}:
 
 1. **Planes.** RANSAC finds the plane with the most points within `threshold` (default 5 % of
-   the nominal size), least squares refits it on those points (twice), and the search goes on
+   the nominal size), least squares refits it on the points within three robust standard
+   deviations of it (the range noise's, 1-2 thresholds, set once), a plane within 20 deg of
+   one found before is the same face (its points join), and the search goes on
    among the points left, for up to three planes of at least `min_fraction` of the points;
    a plane whose points are less than a fifth of the nominal size across (one scan line, a
    face seen edge-on) is set aside.
@@ -108,7 +110,7 @@ def fit(
     *,
     threshold: float | None = None,
     min_points: int = 30,
-    min_fraction: float = 0.08,
+    min_fraction: float = 0.05,
     iterations: int = 256,
     seed: int = 0,
 ) -> FirstEstimate:
@@ -234,11 +236,19 @@ def _planes(points, threshold, min_points, iterations, rng, min_width):
         counts = np.sum(distance < threshold, axis=0)
         best = int(np.argmax(counts))
         members = np.flatnonzero(distance[:, best] < threshold)
-        for _ in range(2):
+        limit = threshold
+        for step in range(3):
             if len(members) < 3:
                 break
             normal_fit, offset_fit = _least_squares_plane(candidates[members])
-            members = np.flatnonzero(np.abs(candidates @ normal_fit - offset_fit) < threshold)
+            residual = candidates @ normal_fit - offset_fit
+            if step == 1:
+                # The range noise decides how far from its plane a face's points lie: three
+                # robust standard deviations of the members' residuals, 1-2 thresholds, set
+                # once (again, it would grow on the next face's points along the edges).
+                spread = 1.4826 * np.median(np.abs(residual[members]))
+                limit = np.clip(3.0 * spread, threshold, 2.0 * threshold)
+            members = np.flatnonzero(np.abs(residual) < limit)
         if len(members) < min_points:
             break
         normal_fit, offset_fit = _least_squares_plane(candidates[members])
@@ -246,9 +256,21 @@ def _planes(points, threshold, min_points, iterations, rng, min_width):
             # The points of one scan line, or a sliver: no face's plane; set them aside.
             remaining = np.delete(remaining, members)
             continue
-        planes.append((normal_fit, offset_fit, remaining[members]))
+        same = [k for k, (n, _, _) in enumerate(planes) if abs(n @ normal_fit) > _PARALLEL]
+        if same:
+            # A face found again (its noisier points): its points join the first finding.
+            k = same[0]
+            joined = np.concatenate([planes[k][2], remaining[members]])
+            planes[k] = (*_least_squares_plane(points[joined]), joined)
+        else:
+            planes.append((normal_fit, offset_fit, remaining[members]))
         remaining = np.delete(remaining, members)
     return planes
+
+
+# Two fitted planes within 20 deg are one face (a convex target's faces are further apart:
+# a cube's by 90 deg, a tetrahedron's by 109).
+_PARALLEL = np.cos(np.deg2rad(20.0))
 
 
 def _least_squares_plane(points):
