@@ -16,8 +16,11 @@ visible face is seen whole. So, on the target points of the first sweep, in {F}:
    over every ordered tuple of distinct faces, the rotation that best maps the faces' normals
    onto the fitted ones (Kabsch) and its misfit; the best tuple wins. With one plane the
    rotation about its normal comes from the points' minimum-area rectangle, matched to the
-   face polygon's. For a symmetric target (the cube) the tuples give the same rotation modulo
-   the symmetry group, which is all the observer needs.
+   face polygon's, or, for a rectangular face whose points' scan lines are given and where the
+   two disagree by over 3 deg, from the lines' end points (they trace the face's sides, which
+   the pan never cuts; the rectangle follows such a cut). For a
+   symmetric target (the cube) the tuples give the same rotation modulo the symmetry group,
+   which is all the observer needs.
 3. **Size.** Along each face's rectangle axes, the extent of its points over the face
    polygon's extent at unit size, the smaller of two estimates: from the points' 1 % and 99 %
    quantiles, widened as for an even spread (a stray point moves it little), and from their
@@ -108,6 +111,7 @@ def fit(
     mesh: Mesh,
     nominal_size: float,
     *,
+    lines: np.ndarray | None = None,
     threshold: float | None = None,
     min_points: int = 30,
     min_fraction: float = 0.05,
@@ -121,6 +125,8 @@ def fit(
         sensor: where the scanner is (the points' mean ray origin).
         mesh: the target at unit size (convex).
         nominal_size: the expected size, m: scales the default `threshold`.
+        lines: (N,) the scan line (revolution) of each point, the points in step order: a
+            face seen alone takes its rotation about its normal from the lines' end points.
         threshold: RANSAC inlier distance, m (default 5 % of `nominal_size`).
         min_points, min_fraction: a plane needs this many points and this share of them.
         iterations: RANSAC samples a plane; seed: its random generator's seed.
@@ -133,8 +139,16 @@ def fit(
     sensor = np.asarray(sensor, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"first_estimate.fit: points must be (N, 3), got {points.shape}")
-    finite = np.flatnonzero(np.all(np.isfinite(points), axis=1))
+    finite_mask = np.all(np.isfinite(points), axis=1)
+    finite = np.flatnonzero(finite_mask)
     points = points[finite]
+    if lines is not None:
+        lines = np.asarray(lines)
+        if lines.shape != (len(finite_mask),):
+            raise ValueError(
+                f"first_estimate.fit: lines must be ({len(finite_mask)},), got {lines.shape}"
+            )
+        lines = lines[finite]
     if len(points) < min_points:
         raise FitError(f"first estimate: {len(points)} target points, need >= {min_points}")
     if not (nominal_size > 0):
@@ -153,7 +167,7 @@ def fit(
             normal, offset = -normal, -offset
         normals.append((normal, offset, members))
     faces = _mesh_faces(mesh)
-    rotation, matched = _orientation(points, normals, faces)
+    rotation, matched = _orientation(points, normals, faces, lines)
     size = _size(points, sensor, normals, matched, rotation, faces)
     centre = _position(points, normals, matched, rotation, faces, size)
     pose = np.eye(4)
@@ -177,6 +191,7 @@ class _Face:
     axes: np.ndarray  # (2, 3) the polygon's minimum-area rectangle axes, body frame
     extent: np.ndarray  # (2,) the polygon's extent along the axes at unit size
     middle: np.ndarray  # (2,) the polygon's midpoint along the axes at unit size
+    rectangular: bool  # the polygon fills its rectangle (its edges meet at right angles)
 
 
 def _mesh_faces(mesh: Mesh) -> list[_Face]:
@@ -194,13 +209,25 @@ def _mesh_faces(mesh: Mesh) -> list[_Face]:
         axes2 = _rotation_2d(angle)
         axes = axes2 @ basis
         along = corners @ axes.T
+        extent = along.max(axis=0) - along.min(axis=0)
+        triangle_corners = corners.reshape(-1, 3, 3)
+        area = 0.5 * np.sum(
+            np.linalg.norm(
+                np.cross(
+                    triangle_corners[:, 1] - triangle_corners[:, 0],
+                    triangle_corners[:, 2] - triangle_corners[:, 0],
+                ),
+                axis=1,
+            )
+        )
         out.append(
             _Face(
                 normal=normal,
                 offset=float(faces.offset[label]),
                 axes=axes,
-                extent=along.max(axis=0) - along.min(axis=0),
+                extent=extent,
                 middle=0.5 * (along.max(axis=0) + along.min(axis=0)),
+                rectangular=bool(abs(area - np.prod(extent)) <= 0.01 * np.prod(extent)),
             )
         )
     return out
@@ -260,7 +287,7 @@ def _planes(points, threshold, min_points, iterations, rng, min_width):
         if same:
             # A face found again (its noisier points): its points join the first finding.
             k = same[0]
-            joined = np.concatenate([planes[k][2], remaining[members]])
+            joined = np.sort(np.concatenate([planes[k][2], remaining[members]]))
             planes[k] = (*_least_squares_plane(points[joined]), joined)
         else:
             planes.append((normal_fit, offset_fit, remaining[members]))
@@ -280,7 +307,7 @@ def _least_squares_plane(points):
     return normal, float(normal @ centroid)
 
 
-def _orientation(points, normals, faces):
+def _orientation(points, normals, faces, lines=None):
     """The rotation {F}<-{B} and, per fitted plane, the index of its mesh face."""
     fitted = np.stack([n for n, _, _ in normals])
     best = None
@@ -289,7 +316,9 @@ def _orientation(points, normals, faces):
         if len(fitted) >= 2:
             rotation = _kabsch(body, fitted)
         else:
-            rotation = _one_face_rotation(points[normals[0][2]], fitted[0], faces[matched[0]])
+            members = normals[0][2]
+            face_lines = None if lines is None else lines[members]
+            rotation = _one_face_rotation(points[members], fitted[0], faces[matched[0]], face_lines)
         misfit = float(np.sum((body @ rotation.T - fitted) ** 2))
         if len(fitted) == 1:
             # Between faces, one plane says only how well the polygon's rectangle fits.
@@ -306,10 +335,20 @@ def _kabsch(body, world):
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
-def _one_face_rotation(points, normal, face):
-    """The rotation taking the face's normal to `normal` and its rectangle axes to the points'."""
+def _one_face_rotation(points, normal, face, lines=None):
+    """The rotation taking the face's normal to `normal` and its rectangle axes to the points'
+    (from the scan lines' end points where they are known and the face is a rectangle, else
+    from the points' minimum-area rectangle)."""
     basis = _tangent_basis(normal)
-    angle = _min_area_angle((points - points.mean(axis=0)) @ basis.T)
+    flat = (points - points.mean(axis=0)) @ basis.T
+    angle = _min_area_angle(flat)
+    if lines is not None and face.rectangular:
+        edges = _edge_angle(flat, lines)
+        # The rectangle is the finer where the face is seen whole (measured on noise-free
+        # sweeps: 0.0-0.2 deg against 0.1-1.1 deg); where they disagree the pan has cut the
+        # face and the rectangle follows the cut (15-35 deg off at 0.22 m).
+        if edges is not None and _angle_apart(edges, angle) > np.deg2rad(3.0):
+            angle = edges
     world_axes = _rotation_2d(angle) @ basis
     body = np.stack([face.normal, face.axes[0], face.axes[1]])
     world = np.stack([normal, world_axes[0], world_axes[1]])
@@ -319,6 +358,44 @@ def _one_face_rotation(points, normal, face):
     if (spans[0] >= spans[1]) != (face.extent[0] >= face.extent[1]):
         world = np.stack([normal, world_axes[1], -world_axes[0]])
     return _kabsch(body, world)
+
+
+def _angle_apart(a: float, b: float) -> float:
+    """How far apart two directions modulo 90 deg are, rad."""
+    d = np.mod(a - b, np.pi / 2)
+    return float(min(d, np.pi / 2 - d))
+
+
+def _edge_angle(flat: np.ndarray, lines: np.ndarray) -> float | None:
+    """The direction in [0, pi/2) of a rectangular face's edges from the end points of its scan
+    lines (2-D points (N, 2) in step order, their scan line (N,)), None with fewer than four
+    usable lines.
+
+    A scan line enters and leaves the face through its sides, so the first and the last point
+    of each line trace the face's boundary, lines apart; the pan, which cuts a face short where
+    the cube is taller than the sweep, ends whole lines and never moves these points (the
+    minimum-area rectangle follows such a cut). The steps between consecutive lines' end
+    points, weighted by length, vote for the edges' direction modulo 90 deg (4 phi averaged on
+    the circle: a corner between two edges votes for both)."""
+    labels, first = np.unique(lines, return_index=True)
+    last = len(lines) - 1 - np.unique(lines[::-1], return_index=True)[1]
+    counts = last - first + 1
+    keep = counts >= 3
+    if np.count_nonzero(keep) < 4:
+        return None
+    labels, first, last = labels[keep], first[keep], last[keep]
+    adjacent = np.diff(labels) == 1
+    votes = []
+    for ends in (flat[first], flat[last]):
+        step = np.diff(ends, axis=0)[adjacent]
+        votes.append(step)
+    step = np.concatenate(votes)
+    length = np.linalg.norm(step, axis=1)
+    if step.shape[0] < 4 or not np.any(length > 0):
+        return None
+    phi = np.arctan2(step[:, 1], step[:, 0])
+    mean = np.sum(length * np.exp(4j * phi))
+    return float(np.mod(np.angle(mean) / 4.0, np.pi / 2))
 
 
 def _rectangle_misfit(points, rotation, face):

@@ -75,8 +75,9 @@ def auto_initial_estimate(
         chosen = np.zeros_like(flags)
         chosen[window] = flags[window]
         try:
+            lines = np.flatnonzero(chosen) // recording.scanner.n_scans
             fitted = _fit_first_sweep(
-                origins[chosen], directions[chosen], ranges[chosen], observer, nominal_size
+                origins[chosen], directions[chosen], ranges[chosen], lines, observer, nominal_size
             )
             return fitted.pose, fitted.size, "planes"
         except first_estimate.FitError:
@@ -91,14 +92,14 @@ def auto_initial_estimate(
     return np.asarray(make_pose(np.eye(3), centre)), float(nominal_size), "centroid"
 
 
-def _fit_first_sweep(origins, directions, ranges, observer, nominal_size):
+def _fit_first_sweep(origins, directions, ranges, lines, observer, nominal_size):
     """`first_estimate.fit` of the rays' points; with the observer's `bias_model`, fitted again
     on ranges less the model's mean bias at each point's incidence on its fitted face (the
     observer subtracts it too; table 5.1's bias, -18 mm head-on at 0.5 m, would otherwise
     move the first estimate along the rays by about as much)."""
     sensor = origins.mean(axis=0)
     fitted = first_estimate.fit(
-        origins + directions * ranges[:, None], sensor, observer.target, nominal_size
+        origins + directions * ranges[:, None], sensor, observer.target, nominal_size, lines=lines
     )
     if observer.bias_model is None:
         return fitted
@@ -109,7 +110,11 @@ def _fit_first_sweep(origins, directions, ranges, observer, nominal_size):
         obs.compensate_bias(jnp.asarray(ranges), jnp.asarray(incidence), observer.bias_model)
     )
     return first_estimate.fit(
-        origins + directions * corrected[:, None], sensor, observer.target, nominal_size
+        origins + directions * corrected[:, None],
+        sensor,
+        observer.target,
+        nominal_size,
+        lines=lines,
     )
 
 

@@ -47,7 +47,8 @@ def sweep_points(scenario, rotation, position, size=0.1):
     chosen = np.zeros_like(flags)
     chosen[window] = flags[window]
     points = origins[chosen] + directions[chosen] * np.asarray(measured)[chosen, None]
-    return points, origins[chosen].mean(axis=0)
+    lines = np.flatnonzero(chosen) // scenario.scanner.n_scans
+    return points, origins[chosen].mean(axis=0), lines
 
 
 def random_poses(faces: int, count: int, seed: int):
@@ -73,8 +74,8 @@ def random_poses(faces: int, count: int, seed: int):
 def test_noise_free_sweeps_give_the_pose_within_2_deg_and_5_mm(base_scenario, faces):
     errors = []
     for rotation, position in random_poses(faces, 20, seed=faces):
-        points, sensor = sweep_points(base_scenario, rotation, position)
-        estimate = first_estimate.fit(points, sensor, cube(1.0), 0.1)
+        points, sensor, lines = sweep_points(base_scenario, rotation, position)
+        estimate = first_estimate.fit(points, sensor, cube(1.0), 0.1, lines=lines)
         errors.append(
             (
                 orientation_error_deg(estimate.pose[:3, :3], rotation),
@@ -90,7 +91,7 @@ def test_noise_free_sweeps_give_the_pose_within_2_deg_and_5_mm(base_scenario, fa
 
 def test_the_size_is_measured_not_assumed(base_scenario):
     # A 0.14 m cube with a nominal size of 0.1 m: the fit finds the size from the extents.
-    points, sensor = sweep_points(base_scenario, BASE[3], [0.55, 0.02, 0.0], size=0.14)
+    points, sensor, _ = sweep_points(base_scenario, BASE[3], [0.55, 0.02, 0.0], size=0.14)
     estimate = first_estimate.fit(points, sensor, cube(1.0), 0.1)
     assert abs(estimate.size / 0.14 - 1.0) < 0.05
     assert np.linalg.norm(estimate.pose[:3, 3] - [0.55, 0.02, 0.0]) < 5e-3
@@ -170,6 +171,21 @@ def test_a_tetrahedron_face_matches_its_mesh_face(rng):
     for normal in visible:
         assert np.min(np.linalg.norm(estimated_normals - normal, axis=1)) < 0.02
     assert np.linalg.norm(estimate.pose[:3, 3] - centre) < 0.01
+
+
+def test_one_face_cut_by_the_pan_takes_its_angle_from_the_scan_lines(base_scenario):
+    # A face-on cube turned 25 deg about its normal, close enough (0.22 m) that the +-12 deg
+    # pan cuts its top and bottom: the scan lines' end points still trace its sides, where
+    # the points' minimum-area rectangle follows the cut.
+    rotation = np.asarray(so3_exp(jnp.asarray([np.deg2rad(25.0), 0.0, 0.0])))
+    points, sensor, lines = sweep_points(base_scenario, rotation, [0.22, 0.0, 0.01])
+    with_lines = first_estimate.fit(points, sensor, cube(1.0), 0.1, lines=lines)
+    without = first_estimate.fit(points, sensor, cube(1.0), 0.1)
+    assert with_lines.n_planes == 1
+    assert orientation_error_deg(with_lines.pose[:3, :3], rotation) < 2.0
+    assert orientation_error_deg(without.pose[:3, :3], rotation) > 5.0
+    with pytest.raises(ValueError, match="lines must be"):
+        first_estimate.fit(points, sensor, cube(1.0), 0.1, lines=lines[:-1])
 
 
 def test_too_few_points_or_no_plane_is_a_fit_error(rng):
