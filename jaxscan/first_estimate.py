@@ -7,20 +7,20 @@ visible face is seen whole. So, on the target points of the first sweep, in {F}:
 1. **Planes.** RANSAC finds the plane with the most points within `threshold` (default 5 % of
    the nominal size), least squares refits it on the points within three robust standard
    deviations of it (the range noise's, 1-2 thresholds, set once), a plane within 20 deg of
-   one found before is the same face (its points join), and the search goes on
-   among the points left, for up to three planes of at least `min_fraction` of the points;
-   a plane whose points are less than a fifth of the nominal size across (one scan line, a
-   face seen edge-on) is set aside.
-   Each normal is turned to face the sensor: a visible face's outward normal does.
+   one found before is the same face (its points join), and the search goes on among the
+   points left, for up to three planes of at least `min_fraction` of the points; a plane whose
+   points are less than a fifth of the nominal size across (one scan line, a face seen
+   edge-on) is set aside. Each normal is turned to face the sensor: a visible face's outward
+   normal does.
 2. **Orientation.** The fitted normals are matched to the mesh's faces (`faces.mesh_faces`):
    over every ordered tuple of distinct faces, the rotation that best maps the faces' normals
    onto the fitted ones (Kabsch) and its misfit; the best tuple wins. With one plane the
    rotation about its normal comes from the points' minimum-area rectangle, matched to the
    face polygon's, or, for a rectangular face whose points' scan lines are given and where the
    two disagree by over 3 deg, from the lines' end points (they trace the face's sides, which
-   the pan never cuts; the rectangle follows such a cut). For a
-   symmetric target (the cube) the tuples give the same rotation modulo the symmetry group,
-   which is all the observer needs.
+   the pan never cuts; the rectangle follows such a cut). For a symmetric target (the cube)
+   the tuples give the same rotation modulo the symmetry group, which is all the observer
+   needs.
 3. **Size.** Along each face's rectangle axes, the extent of its points over the face
    polygon's extent at unit size, the smaller of two estimates: from the points' 1 % and 99 %
    quantiles, widened as for an even spread (a stray point moves it little), and from their
@@ -28,7 +28,8 @@ visible face is seen whole. So, on the target points of the first sweep, in {F}:
    across the plane); the largest over the faces and axes (a face cut by the field of view
    only shrinks). Measured: the tests' 60 noise-free sweeps -1.0..+1.8 % (the quantiles alone
    the same; the extremes -2.6..+0.7 %); the default scene with the Hokuyo noise, 4 keys,
-   +1.6..+6.7 % (quantiles alone +11..+17 %, variance alone +4.8..+12.7 %).
+   +1.3..+6.8 % (quantiles alone +11..+17 %, variance alone +4.8..+12.7 %, both measured
+   before the plane search set its distance from the noise).
 4. **Position.** Least squares of the plane equations n . c = d - s h (h: the face's offset at
    unit size) and, with a smaller weight, the points' midpoints along the faces' rectangle
    axes.
