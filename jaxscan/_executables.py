@@ -155,7 +155,6 @@ def filter_jit(fn: Callable) -> Callable:
             _loaded[key] = _NOT_KEPT if entry is None else entry
             return jitted(*args, **kwargs) if entry is None else entry(dynamic)
 
-    call.jitted = jitted
     return call
 
 

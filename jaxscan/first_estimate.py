@@ -65,7 +65,6 @@ class FirstEstimate:
         size: the target's size, m (its scale at unit mesh size).
         n_planes: how many faces were fitted (1-3).
         n_points: the target points used (the finite ones of those given).
-        inliers: how many points each fitted face has.
         normals: (n_planes, 3) the fitted faces' outward unit normals in {F}.
         members: for each fitted face, the indices of its points among those given.
     """
@@ -74,9 +73,13 @@ class FirstEstimate:
     size: float
     n_planes: int
     n_points: int
-    inliers: tuple[int, ...]
     normals: np.ndarray
     members: tuple[np.ndarray, ...]
+
+    @property
+    def inliers(self) -> tuple[int, ...]:
+        """How many points each fitted face has."""
+        return tuple(len(m) for m in self.members)
 
 
 def sweep_window(quaternions: np.ndarray, first: int) -> slice | None:
@@ -179,7 +182,6 @@ def fit(
         size=float(size),
         n_planes=len(planes),
         n_points=len(points),
-        inliers=tuple(int(len(m)) for _, _, m in planes),
         normals=np.stack([n for n, _, _ in normals]),
         members=tuple(finite[m] for _, _, m in normals),
     )
