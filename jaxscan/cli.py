@@ -127,8 +127,9 @@ def _elapsed_bar(label: str, enabled: bool, interval_s: float = 0.5):
             thread.join()
 
 
-def _write_run(out: Path, result, summary: dict, title: str) -> None:
-    """summary.json, result.npz (histories) and errors.png, each written atomically."""
+def _write_run(out: Path, result, summary: dict, title: str, figures: dict | None = None) -> None:
+    """summary.json, result.npz (histories), errors.png and `figures` ({file name: Figure}),
+    each written atomically."""
     import numpy as np
 
     from jaxscan import _files, plotting
@@ -148,50 +149,140 @@ def _write_run(out: Path, result, summary: dict, title: str) -> None:
         _files.write_npz(out / "result.npz", **arrays)
     if figure is not None:
         plotting.save_figure(figure, out / "errors.png")
+    for name, extra in (figures or {}).items():
+        plotting.save_figure(extra, out / name)
     _files.write_json(out / "summary.json", summary)
 
 
 def _replay(args: argparse.Namespace) -> int:
     from jaxscan import config as config_lib
 
+    out = Path(args.out)
     try:
         config = (
             config_lib.load_config(args.config) if args.config else config_lib.SimulationConfig()
         )
         from jaxscan import replay
 
-        recording = replay.load(args.input)
+        bag_options = {}
+        if Path(args.input).suffix != ".npz":
+            bag_options = dict(
+                scan_topic=args.scan_topic,
+                sensor_pose_topic=args.sensor_pose_topic,
+                target_pose_topic=None if args.target_pose_topic == "" else args.target_pose_topic,
+                target_size=args.target_size,
+            )
+        start = time.perf_counter()
+        recording = replay.load(args.input, **bag_options)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxscan replay: {error}", file=sys.stderr)
         return 2
     from jaxscan import simulate
 
-    start = time.perf_counter()
+    no_return = replay.no_return_counts(recording)
+    print(
+        f"jaxscan replay: {args.input}: {recording.n_steps} steps "
+        f"({recording.times[-1] - recording.times[0]:.2f} s), {no_return['readings']} readings, "
+        f"{no_return['total']} no return, ground truth: "
+        f"{'yes' if recording.has_truth else 'no'} ({time.perf_counter() - start:.1f} s)",
+        file=sys.stderr,
+    )
     scenario, gains = config_lib.build(config)
+    info: dict = {}
+    # Progress as in `simulate`: the step bar is a host callback inside the observer's
+    # program, which JAX's persistent cache does not keep; with the cache on, seconds.
+    cached = getattr(args, "compilation_cache", None) is not None
     try:
-        result = replay.replay(
-            recording,
-            gains,
-            observer=scenario.observer,
-            target=scenario.target,
-            symmetry=scenario.symmetry,
-            nominal_size=config.scene.true_size,
-            initial=config.replay.initial,
-            initial_error=scenario.initial_error,
-            save=config.run.save,
-            save_every=config.run.save_every,
-        )
+        with _elapsed_bar("replay", enabled=cached and not args.no_progress):
+            result = replay.replay(
+                recording,
+                gains,
+                observer=scenario.observer,
+                target=scenario.target,
+                symmetry=scenario.symmetry,
+                nominal_size=config.scene.true_size,
+                initial=config.replay.initial,
+                initial_error=scenario.initial_error,
+                save=config.run.save,
+                save_every=config.run.save_every,
+                progress=not (cached or args.no_progress),
+                info=info,
+            )
+            jax_ready(result)
     except ValueError as error:
         print(f"jaxscan replay: {error}", file=sys.stderr)
         return 2
-    jax_ready(result)
     summary = simulate.summary_to_dict(result.summary)
     summary["steps"] = recording.n_steps
     summary["wall_time_s"] = time.perf_counter() - start
     summary["ground_truth"] = recording.has_truth
-    _write_run(Path(args.out), result, summary, f"jaxscan replay {Path(args.input).name}")
-    print(f"replayed {recording.n_steps} steps -> {args.out}", file=sys.stderr)
+    report = replay.final_report(recording, result, info)
+    summary.update(report)
+    figures = _replay_figures(recording, result, report, scenario, Path(args.input).name)
+    # Everything is computed before anything is written; each file is renamed into place.
+    _write_run(out, result, summary, f"jaxscan replay {Path(args.input).name}", figures)
+    final = report["final_estimate"]
+    where = final["frame_id"] or "{F}"
+    position = ", ".join(f"{v:.4f}" for v in final["position_m"])
+    rpy = ", ".join(f"{v:.2f}" for v in final["roll_pitch_yaw_deg"])
+    line = f"target in {where}: position ({position}) m, rpy ({rpy}) deg, "
+    line += f"size {1e3 * final['size_m']:.2f} mm"
+    if recording.has_truth:
+        line += (
+            f"; errors: orientation {summary['final_orientation_error_deg']:.3f} deg, "
+            f"position {1e3 * summary['final_position_error_m']:.3f} mm, "
+            f"size {100 * summary['final_size_error_rel']:+.3f} %"
+        )
+    print(f"{line} (wall {summary['wall_time_s']:.1f} s) -> {out}", file=sys.stderr)
     return 0
+
+
+def _replay_figures(recording, result, report: dict, scenario, name: str) -> dict:
+    """replay's own figures {file name: Figure}: estimate.png (the estimate against time) and
+    last_sweep.png (the last sweep's target points with the estimated target drawn in)."""
+    import numpy as np
+
+    from jaxscan import plotting, replay
+
+    figures = {}
+    frame = report["frames"]["world"]
+    if result.history is not None:
+        figures["estimate.png"] = plotting.plot_estimate(
+            result.history,
+            frame_id=frame,
+            title=f"jaxscan replay {name}: estimate",
+            axes=plotting.estimate_axes(),
+        )
+    final, truth = report["final_estimate"], report["final_truth"]
+    points = replay.last_sweep_points(recording, result, scenario.observer)
+    pose = np.eye(4)
+    pose[:3, :3] = _matrix_of_xyzw(final["orientation_xyzw"])
+    pose[:3, 3] = final["position_m"]
+    truth_pose = None
+    if truth is not None:
+        truth_pose = np.asarray(recording.target_pose[final["step"]])
+    figures["last_sweep.png"] = plotting.plot_last_sweep(
+        points,
+        pose,
+        final["size_m"],
+        scenario.target,
+        frame_id=frame,
+        truth_pose=truth_pose,
+        truth_size=None if truth is None else truth["size_m"],
+        title=f"jaxscan replay {name}: last sweep's {len(points)} target points, estimate at "
+        f"t = {final['time_s']:.2f} s",
+        axes=plotting.sweep_axes(),
+    )
+    return figures
+
+
+def _matrix_of_xyzw(q):
+    import numpy as np
+
+    from jaxscan.lie import quat_to_matrix
+
+    x, y, z, w = q
+    return np.asarray(quat_to_matrix(np.array([w, x, y, z])))
 
 
 def jax_ready(tree) -> None:
@@ -260,13 +351,38 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the observer on a recording (.npz) or a ROS bag",
         description=(
             "Run the observer on a recorded run and write the same outputs as simulate "
-            "(errors against the recording's ground truth where it has one). The config's "
-            "[observer], [gains], [scene] (target, nominal size) and [replay] sections apply."
+            "(errors against the recording's ground truth where it has one), the final pose "
+            "and size in the bag's frames and the no-return counts in summary.json, and the "
+            "figures estimate.png (the estimate against time) and last_sweep.png (the last "
+            "sweep's target points with the estimated target). A bag that cannot be used is "
+            "refused (exit status 2) before anything is written. The config's [observer], "
+            "[gains], [scene] (target, nominal size) and [replay] sections apply."
         ),
     )
     replay.add_argument("--input", required=True, metavar="FILE")
     replay.add_argument("--config", metavar="FILE.toml")
     replay.add_argument("--out", default="out/replay", metavar="DIR")
+    replay.add_argument(
+        "--scan-topic", default="/scan", help="ROS bags: the sensor_msgs/LaserScan topic"
+    )
+    replay.add_argument(
+        "--sensor-pose-topic",
+        default="/sensor_pose",
+        help="ROS bags: the geometry_msgs/PoseStamped topic of the laser frame's pose",
+    )
+    replay.add_argument(
+        "--target-pose-topic",
+        default="/target_pose",
+        help="ROS bags: the PoseStamped topic of the target's true pose, used when present "
+        "('' to ignore it)",
+    )
+    replay.add_argument(
+        "--target-size",
+        type=float,
+        metavar="M",
+        help="ROS bags: the target's true size (m), for the size error",
+    )
+    replay.add_argument("--no-progress", action="store_true", help="no progress bar")
     replay.set_defaults(func=_replay)
 
     fit_noise = commands.add_parser(

@@ -149,6 +149,8 @@ def replay(
     initial_error: sim.InitialError | None = None,
     save: sim.SaveMode = "full",
     save_every: int = 64,
+    progress: bool = False,
+    info: dict | None = None,
 ) -> sim.SimResult:
     """Run the observer on `recording`; returns a SimResult like `simulate`'s.
 
@@ -165,6 +167,10 @@ def replay(
             target size.
         initial: "auto" (fitted to the first sweep's target points, module docstring) or
             "truth" (the recording's first true pose and size perturbed by `initial_error`).
+        progress: a tqdm bar over the steps while the observer runs (`simulate.observe`'s:
+            a host callback in the program, which JAX's persistent cache does not keep).
+        info: a dict to fill with the initial estimate: "initial_method" ("planes",
+            "centroid" or "truth"), "initial_pose" (4, 4) and "initial_size" (m).
     """
     scanner = recording.scanner
     target = cube(1.0) if target is None else target
@@ -188,8 +194,9 @@ def replay(
             raise ValueError("replay: initial = 'truth' needs a recording with a target_pose")
         start = np.asarray(recording.target_pose[0])
         error = sim.InitialError() if initial_error is None else initial_error
+        method, size = "truth", None
     elif initial == "auto":
-        start, size, _ = auto_initial_estimate(recording, observer, nominal_size)
+        start, size, method = auto_initial_estimate(recording, observer, nominal_size)
         error = sim.InitialError(size=size / true_size - 1.0)
     else:
         raise ValueError(f"replay: initial = {initial!r}: allowed 'auto', 'truth'")
@@ -217,4 +224,155 @@ def replay(
         mesh=jnp.full((n,), -1, jnp.int32),
         target_pose=true_pose,
     )
-    return sim.observe(scenario, gains, truth, measured, save=save, save_every=save_every)
+    if info is not None:
+        info.update(initial_method=method, initial_pose=np.asarray(start), initial_size=size)
+    return sim.observe(
+        scenario, gains, truth, measured, save=save, save_every=save_every, progress=progress
+    )
+
+
+# --------------------------------------------------------------------------- what a user sees
+
+
+def no_return_counts(recording: Recording) -> dict[str, int]:
+    """The readings the recording's reader took as no return, by reason (summary.json's
+    "no_return"): "readings" (all readings of the scans), "total" (no returns), "nan",
+    "pos_inf", "neg_inf", "below_range_min", "above_range_max" (`jaxscan.rosbag`'s reasons,
+    each reading under its first), and "missing_revolutions" (revolutions of dropped scans
+    inserted without readings, not counted above).
+
+    A ROS bag's counts are `read_bag`'s (metadata["no_return"]); a `.npz` recording stores
+    no-returns as NaN only, so its counts are the NaN in-view steps ("nan")."""
+    from jaxscan.rosbag import NO_RETURN_REASONS
+
+    counts = recording.metadata.get("no_return")
+    if isinstance(counts, dict):
+        out = {key: int(counts.get(key, 0)) for key in ("readings", "total", *NO_RETURN_REASONS)}
+    else:
+        view = np.asarray(recording.in_view)
+        nan = int(np.count_nonzero(np.isnan(recording.ranges) & view))
+        out = dict.fromkeys(("readings", "total", *NO_RETURN_REASONS), 0)
+        out.update(readings=int(np.count_nonzero(view)), total=nan, nan=nan)
+    out["missing_revolutions"] = int(recording.metadata.get("missing_revolutions", 0) or 0)
+    return out
+
+
+def roll_pitch_yaw(R: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) in rad of a rotation matrix, R = Rz(yaw) Ry(pitch) Rx(roll) (fixed
+    axes x, y, z: tf2's `Matrix3x3::getRPY`, `tf_echo`'s RPY)."""
+    R = np.asarray(R, dtype=np.float64)
+    return np.array(
+        [
+            np.arctan2(R[2, 1], R[2, 2]),
+            np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2])),
+            np.arctan2(R[1, 0], R[0, 0]),
+        ]
+    )
+
+
+def pose_entry(pose: np.ndarray, frame_id: str | None) -> dict:
+    """A pose (4, 4) as a ROS user reads it: position (m), quaternion (x, y, z, w), roll,
+    pitch, yaw (deg, `roll_pitch_yaw`), and the frame it is in."""
+    from jaxscan.rosbag import _matrix_to_quat
+
+    pose = np.asarray(pose, dtype=np.float64)
+    w, x, y, z = _matrix_to_quat(pose[None, :3, :3])[0]
+    return {
+        "frame_id": frame_id,
+        "position_m": [float(v) for v in pose[:3, 3]],
+        "orientation_xyzw": [float(x), float(y), float(z), float(w)],
+        "roll_pitch_yaw_deg": [float(v) for v in np.rad2deg(roll_pitch_yaw(pose[:3, :3]))],
+    }
+
+
+def final_report(recording: Recording, result: sim.SimResult, info: dict | None = None) -> dict:
+    """summary.json's description of the estimate, for a ROS user (see README):
+
+    "frames": "world" (the poses' frame: a bag's sensor pose header.frame_id; null for a
+    `.npz` recording, whose frame is its {F}), "laser" (the scans' header.frame_id), "target"
+    (the estimated body, {B}: the target mesh's frame); "final_estimate": the step, time (s
+    from the first scan; "stamp_ns" the ROS time where known), the pose of {B} in "world" and,
+    as "in_laser_frame", in the laser frame at that step, and "size_m" (the scale of the unit
+    mesh: the cube's edge); "final_truth": the same of the ground truth (null without it),
+    "size_m" null when the recording has no target size; "initial_estimate": how it was made
+    and its pose and size; "no_return": `no_return_counts`."""
+    from jaxscan.lie import quat_to_matrix
+
+    meta = recording.metadata
+    world, laser = meta.get("pose_frame"), meta.get("laser_frame")
+    if result.history is not None:
+        step = int(np.asarray(result.history.steps)[-1])
+        pose = np.asarray(result.history.pose)[-1]
+        size = float(np.asarray(result.history.size)[-1])
+    else:
+        step = int(np.asarray(result.final.step))
+        pose = np.asarray(result.final.estimate.S)
+        size = float(np.asarray(result.final.size))
+    step = min(max(step, 0), recording.n_steps - 1)
+    sensor = np.eye(4)
+    sensor[:3, :3] = np.asarray(quat_to_matrix(np.asarray(recording.sensor_quaternion[step])))
+    sensor[:3, 3] = recording.sensor_position[step]
+    to_laser = np.linalg.inv(sensor)
+    time_s = float(recording.times[step])
+    origin = meta.get("ros_time_origin_ns")
+
+    def describe(target_pose, target_size):
+        entry = pose_entry(target_pose, world)
+        entry["in_laser_frame"] = pose_entry(to_laser @ target_pose, laser)
+        entry["size_m"] = target_size
+        return entry
+
+    estimate = {"step": step, "time_s": time_s}
+    if isinstance(origin, int) and not isinstance(origin, bool):
+        estimate["stamp_ns"] = origin + round(time_s * 1e9)
+    estimate.update(describe(pose, size))
+    truth = None
+    if recording.has_truth:
+        truth = describe(np.asarray(recording.target_pose[step]), recording.target_size)
+    initial = None
+    if info:
+        initial = {"method": info.get("initial_method")}
+        initial.update(pose_entry(info["initial_pose"], world))
+        initial["size_m"] = None if info.get("initial_size") is None else info["initial_size"]
+    return {
+        "frames": {"world": world, "laser": laser, "target": "target"},
+        "final_estimate": estimate,
+        "final_truth": truth,
+        "initial_estimate": initial,
+        "no_return": no_return_counts(recording),
+    }
+
+
+def last_sweep_points(
+    recording: Recording, result: sim.SimResult, observer: obs.ObserverConfig | None = None
+) -> np.ndarray:
+    """The target points (m, 3) in {F} of the last pan sweep (a revolution's where the
+    sensor does not pan): measured ranges along the recording's rays at the steps the run
+    took as the target (`result.is_target`; with save other than "full", `observer.identify`
+    of the ranges with `observer`'s thresholds, the default observer's when None)."""
+    origins, directions, _ = (np.asarray(a) for a in recording_rays(recording))
+    ranges = np.asarray(recording.ranges)
+    if result.is_target is not None:
+        flags = np.asarray(result.is_target)
+    else:
+        observer = default_observer() if observer is None else observer
+        flags = np.asarray(
+            obs.identify(
+                jnp.asarray(ranges),
+                difference_assumption=observer.difference_assumption,
+                range_assumption=observer.range_assumption,
+                delta_max=observer.delta_max,
+                r_max=observer.r_max,
+            )
+        )
+    flags = flags & np.isfinite(ranges)
+    n = recording.n_steps
+    backwards = first_estimate.sweep_window(np.asarray(recording.sensor_quaternion)[::-1], 0)
+    if backwards is None:
+        n_scans = recording.scanner.n_scans
+        start = (n - 1) // n_scans * n_scans
+    else:
+        start = n - backwards.stop
+    chosen = np.zeros(n, bool)
+    chosen[start:] = flags[start:]
+    return origins[chosen] + directions[chosen] * ranges[chosen, None]

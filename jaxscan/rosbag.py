@@ -13,7 +13,14 @@ Conventions (both directions):
   scan angle psi runs the other way, (cos psi, -sin psi, 0), so **psi = -a**. The ROS laser
   frame is {A}: x forward, z up.
 - No return: NaN, +inf, -inf, and values below `range_min` or above `range_max` all read as NaN
-  (REP 117 uses all of these). jaxscan writes NaN.
+  (REP 117 uses all of these; the ROS 1 Hokuyo driver writes NaN for a zero reading and the
+  SCIP error codes 1-19 mm as ranges below `range_min`). `read_bag` counts them by reason in
+  metadata["no_return"]. jaxscan writes NaN; `write_bag(no_return="inf")` writes REP 117's
+  +inf, `no_return="hokuyo"` the Hokuyo driver's NaN and error codes.
+- Intensities: read and checked (none, or one per reading), not used (the observer needs the
+  ranges only); metadata["intensities"] says whether the scans had them.
+- Angles: a scan's `angle_max` must be within 1.5 increments of its last reading's angle
+  `angle_min + (n - 1) angle_increment`, and its n readings must fit in one revolution.
 - The sensor pose topic carries the pose of the laser frame {A} in {F}; the target pose topic
   the pose of {B} in {F}. ROS quaternions are (x, y, z, w); jaxscan's are (w, x, y, z).
 
@@ -65,6 +72,12 @@ _CONSISTENT_FIELDS = (
     "range_max",
 )
 _CONSISTENCY_RTOL = 1e-6
+# A scan's angle_max may lie this many angle increments from its last reading's angle (drivers
+# put it at the last reading or one increment beyond).
+_ANGLE_MAX_TOLERANCE = 1.5
+# The no-return reasons `read_bag` counts (metadata["no_return"]), in the order they are
+# tested: a reading is counted under its first reason.
+NO_RETURN_REASONS = ("nan", "pos_inf", "neg_inf", "below_range_min", "above_range_max")
 # write_bag: a revolution's in-view steps must be evenly spaced in angle (rad) and time
 # (fraction of the time increment) to be one LaserScan.
 _WRITE_ANGLE_TOLERANCE = 1e-6
@@ -187,6 +200,7 @@ def _laser_scan_msg(
     range_min: float,
     range_max: float,
     ranges: Sequence[float],
+    intensities: Sequence[float] = (),
 ):
     """A `sensor_msgs/msg/LaserScan` message object of `typestore` (ROS 1 or ROS 2 store)."""
     return typestore.types[LASER_SCAN](
@@ -199,7 +213,7 @@ def _laser_scan_msg(
         range_min=float(range_min),
         range_max=float(range_max),
         ranges=np.asarray(ranges, dtype=np.float32),
-        intensities=np.zeros(0, dtype=np.float32),
+        intensities=np.asarray(intensities, dtype=np.float32),
     )
 
 
@@ -312,6 +326,7 @@ def _scan_fields(msg) -> tuple:
         float(msg.range_max),
         np.array(msg.ranges, dtype=np.float32),
         str(msg.header.frame_id),
+        len(msg.intensities),
     )
 
 
@@ -364,6 +379,7 @@ def _read_topics(
                     if required:
                         raise _BagContentError(
                             f"{path}: topic {topic!r} not found; topics present: {listing}"
+                            + _candidates(present, msgtype)
                         )
                     continue
                 types = {c.msgtype for c in reader.connections if c.topic == topic}
@@ -386,6 +402,17 @@ def _read_topics(
     return messages, present
 
 
+def _candidates(present: dict[str, str], msgtype: str) -> str:
+    """What to say about the topics of `msgtype` when the one asked for is not there."""
+    same = sorted(topic for topic, kind in present.items() if kind == msgtype)
+    name = "scan_topic (jaxscan replay --scan-topic)"
+    if msgtype == POSE_STAMPED:
+        name = "sensor_pose_topic (jaxscan replay --sensor-pose-topic)"
+    if not same:
+        return f"; the bag has no {msgtype} topic"
+    return f"; {msgtype} topics: {', '.join(same)} (choose one with {name})"
+
+
 @dataclasses.dataclass(frozen=True)
 class _Scans:
     """The LaserScan messages of a topic as arrays (m messages)."""
@@ -394,6 +421,7 @@ class _Scans:
     fields: dict[str, np.ndarray]  # angle_min, ..., range_max: (m,) float64
     ranges: list[np.ndarray]  # m arrays of float32 readings
     frame_id: str
+    intensities: bool = False  # the scans carry intensities (one per reading)
 
 
 def _scan_table(path: Path, topic: str, items: list[tuple]) -> _Scans:
@@ -461,7 +489,47 @@ def _scan_table(path: Path, topic: str, items: list[tuple]) -> _Scans:
                 f"{where}: message {i}: ranges has {len(readings)} readings, message 0 has "
                 f"{count}; only the last scan of a recording may be shorter"
             )
-    return _Scans(stamps_ns=stamps, fields=fields, ranges=ranges, frame_id=items[0][9])
+        n_intensities = items[i][10]
+        if n_intensities not in (0, len(readings)):
+            raise ValueError(
+                f"{where}: message {i}: intensities has {n_intensities} values for "
+                f"{len(readings)} ranges; LaserScan needs none or one per reading"
+            )
+    _check_angles(where, fields, ranges)
+    return _Scans(
+        stamps_ns=stamps,
+        fields=fields,
+        ranges=ranges,
+        frame_id=items[0][9],
+        intensities=any(item[10] for item in items),
+    )
+
+
+def _check_angles(where: str, fields: dict[str, np.ndarray], ranges: list[np.ndarray]) -> None:
+    """angle_max within `_ANGLE_MAX_TOLERANCE` increments of the last reading's angle (for
+    every full-length scan), and the readings within one revolution."""
+    count = len(ranges[0])
+    increment = fields["angle_increment"][0]
+    if (count - 1) * abs(increment) > 2.0 * math.pi * (1.0 + 1e-6):
+        raise ValueError(
+            f"{where}: message 0: {count} readings at angle_increment = {increment:.9g} rad span "
+            f"{math.degrees((count - 1) * abs(increment)):.6g} deg, more than one revolution; "
+            "inconsistent angles"
+        )
+    for i, readings in enumerate(ranges):
+        if len(readings) != count:
+            continue  # the cut-short last scan keeps the full scan's angle_max
+        last = fields["angle_min"][i] + (count - 1) * fields["angle_increment"][i]
+        off = abs(fields["angle_max"][i] - last)
+        # float32 fields: a few ulps of the angles on top of the increments allowed.
+        allowed = _ANGLE_MAX_TOLERANCE * abs(increment) + 1e-5 * (1.0 + abs(last))
+        if off > allowed:
+            raise ValueError(
+                f"{where}: message {i}: angle_max = {fields['angle_max'][i]:.9g} rad, but its "
+                f"{count} readings end at angle_min + {count - 1} x angle_increment = "
+                f"{last:.9g} rad ({off / abs(increment):.3g} increments apart, at most "
+                f"{_ANGLE_MAX_TOLERANCE:g} allowed); inconsistent angles"
+            )
 
 
 def _check_stamps(where: str, stamps: np.ndarray) -> None:
@@ -522,6 +590,7 @@ def _scan_steps(where: str, scans: _Scans, config: ScannerConfig, time_increment
     starts = (scans.stamps_ns - scans.stamps_ns[0]) / _NS
     times, psi, view, ranges = [], [], [], []
     missing = 0
+    counts = dict.fromkeys(NO_RETURN_REASONS, 0)
     for i, readings in enumerate(scans.ranges):
         n_read = len(readings)
         ray_times = starts[i] + np.arange(n_read) * time_increment
@@ -559,6 +628,8 @@ def _scan_steps(where: str, scans: _Scans, config: ScannerConfig, time_increment
         view.append(in_view)
         r = readings.astype(np.float64)
         valid = np.isfinite(r) & (r >= f["range_min"][i]) & (r <= f["range_max"][i])
+        for reason, count_ in _no_return_reasons(r, f["range_min"][i], f["range_max"][i]):
+            counts[reason] += count_
         step_ranges = np.full(n_total, np.nan)
         step_ranges[:n_read] = np.where(valid, r, np.nan)
         ranges.append(step_ranges)
@@ -568,7 +639,19 @@ def _scan_steps(where: str, scans: _Scans, config: ScannerConfig, time_increment
         np.concatenate(view),
         np.concatenate(ranges),
         missing,
+        counts,
     )
+
+
+def _no_return_reasons(readings: np.ndarray, range_min: float, range_max: float):
+    """(reason, count) of the readings that are no return, each under its first reason of
+    `NO_RETURN_REASONS`."""
+    finite = np.isfinite(readings)
+    yield "nan", int(np.count_nonzero(np.isnan(readings)))
+    yield "pos_inf", int(np.count_nonzero(readings == np.inf))
+    yield "neg_inf", int(np.count_nonzero(readings == -np.inf))
+    yield "below_range_min", int(np.count_nonzero(finite & (readings < range_min)))
+    yield "above_range_max", int(np.count_nonzero(finite & (readings > range_max)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -576,6 +659,7 @@ class _Poses:
     stamps_ns: np.ndarray  # (m,) int
     position: np.ndarray  # (m, 3) m
     quaternion: np.ndarray  # (m, 4) unit (w, x, y, z)
+    frame_id: str = ""  # header.frame_id of the first message
 
 
 def _pose_table(path: Path, topic: str, items: list[tuple]) -> _Poses:
@@ -595,7 +679,12 @@ def _pose_table(path: Path, topic: str, items: list[tuple]) -> _Poses:
         i = int(np.argmax(norm < 1e-9))
         raise ValueError(f"{where}: message {i}: pose.orientation is the zero quaternion")
     _check_stamps(where, stamps)
-    return _Poses(stamps_ns=stamps, position=position, quaternion=quaternion / norm[:, None])
+    return _Poses(
+        stamps_ns=stamps,
+        position=position,
+        quaternion=quaternion / norm[:, None],
+        frame_id=items[0][3],
+    )
 
 
 def _interpolate_poses(
@@ -681,14 +770,19 @@ def read_bag(
         pose_outside: "raise" or "clamp", see above.
 
     Returns:
-        The validated Recording (float64), with the bag, topics, frames and time origin in its
-        metadata.
+        The validated Recording (float64), with the bag, topics, frames ("laser_frame": the
+        scans' header.frame_id, "pose_frame": the sensor poses'), time origin and, as
+        "no_return", the messages' readings taken as no return: "readings" (all readings),
+        "total" and one count per reason of `NO_RETURN_REASONS` ("nan", "pos_inf",
+        "neg_inf", "below_range_min", "above_range_max"), in its metadata.
 
     Raises:
         FileNotFoundError: no such path.
         ValueError: naming the file, topic, message and field: unreadable/corrupt bag, missing
             topic (with the topics present), wrong message type, non-monotonic stamps, NaN or
-            zero poses, inconsistent scans, readings outside the pose span.
+            zero poses, inconsistent scans or angles (angle_max off the readings' span, more
+            than a revolution of readings), intensities neither empty nor one per reading,
+            target and sensor poses in different frames, readings outside the pose span.
     """
     path = Path(path)
     if pose_outside not in ("raise", "clamp"):
@@ -705,7 +799,9 @@ def read_bag(
     scans = _scan_table(path, scan_topic, messages[scan_topic])
     where = f"{path}: topic {scan_topic!r}"
     config, time_increment = _scanner_config(where, scans)
-    times, psi, in_view, ranges, missing = _scan_steps(where, scans, config, time_increment)
+    times, psi, in_view, ranges, missing, no_return = _scan_steps(
+        where, scans, config, time_increment
+    )
     origin = int(scans.stamps_ns[0])
 
     sensor = _pose_table(path, sensor_pose_topic, messages[sensor_pose_topic])
@@ -717,6 +813,12 @@ def read_bag(
     has_target = target_pose_topic is not None and bool(messages.get(target_pose_topic))
     if has_target:
         target = _pose_table(path, target_pose_topic, messages[target_pose_topic])
+        if target.frame_id != sensor.frame_id:
+            raise ValueError(
+                f"{path}: topic {target_pose_topic!r}: header.frame_id {target.frame_id!r} "
+                f"differs from topic {sensor_pose_topic!r}'s {sensor.frame_id!r}; the target's "
+                "and the sensor's poses must be in one frame (no tf is read)"
+            )
         t_position, t_quaternion = _interpolate_poses(
             f"{path}: topic {target_pose_topic!r}", target, origin, times, in_view, pose_outside
         )
@@ -732,9 +834,17 @@ def read_bag(
         "sensor_pose_topic": sensor_pose_topic,
         "target_pose_topic": target_pose_topic if has_target else None,
         "laser_frame": scans.frame_id,
+        "pose_frame": sensor.frame_id,
         "ros_time_origin_ns": origin,
         "n_scan_messages": len(scans.ranges),
         "missing_revolutions": missing,
+        # Readings of the messages taken as no return, by reason (module docstring).
+        "no_return": {
+            "readings": int(sum(len(r) for r in scans.ranges)),
+            "total": int(sum(no_return.values())),
+            **no_return,
+        },
+        "intensities": scans.intensities,
         "pan": "unknown: scanner.pan_half_angle and sweep_time are placeholders",
     }
     try:
@@ -852,6 +962,32 @@ def _stamps_ns(recording: Recording) -> np.ndarray:
     return stamps
 
 
+# The Hokuyo SCIP error codes are the distances 1-19 mm (0: no echo, a zero reading).
+_HOKUYO_ERROR_CODES = 20
+
+
+def _encode_no_returns(recording: Recording, no_return: str) -> np.ndarray:
+    """The ranges to write, the no-returns (NaN) encoded as `write_bag`'s `no_return`."""
+    ranges = np.array(recording.ranges, dtype=np.float64)
+    missing = np.isnan(ranges) & recording.in_view
+    if no_return == "nan":
+        return ranges
+    if no_return == "inf":
+        ranges[missing] = np.inf
+        return ranges
+    if no_return == "hokuyo":
+        top = (_HOKUYO_ERROR_CODES - 1) * 1e-3
+        if not recording.scanner.r_min > top:
+            raise ValueError(
+                f"write_bag: no_return='hokuyo' writes error codes up to {top * 1e3:.0f} mm "
+                f"below range_min, but the scanner's r_min is {recording.scanner.r_min} m"
+            )
+        codes = np.arange(np.count_nonzero(missing)) % _HOKUYO_ERROR_CODES
+        ranges[missing] = np.where(codes == 0, np.nan, codes * 1e-3)
+        return ranges
+    raise ValueError(f"write_bag: no_return must be 'nan', 'inf' or 'hokuyo', got {no_return!r}")
+
+
 def write_bag(
     path: str | Path,
     recording: Recording,
@@ -862,6 +998,7 @@ def write_bag(
     target_pose_topic: str = "/target_pose",
     laser_frame: str = "laser",
     world_frame: str = "world",
+    no_return: Literal["nan", "inf", "hokuyo"] = "nan",
 ) -> Path:
     """Write a recording as a ROS bag: LaserScan per revolution, PoseStamped per step.
 
@@ -890,6 +1027,11 @@ def write_bag(
         scan_topic, sensor_pose_topic, target_pose_topic: topic names.
         laser_frame: frame_id of the scans ({A}).
         world_frame: frame_id of the poses ({F}).
+        no_return: how the recording's no-returns (NaN ranges) are written: "nan"; "inf"
+            (+inf, REP 117's ROS 2 convention); "hokuyo" (the ROS 1 Hokuyo driver's: the j-th
+            no-return of the recording, in step order, becomes the SCIP error code j mod 20 in
+            mm, a range below `range_min`, where the code 0, a zero reading, is NaN; needs
+            r_min > 19 mm). All read back as NaN.
 
     Returns:
         The path written.
@@ -909,6 +1051,7 @@ def write_bag(
     plan = _scan_plan(recording)
     stamps = _stamps_ns(recording)
     config = recording.scanner
+    ranges = _encode_no_returns(recording, no_return)
     sign = 1.0 if plan.angle_increment > 0 else -1.0
     psi = recording.scan_angle.astype(np.float64)
 
@@ -930,7 +1073,7 @@ def write_bag(
                 scan_time=1.0 / config.rev_per_s,
                 range_min=config.r_min,
                 range_max=config.r_max,
-                ranges=recording.ranges[start : start + count],
+                ranges=ranges[start : start + count],
             )
 
         return (int(stamps[start]), 2, i, scan_topic, build)

@@ -13,6 +13,14 @@ from jaxscan.observer import Gains
 pytestmark = pytest.mark.xdist_group("replay")
 
 GAINS = Gains(R=0.01, s=0.003, p=0.0003)
+# `jaxscan replay --config`: the thesis observer, the gains and the initial estimate of the
+# replays below, so that the command runs their compiled program (the default robust one is
+# 20-45 s).
+THESIS_CONFIG = (
+    "[observer]\nvariant = 'thesis'\nbias_compensation = false\n"
+    "[gains]\nR = 0.01\nomega = 0.0\nalpha = 0.0\np = 0.0003\nv = 0.0\na = 0.0\n"
+    "s = 0.003\n[replay]\ninitial = 'truth'\n"
+)
 
 
 @pytest.fixture(scope="module")
@@ -123,14 +131,20 @@ def test_replay_command_writes_outputs(direct, tmp_path):
     # --config: the thesis observer, the gains and the initial estimate of the replays above,
     # so that the command runs their compiled program (the default robust one is 20-45 s).
     config = tmp_path / "replay.toml"
-    config.write_text(
-        "[observer]\nvariant = 'thesis'\nbias_compensation = false\n"
-        "[gains]\nR = 0.01\nomega = 0.0\nalpha = 0.0\np = 0.0003\nv = 0.0\na = 0.0\n"
-        "s = 0.003\n[replay]\ninitial = 'truth'\n"
-    )
+    config.write_text(THESIS_CONFIG)
     argv = ["replay", "--input", str(tmp_path / "run.npz"), "--out", str(out)]
     assert cli.main([*argv, "--config", str(config)]) == 0
-    assert (out / "summary.json").exists() and (out / "errors.png").exists()
+    for name in ("summary.json", "errors.png", "estimate.png", "last_sweep.png"):
+        assert (out / name).exists(), name
+    # A .npz recording: no frame ids; its no-returns are its NaN in-view steps.
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == {"world": None, "laser": None, "target": "target"}
+    nan = int(np.count_nonzero(np.isnan(recording.ranges) & recording.in_view))
+    assert summary["no_return"]["nan"] == summary["no_return"]["total"] == nan
+    assert summary["no_return"]["readings"] == int(recording.in_view.sum())
+    assert summary["final_estimate"]["frame_id"] is None
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     assert cli.main(["replay", "--input", str(bad), "--out", str(tmp_path / "x")]) == 2
@@ -156,3 +170,159 @@ def test_replay_of_a_ros_bag_is_close_to_the_direct_run(direct, tmp_path):
         np.rad2deg(result.summary.final_orientation_error),
         atol=0.05,
     )
+
+
+def _with_dropouts(recording, every=50):
+    """The recording with every `every`-th in-view range a no-return (the default scene's
+    background returns every ray, so the simulated recording has none)."""
+    ranges = np.array(recording.ranges)
+    ranges[np.flatnonzero(recording.in_view)[::every]] = np.nan
+    return dataclasses.replace(recording, ranges=ranges)
+
+
+def test_ros1_and_ros2_encodings_give_the_same_estimate(direct, tmp_path):
+    # The same scans as a ROS 1 bag with the Hokuyo driver's conventions (NaN for a zero
+    # reading, SCIP error codes 1-19 mm below range_min) and as a ROS 2 mcap bag with REP 117's
+    # +inf: one recording, so one estimate, counted under different no-return reasons.
+    from jaxscan import rosbag
+
+    scenario, _, recording = direct
+    recording = _with_dropouts(recording)
+    ros1 = rosbag.write_bag(tmp_path / "run.bag", recording, format="ros1", no_return="hokuyo")
+    ros2 = rosbag.write_bag(tmp_path / "run", recording, format="ros2-mcap", no_return="inf")
+    a = replay.load(ros1, target_size=0.1)
+    b = replay.load(ros2, target_size=0.1)
+    np.testing.assert_array_equal(a.ranges, b.ranges)
+    np.testing.assert_array_equal(a.times, b.times)
+    counts_a, counts_b = replay.no_return_counts(a), replay.no_return_counts(b)
+    total = counts_a["total"]
+    assert total == counts_b["total"] == counts_b["pos_inf"] > 100
+    assert counts_a["below_range_min"] > 0 and counts_a["nan"] > 0 and counts_a["pos_inf"] == 0
+    assert counts_a["nan"] + counts_a["below_range_min"] == total
+    # The auto first estimate and the observer's run (the direct run's, on the bag's steps).
+    observer = replay.default_observer()
+    pose_a, size_a, _ = replay.auto_initial_estimate(a, observer, 0.1)
+    pose_b, size_b, _ = replay.auto_initial_estimate(b, observer, 0.1)
+    np.testing.assert_allclose(pose_a, pose_b, rtol=0, atol=1e-12)
+    assert size_a == pytest.approx(size_b, rel=1e-12)
+    ra, rb = _replay_as_direct(a, scenario), _replay_as_direct(b, scenario)
+    np.testing.assert_allclose(ra.history.pose, rb.history.pose, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ra.history.size, rb.history.size, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(ra.is_target, rb.is_target)
+
+
+def test_replay_command_reports_the_pose_in_the_bags_frames(direct, tmp_path, capsys):
+    import json
+
+    from jaxscan import lie, rosbag
+
+    _, _, recording = direct
+    bag = rosbag.write_bag(tmp_path / "run.bag", _with_dropouts(recording), no_return="hokuyo")
+    out = tmp_path / "replayed"
+    config = tmp_path / "replay.toml"
+    config.write_text(THESIS_CONFIG)
+    argv = ["replay", "--input", str(bag), "--out", str(out), "--config", str(config)]
+    # Without the compilation cache the command runs the program compiled for the replays of
+    # the bag above in this process (the executable store would load its own: about 7 s).
+    argv += ["--target-size", "0.1", "--no-progress", "--no-compilation-cache"]
+    assert cli.main(argv) == 0
+    for name in ("summary.json", "result.npz", "errors.png", "estimate.png", "last_sweep.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == {"world": "world", "laser": "laser", "target": "target"}
+    final, truth = summary["final_estimate"], summary["final_truth"]
+    loaded = replay.load(bag, target_size=0.1)
+    assert final["step"] == loaded.n_steps - 1
+    assert final["stamp_ns"] == round(final["time_s"] * 1e9)  # the bag's stamps start at 0
+    assert truth["size_m"] == 0.1
+    assert final["size_m"] == pytest.approx(0.1 * (1 + summary["final_size_error_rel"]))
+    distance = np.linalg.norm(np.subtract(final["position_m"], truth["position_m"]))
+    assert distance == pytest.approx(summary["final_position_error_m"], rel=1e-6)
+    # Quaternion (x, y, z, w) and roll/pitch/yaw (R = Rz Ry Rx) are one rotation.
+    for entry in (final, truth, final["in_laser_frame"]):
+        x, y, z, w = entry["orientation_xyzw"]
+        R = np.asarray(lie.quat_to_matrix(np.array([w, x, y, z])))
+        np.testing.assert_allclose(
+            R, _rpy_matrix(*np.deg2rad(entry["roll_pitch_yaw_deg"])), atol=1e-9
+        )
+    # In the laser frame: the same distance from the sensor.
+    laser = final["in_laser_frame"]
+    assert laser["frame_id"] == "laser"
+    sensor = loaded.sensor_position[final["step"]]
+    assert np.linalg.norm(laser["position_m"]) == pytest.approx(
+        np.linalg.norm(np.subtract(final["position_m"], sensor)), rel=1e-9
+    )
+    assert summary["initial_estimate"]["method"] == "truth"
+    assert summary["no_return"] == {**loaded.metadata["no_return"], "missing_revolutions": 0}
+    assert summary["no_return"]["below_range_min"] > 0
+    err = capsys.readouterr().err
+    assert "no return" in err and "target in world: position (" in err
+    assert "errors: orientation" in err
+
+
+def _rpy_matrix(roll, pitch, yaw):
+    c, s = np.cos, np.sin
+    rx = np.array([[1, 0, 0], [0, c(roll), -s(roll)], [0, s(roll), c(roll)]])
+    ry = np.array([[c(pitch), 0, s(pitch)], [0, 1, 0], [-s(pitch), 0, c(pitch)]])
+    rz = np.array([[c(yaw), -s(yaw), 0], [s(yaw), c(yaw), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def test_roll_pitch_yaw_inverts_the_fixed_axes_rotation():
+    for angles in ([0.1, -0.4, 2.5], [-3.0, 1.2, -0.2], [0.0, 0.0, 0.0]):
+        np.testing.assert_allclose(replay.roll_pitch_yaw(_rpy_matrix(*angles)), angles, atol=1e-12)
+
+
+# The bad bags of `jaxscan replay`: (bag content, extra arguments, what the message names).
+def _bad_bag(tmp_path, case):
+    from tests import test_rosbag as tb
+
+    path = tmp_path / "bad.bag"
+    good = tb.good_scans()
+    if case == "truncated":
+        tb.write_raw(path, "ros1", scans=good, poses=tb.SPAN)
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif case == "no LaserScan topic":
+        tb.write_raw(path, "ros1", poses=tb.SPAN)
+    elif case == "topic not there":
+        tb.write_raw(path, "ros1", scans=good, poses=tb.SPAN)
+    elif case == "inconsistent angle_increment":
+        good[1]["angle_increment"] = 0.3
+        tb.write_raw(path, "ros1", scans=good, poses=tb.SPAN)
+    elif case == "angle_max off the readings":
+        for fields in good:
+            fields["angle_max"] = 3.0
+        tb.write_raw(path, "ros1", scans=good, poses=tb.SPAN)
+    return path
+
+
+BAD_BAG_CASES = {
+    "truncated": ([], ["bad.bag", "cannot read ROS bag (corrupt or truncated?)"]),
+    "no LaserScan topic": ([], ["'/scan' not found", "no sensor_msgs/msg/LaserScan topic"]),
+    "topic not there": (
+        ["--scan-topic", "/nope"],
+        ["'/nope' not found", "sensor_msgs/msg/LaserScan topics: /scan", "--scan-topic"],
+    ),
+    "inconsistent angle_increment": ([], ["'/scan'", "message 1", "angle_increment = 0.3"]),
+    "angle_max off the readings": ([], ["'/scan'", "message 0", "angle_max = 3", "angles"]),
+}
+
+
+@pytest.mark.parametrize("case", BAD_BAG_CASES, ids=list(BAD_BAG_CASES))
+def test_replay_command_refuses_a_bad_bag_and_writes_nothing(tmp_path, case, capsys):
+    extra, needles = BAD_BAG_CASES[case]
+    bag = _bad_bag(tmp_path, case)
+    out, kept = tmp_path / "new", tmp_path / "kept"
+    kept.mkdir()
+    (kept / "summary.json").write_text("{}")
+    for target in (out, kept):
+        argv = ["replay", "--input", str(bag), "--out", str(target), *extra]
+        assert cli.main([*argv, "--no-compilation-cache"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("jaxscan replay: ") and "Traceback" not in err
+        for needle in needles:
+            assert needle in err, err
+    assert not out.exists()
+    assert [p.name for p in kept.iterdir()] == ["summary.json"]
+    assert (kept / "summary.json").read_text() == "{}"

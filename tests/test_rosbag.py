@@ -137,7 +137,8 @@ def pose(stamp_ns, position=(0.0, 0.0, 0.0), quaternion=(1.0, 0.0, 0.0, 0.0)):
 def write_raw(path, fmt, *, scans=(), poses=None):
     """A bag from message fields; bag timestamps follow list order, header stamps as given.
 
-    scans: LaserScan fields (a list for "/scan", or {topic: list}); poses: {topic: list}.
+    scans: LaserScan fields (a list for "/scan", or {topic: list}); poses: {topic: list} of
+    `pose` tuples, a fourth item the header.frame_id (default "world").
     """
     poses = poses or {}
     scans = scans if isinstance(scans, dict) else {"/scan": scans}
@@ -151,12 +152,12 @@ def write_raw(path, fmt, *, scans=(), poses=None):
                 writer.write(topic, clock, msg)
                 clock += 1
         for topic, items in poses.items():
-            for stamp_ns, position, quaternion in items:
+            for stamp_ns, position, quaternion, *frame in items:
                 msg = rosbag._pose_msg(
                     writer.typestore,
                     writer.ros1,
                     stamp_ns=stamp_ns,
-                    frame_id="world",
+                    frame_id=frame[0] if frame else "world",
                     seq=clock,
                     position=position,
                     quaternion_wxyz=quaternion,
@@ -188,6 +189,18 @@ def test_no_return_conventions_angles_and_timing(tmp_path, fmt):
         rec.times[readings], k * np.float64(np.float32(1e-3)), rtol=0, atol=1e-12
     )
     assert rec.metadata["ros_time_origin_ns"] == T0
+    # Each no-return counted under its reason (range_min 0.05, range_max 4.0: both included).
+    assert rec.metadata["no_return"] == {
+        "readings": 9,
+        "total": 5,
+        "nan": 1,
+        "pos_inf": 1,
+        "neg_inf": 1,
+        "below_range_min": 1,
+        "above_range_max": 1,
+    }
+    assert rec.metadata["laser_frame"] == "laser" and rec.metadata["pose_frame"] == "world"
+    assert rec.metadata["intensities"] is False
     config = rec.scanner
     assert config.n_scans == round(2 * math.pi / 0.25) == 25
     assert config.in_view_per_rev == len(ranges)
@@ -431,6 +444,29 @@ BAD_BAGS = {
         dict(scans=[scan(T0, np.ones(1))], poses=SPAN),
         ["'/scan'", "ranges", "at least 2"],
     ),
+    "angle_max off the readings": (
+        dict(scans=[scan(T0, np.ones(9), angle_max=-1.0 + 12 * 0.25)], poses=SPAN),
+        ["'/scan'", "message 0", "angle_max = 2", "angle_min + 8 x angle_increment", "angles"],
+    ),
+    "angle_max backwards": (
+        dict(scans=[scan(T0, np.ones(9), angle_max=-3.0)], poses=SPAN),
+        ["'/scan'", "message 0", "angle_max = -3", "inconsistent angles"],
+    ),
+    "more than a revolution": (
+        dict(scans=[scan(T0, np.ones(9), angle_increment=1.0)], poses=SPAN),
+        ["'/scan'", "message 0", "9 readings", "more than one revolution"],
+    ),
+    "intensities": (
+        dict(scans=[scan(T0, np.ones(9), intensities=np.ones(8))], poses=SPAN),
+        ["'/scan'", "message 0", "intensities has 8 values for 9 ranges"],
+    ),
+    "target pose frame": (
+        dict(
+            scans=good_scans(),
+            poses={**SPAN, "/target_pose": [(0, (0, 0, 0), (1, 0, 0, 0), "map")]},
+        ),
+        ["'/target_pose'", "'map'", "'/sensor_pose'", "'world'", "one frame"],
+    ),
 }
 
 
@@ -501,3 +537,87 @@ def test_write_replaces_an_existing_bag(tmp_path):
         rosbag.write_bag(path, recording, format=fmt)
         assert rosbag.read_bag(path).n_steps == 5 * CONFIG.n_scans
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "run.bag"]
+
+
+def test_intensities_are_read_and_do_not_change_the_recording(tmp_path):
+    # One intensity per reading (as a UTM-30LX driver publishes them) or none: same ranges,
+    # times and angles; only metadata["intensities"] differs.
+    ranges = [1.0, 2.0, np.nan, 3.0, np.inf, 1.5, 0.01, 2.5, 3.5]
+    plain = write_raw(tmp_path / "plain.bag", "ros1", scans=[scan(T0, ranges)], poses=SPAN)
+    bright = write_raw(
+        tmp_path / "bright.bag",
+        "ros1",
+        scans=[scan(T0, ranges, intensities=np.arange(9.0) * 100)],
+        poses=SPAN,
+    )
+    a, b = rosbag.read_bag(plain), rosbag.read_bag(bright)
+    assert a.metadata["intensities"] is False and b.metadata["intensities"] is True
+    for name in ("times", "ranges", "scan_angle", "in_view", "sensor_position"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.metadata["no_return"] == b.metadata["no_return"]
+
+
+def _raw_ranges(path):
+    messages, _ = rosbag._read_topics(path, {"/scan": (rosbag.LASER_SCAN, True)})
+    return np.concatenate([item[8] for item in messages["/scan"]])
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_no_return_encodings_read_back_the_same(tmp_path, fmt):
+    # write_bag's no_return: NaN, REP 117's +inf, the Hokuyo driver's NaN and SCIP error codes
+    # below range_min (r_min 20 mm): the same recording when read, counted by reason.
+    recording = simulated()
+    missing = int(np.count_nonzero(np.isnan(recording.ranges) & recording.in_view))
+    assert missing == 3
+    backs, raws = {}, {}
+    for encoding in ("nan", "inf", "hokuyo"):
+        path = bag_path(tmp_path, fmt, encoding)
+        rosbag.write_bag(path, recording, format=fmt, no_return=encoding)
+        raws[encoding] = _raw_ranges(path)
+        backs[encoding] = rosbag.read_bag(path, target_size=0.1)
+    nan_written = np.isnan(raws["nan"])
+    assert np.count_nonzero(nan_written) == missing
+    assert np.all(raws["inf"][nan_written] == np.inf) and not np.isnan(raws["inf"]).any()
+    # The j-th no-return gets the code j mod 20 mm; the code 0 is NaN.
+    np.testing.assert_array_equal(raws["hokuyo"][nan_written], np.float32([np.nan, 1e-3, 2e-3]))
+    for back in backs.values():
+        for name in ("times", "ranges", "scan_angle", "in_view", "target_pose"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(backs["nan"], name))
+        counts = back.metadata["no_return"]
+        assert counts["readings"] == int(recording.in_view.sum()) and counts["total"] == missing
+    assert backs["nan"].metadata["no_return"]["nan"] == 3
+    assert backs["inf"].metadata["no_return"]["pos_inf"] == 3
+    hokuyo = backs["hokuyo"].metadata["no_return"]
+    assert hokuyo["nan"] == 1 and hokuyo["below_range_min"] == 2
+
+
+def test_hokuyo_encoding_needs_room_below_range_min(tmp_path):
+    recording = simulated()
+    low = io.Recording(
+        **{**vars(recording), "scanner": scanner.hokuyo_urg04lx(r_min=0.01, n_scans=32)}
+    )
+    with pytest.raises(ValueError, match="no_return='hokuyo'.*r_min"):
+        rosbag.write_bag(tmp_path / "x.bag", low, no_return="hokuyo")
+    with pytest.raises(ValueError, match="no_return must be"):
+        rosbag.write_bag(tmp_path / "x.bag", recording, no_return="zero")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_range_limits_and_time_increment_are_the_scans(tmp_path):
+    # range_min/range_max bound what is a return (inclusive) and become r_min/r_max;
+    # time_increment spaces the readings, and their poses are interpolated at those times.
+    ranges = [0.29, 0.3, 1.0, 2.0, 2.01]
+    fields = dict(range_min=0.3, range_max=2.0, time_increment=0.01, angle_increment=0.1)
+    moving = {"/sensor_pose": [pose(0), pose(NS, (1.0, 0.0, 0.0))]}
+    path = write_raw(tmp_path / "r.bag", "ros1", scans=[scan(T0, ranges, **fields)], poses=moving)
+    rec = rosbag.read_bag(path)
+    f32 = np.float32(ranges).astype(np.float64)
+    np.testing.assert_array_equal(rec.ranges[:5], [np.nan, f32[1], f32[2], f32[3], np.nan])
+    assert rec.metadata["no_return"]["below_range_min"] == 1
+    assert rec.metadata["no_return"]["above_range_max"] == 1
+    assert math.isclose(rec.scanner.r_min, 0.3, rel_tol=1e-7)
+    assert math.isclose(rec.scanner.r_max, 2.0, rel_tol=1e-7)
+    t = np.arange(5) * np.float64(np.float32(0.01))
+    np.testing.assert_allclose(rec.times[:5], t, rtol=0, atol=1e-12)
+    # The sensor moves 1 m/s along x from stamp 0: at reading k it is at 0.1 + k 0.01 m.
+    np.testing.assert_allclose(rec.sensor_position[:5, 0], 0.1 + t, atol=1e-9)
