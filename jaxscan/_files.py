@@ -50,13 +50,20 @@ def write_npz(path: str | Path, **arrays: Any) -> Path:
     return write_bytes(path, buffer.getvalue())
 
 
-def write_figure(path: str | Path, figure) -> Path:
-    """Save a matplotlib figure atomically and close it (in pyplot, if pyplot made it)."""
+def figure_bytes(figure, format: str = "png") -> bytes:
+    """A matplotlib figure rendered as a file's bytes (dpi 120), and closed (in pyplot, if
+    pyplot made it): render every figure first, then write, so that a failure to draw one
+    writes nothing."""
     buffer = io.BytesIO()
-    figure.savefig(buffer, format=Path(path).suffix.lstrip(".") or "png", dpi=120)
+    figure.savefig(buffer, format=format, dpi=120)
     # A figure made without pyplot (`plotting.error_axes`) has nothing to close; importing
     # pyplot only to close nothing costs about 0.4 s of a command's start.
     pyplot = sys.modules.get("matplotlib.pyplot")
     if pyplot is not None:
         pyplot.close(figure)
-    return write_bytes(path, buffer.getvalue())
+    return buffer.getvalue()
+
+
+def write_figure(path: str | Path, figure) -> Path:
+    """Save a matplotlib figure atomically and close it (in pyplot, if pyplot made it)."""
+    return write_bytes(path, figure_bytes(figure, Path(path).suffix.lstrip(".") or "png"))

@@ -129,7 +129,7 @@ def _elapsed_bar(label: str, enabled: bool, interval_s: float = 0.5):
 
 def _write_run(out: Path, result, summary: dict, title: str, figures: dict | None = None) -> None:
     """summary.json, result.npz (histories), errors.png and `figures` ({file name: Figure}),
-    each written atomically."""
+    each written atomically; the figures are rendered before the folder is made."""
     import numpy as np
 
     from jaxscan import _files, plotting
@@ -144,13 +144,13 @@ def _write_run(out: Path, result, summary: dict, title: str, figures: dict | Non
             arrays["measured"] = np.asarray(result.measured)
             arrays["is_target"] = np.asarray(result.is_target)
         figure = plotting.plot_errors(history, title=title, axes=plotting.error_axes())
+    figures = {**({} if figure is None else {"errors.png": figure}), **(figures or {})}
+    rendered = {name: _files.figure_bytes(f) for name, f in figures.items()}
     out.mkdir(parents=True, exist_ok=True)
     if arrays:
         _files.write_npz(out / "result.npz", **arrays)
-    if figure is not None:
-        plotting.save_figure(figure, out / "errors.png")
-    for name, extra in (figures or {}).items():
-        plotting.save_figure(extra, out / name)
+    for name, data in rendered.items():
+        _files.write_bytes(out / name, data)
     _files.write_json(out / "summary.json", summary)
 
 
