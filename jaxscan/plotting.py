@@ -223,6 +223,8 @@ def plot_last_sweep(
 
 
 def _sweep_axes_on(figure):
+    # Room between the panels for the 3D view's z label, which constrained layout ignores.
+    figure.get_layout_engine().set(w_pad=0.25)
     return [
         figure.add_subplot(1, 3, 1, projection="3d"),
         figure.add_subplot(1, 3, 2),
