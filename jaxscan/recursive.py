@@ -19,11 +19,15 @@ region): the trust region took the default scene from 7 of 16 seeds with excursi
 (0.020 s) were better on the noisy scene but left 3 of 16 fast-pan runs at 19-39 deg. Twist
 paths off (with omega = v = 0.02 the noisy plane rates made it wander by up to 38 deg even
 without the walk), the walk weighting (`walk_step`), a wider misfit gate (0.05 rad / 5 mm)
-averaged over 0.1 s and a 5-s time constant. Not there yet: issue 9's comparison cases (1-3
-faces, from 20 deg, 2 cm, +30 %, 3 s; benchmarks/bench_recursive.py) with the twist paths
-off cannot follow a rotating target, so moving targets need the twist paths back with rates
-that noise does not move. Without noise (fast pan), with the twist paths on, it tracks a
-cube rotating at 10 deg/s or translating at 5 mm/s (tests).
+averaged over 0.1 s and a 5-s time constant. Moving targets: with the twist paths off it
+lags a cube rotating at 10 deg/s by 8.8-10.4 deg and one translating at 5 mm/s by 5.3-5.5 mm
+(issue 9's comparison cases: 3 faces, noise, from 20 deg / 2 cm / +30 %, 3 s, 4 noise keys);
+with them on at `TWIST_GAIN`, 0.52-0.84 deg and 0.63-0.99 mm (1 face: 0.7-1.7 deg
+rotating, 2.2-4.4 deg and 6.5-10 mm translating; see `TWIST_GAIN`). They stay off by
+default: on the default scene (walk on) they cost accuracy (final median 1.10 deg at
+TWIST_GAIN against 0.27 off, every seed above 1 deg after 2 s). Without noise (fast pan),
+with the twist paths on, it tracks a cube rotating at 10 deg/s or translating at 5 mm/s
+(tests).
 
 The robust variant (`jaxscan.robust`) re-fits a window of recent rays at every update, so an
 update costs O(window). Everything its least squares reads from the window is a weighted sum
@@ -73,16 +77,27 @@ once, so an update costs O(new rays):
   The robust variant instead re-maps each window point with the *current* twist; a twist
   correction (omega_e, v_e) applied now moves a point of age tau (< 0) by
   -tau (omega_e x q + v_e) (first order), which is what the plane rates measure. The sums
-  follow in closed form to first order (`twist_transform`): the age-0 and age-1 moments
-  take the next moment's share; the age^2 moments, which would need age^3 ones, are left as
-  they are (they only scale the rate fit; a second-order effect). Without this transform
-  the plane rates would report a twist error already corrected until it is forgotten, and
-  the twist paths would overshoot. A wrench correction's effect on past points (order
-  tau^2) is neglected likewise.
+  follow in closed form to first order (`twist_transform`): each age-k moment takes the
+  next one's share, so the sums keep age^3 moments too (`FACE_AGE_POWERS`), only so that the
+  age^2 ones the rate fit reads follow (the age^3 ones, which would need age^4 ones, stay).
+  Measured with the twist paths on (issue 9's cases, 0.002, 4 noise keys): keeping only up
+  to age^2, as at first, left the age^2 sums off after each twist correction, and 3 faces
+  translating ended 32 deg off on one key, 3 faces stationary 7.5 deg (0.86 and 0.54 deg
+  with the age^3 sums). Without this transform the plane rates would report a twist error
+  already corrected until it is forgotten, and the twist paths would overshoot. A wrench
+  correction's effect on past points (order tau^2) is neglected likewise.
 - **The same least squares as robust**, from the sums: plane normals and offsets
   (`face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
   rates (`face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
   gains and size floor (`robust.correct`), with the same gains R, omega, alpha, p, v, a, s.
+  One difference: each face's plane rates are weighted by their information with the
+  plane's tilt and offset marginalised out (`FaceRates.information`), where robust weighs
+  each face by its weight, time variance and spread as if those were uncorrelated. Within
+  one pan sweep a point's age goes with its place on the face, so a tilt reads as an offset
+  rate and the uncorrelated weights overstate the rates (tests: about 60 times for a face
+  seen in one sweep). Measured (default scene, twist paths at 0.002, 8 keys): from the exact
+  estimate without the walk the largest error after 2 s fell from 46.8 to 4.3 deg; with the
+  walk from 20 deg, final median 1.25 -> 1.05 deg; issue 9's moving cases unchanged.
 - **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
   ones after each but its last active ray (known by the next one's step), and the one after
   the previous block's last ray (carried as pending), in {B} at their rays' steps
@@ -91,6 +106,8 @@ once, so an update costs O(new rays):
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -195,12 +212,18 @@ class RecursiveOptions(robust.RobustOptions):
             )
 
 
-TWIST_GAIN = 0.002
-"""The value of a twist path (omega, v) that a case turns on (they are off by default):
-measured on issue 9's comparison cases (noise, 3 s, from 20 deg / 2 cm / +30 %, default
-options, one noise seed each, so a guide rather than a tuned value), 3 faces rotating at
-10 deg/s: 8.3 deg with the twist paths off, 0.94 deg at 0.002, 1.03 deg at 0.02; 1 face
-rotating: 2.5 deg at 0.002, 38 deg at 0.02."""
+TWIST_GAIN = 0.004
+"""The value of a twist path (omega, v) that a case turns on (they are off by default).
+Measured on issue 9's comparison cases (noise, no walk, 3 s, from 20 deg / 2 cm / +30 %,
+default options, 4 noise keys each; final errors) at omega = v = 0.001 / 0.002 / 0.004 /
+0.008 / 0.016:
+3 faces rotating 10 deg/s: 2.0-2.2 / 0.8-1.2 / 0.5-0.8 / 0.3-0.8 / 0.2-0.8 deg;
+3 faces translating 5 mm/s: 2.2-2.8 / 1.7-2.6 / 0.6-1.0 / 0.2-1.4 / 0.5-1.7 mm;
+3 faces stationary: 1.3-2.0 / 0.3-0.6 / 0.2-0.8 / 0.5-0.7 / 0.4-1.4 deg;
+2 faces rotating: 1.0-2.0 / 0.3-0.9 / 0.2-0.5 / 0.1-0.7 / 0.3-1.0 deg;
+1 face stationary: 0.7-2.5 / 1.0-3.1 / 1.3-4.6 / 1.6-6.9 / 2.6-11 deg.
+(Twist paths off: 3 faces rotating 8.8-10.4 deg, translating 5.3-5.5 mm.) 0.004 is the
+smallest value near the best for 2-3 moving faces; one face alone is poor at every value."""
 
 
 def default_gains() -> obs.Gains:
@@ -329,6 +352,11 @@ def _apply(matrix, vector):
     return jnp.sum(matrix * vector[..., None, :], axis=-1)
 
 
+FACE_AGE_POWERS = 4
+"""Age powers k = 0 .. 3 of the face sums: the rate fit reads k <= 2; k = 3 keeps the k = 2
+sums exact to first order under a twist correction (`twist_transform`)."""
+
+
 class FaceMoments(eqx.Module):
     """Forgetting-weighted sums over each face's body-frame points, by power k = 0, 1, 2 of
     the points' age tau (s, <= 0, relative to the latest update).
@@ -339,9 +367,9 @@ class FaceMoments(eqx.Module):
         scatter: (3,T,3,3) sum w tau^k q q^T, m^2.
     """
 
-    weight: Float[Array, "3 T"]
-    point: Float[Array, "3 T 3"]
-    scatter: Float[Array, "3 T 3 3"]
+    weight: Float[Array, "n T"]
+    point: Float[Array, "n T 3"]
+    scatter: Float[Array, "n T 3 3"]
 
 
 class EdgeMoments(eqx.Module):
@@ -397,9 +425,9 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
         correction=zeros((7,), dtype),
         run_length=jnp.asarray(0, jnp.int32),
         faces=FaceMoments(
-            weight=zeros((3, n_slots), dtype),
-            point=zeros((3, n_slots, 3), dtype),
-            scatter=zeros((3, n_slots, 3, 3), dtype),
+            weight=zeros((FACE_AGE_POWERS, n_slots), dtype),
+            point=zeros((FACE_AGE_POWERS, n_slots, 3), dtype),
+            scatter=zeros((FACE_AGE_POWERS, n_slots, 3, 3), dtype),
         ),
         edges=EdgeMoments(
             weight=zeros((3,), dtype),
@@ -426,12 +454,16 @@ def block_gains(gains: obs.Gains, count: Float[Array, ""]) -> obs.Gains:
 
 
 def shift_moments(moments, elapsed: Float[Array, ""]):
-    """Age moments (leading axis 3: k = 0, 1, 2) re-referenced `elapsed` seconds later:
+    """Age moments (leading axis n: k = 0 .. n-1) re-referenced `elapsed` seconds later:
     tau -> tau - elapsed, so sum tau'^k x = binomial sums of the old moments."""
 
     def one(x):
-        e = jnp.asarray(elapsed, x.dtype)
-        return jnp.stack([x[0], x[1] - e * x[0], x[2] - 2.0 * e * x[1] + e * e * x[0]])
+        e = -jnp.asarray(elapsed, x.dtype)
+        shifted = [
+            sum(math.comb(k, j) * e ** (k - j) * x[j] for j in range(k + 1))
+            for k in range(x.shape[0])
+        ]
+        return jnp.stack(shifted)
 
     return jax.tree.map(one, moments)
 
@@ -467,22 +499,24 @@ def twist_transform(
 ) -> FaceMoments:
     """The sums after a twist correction (omega, velocity) (body frame, rad/s, m/s): a point
     of age tau moves to q - tau (omega x q + velocity), to first order in the correction; the
-    age^2 moments are left unchanged (they would need age^3 ones; module docstring)."""
+    highest age moments are left unchanged (they would need the next ones; module
+    docstring)."""
     weight, point, scatter = moments.weight, moments.point, moments.scatter
     a = -omega
     b = -velocity
     cross = hat(a)
-    later_point = point[1:]  # k + 1 for k = 0, 1
-    new_point = point[:2] + _apply(cross, later_point) + weight[1:, :, None] * b
+    last = weight.shape[0] - 1
+    later_point = point[1:]  # k + 1 for k = 0 .. last - 1
+    new_point = point[:last] + _apply(cross, later_point) + weight[1:, :, None] * b
     turned = small_matmul(cross, scatter[1:])
     moved = later_point[..., :, None] * b[None, None, None, :]
     new_scatter = (
-        scatter[:2] + turned + jnp.swapaxes(turned, -1, -2) + moved + jnp.swapaxes(moved, -1, -2)
+        scatter[:last] + turned + jnp.swapaxes(turned, -1, -2) + moved + jnp.swapaxes(moved, -1, -2)
     )
     return FaceMoments(
         weight=weight,
-        point=jnp.concatenate([new_point, point[2:]]),
-        scatter=jnp.concatenate([new_scatter, scatter[2:]]),
+        point=jnp.concatenate([new_point, point[last:]]),
+        scatter=jnp.concatenate([new_scatter, scatter[last:]]),
     )
 
 
@@ -606,20 +640,47 @@ def face_rates(
         ],
         dtype,
     )
-    solution, positive = solve_spd_checked(system + jnp.diag(damping), rhs)
+    damped = system + jnp.diag(damping)
+    solution, positive = solve_spd_checked(damped, rhs)
     # The sums of a face are a Gram matrix of its points' features, positive definite with
     # the damping, but `twist_transform` moves their age moments to first order only (the
-    # age^2 ones stay): after twist corrections a face's system can lose definiteness, and
+    # highest ones stay): after twist corrections a face's system can lose definiteness, and
     # its solve would be NaN (and NaN the gains' gradient). Such a face measures no rate.
     time_variance = weight[2] / total
     measured = positive & (time_variance > 0)
     normal_rate = jnp.sum(solution[:, 2:4, None] * basis, axis=1)
     offset_rate = solution[:, 5] + jnp.sum(normal_rate * planes.centroid, axis=-1)
+    information = _rate_information(damped, total, basis, planes.centroid)
+    information = jnp.where(measured[:, None, None], information, 0.0)
     return robust.FaceRates(
         normal_rate=jnp.where(measured[:, None], normal_rate, 0.0),
         offset_rate=jnp.where(measured, offset_rate, 0.0),
         time_variance=jnp.where(measured, time_variance, 0.0),
+        information=information,
     )
+
+
+def _rate_information(damped, total, basis, centroid):
+    """Per face (T,3,3): the information (times sigma^2) of (the normal rate in `basis`, the
+    offset rate from the origin), from the rate fit's normalised system `damped` (T,6,6;
+    unknowns tilt (2), normal rate (2), offset (1), offset rate about the centroid (1)) with
+    the tilt and offset marginalised out (Schur complement): within one pan sweep a point's
+    age and its place on the face go together, so a tilt reads as an offset rate, and the
+    marginal information says how much of the rate the data really tell."""
+    rates = jnp.asarray([2, 3, 5])
+    nuisance = jnp.asarray([0, 1, 4])
+    a_rr = damped[:, rates][:, :, rates]
+    a_rn = damped[:, rates][:, :, nuisance]
+    a_nn = damped[:, nuisance][:, :, nuisance]
+    columns = [solve_spd(a_nn, jnp.swapaxes(a_rn, -1, -2)[..., j]) for j in range(3)]
+    schur = a_rr - small_matmul(a_rn, jnp.stack(columns, axis=-1))
+    schur = 0.5 * (schur + jnp.swapaxes(schur, -1, -2)) * total[:, None, None]
+    # offset rate from the origin = d1 + (B^T rho) . centroid: (rho, d1) -> (rho, that).
+    lever = _apply(basis, centroid)  # (T, 2)
+    dtype = damped.dtype
+    inverse_map = jnp.broadcast_to(jnp.eye(3, dtype=dtype), schur.shape)
+    inverse_map = inverse_map.at[:, 2, :2].set(-lever)
+    return _quadratic(jnp.swapaxes(inverse_map, -1, -2), schur, jnp.swapaxes(inverse_map, -1, -2))
 
 
 def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
@@ -750,7 +811,7 @@ def update(
         settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
         ratio = (options.walk_step / options.range_sigma) ** 2 * settled
         weight = weight / (1.0 + ratio * run_length.astype(dtype))
-    powers = jnp.stack([jnp.ones_like(age), age, age * age])  # (3, K)
+    powers = jnp.stack([age**k for k in range(FACE_AGE_POWERS)])  # (FACE_AGE_POWERS, K)
     onehot = (face[:, None] == jnp.arange(faces.label.shape[0])).astype(dtype)  # (K, T)
     weighted = powers[:, :, None] * (weight[:, None] * onehot)[None]  # (3, K, T)
     outer = points[:, :, None] * points[:, None, :]  # (K, 3, 3)
@@ -795,7 +856,13 @@ def update(
         rhs = rhs + edge_moments.vector[0] * active
     solution = robust.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
     solution = _trusted(solution, options)
-    rates = face_rates(face_moments, planes, faces.normal, options.flat_length, options.rate_time)
+    rates = face_rates(
+        face_moments,
+        planes,
+        faces.normal,
+        options.flat_length,
+        options.rate_time,
+    )
     twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
     if use_edges and options.silhouette_rates:
         # Silhouettes inform v only (robust._twist_error): rows tau J_p about their mean age,

@@ -88,7 +88,7 @@ from jaxscan import _options
 from jaxscan import observer as obs
 from jaxscan.faces import Faces, chord, mesh_faces, tangent_basis
 from jaxscan.kinematics import RigidState
-from jaxscan.lie import so3_exp
+from jaxscan.lie import hat, so3_exp
 from jaxscan.raycast import Hits, raycast
 
 
@@ -346,11 +346,16 @@ class FaceRates(eqx.Module):
         normal_rate: (T,3) d(normal)/dt in {B}, 1/s, perpendicular to the predicted normal.
         offset_rate: (T,) d(offset from the {B} origin)/dt, m/s.
         time_variance: (T,) the weighted variance of the points' times, s^2.
+        information: optional (T,3,3): per face, the information (times the range variance)
+            of (the normal rate in the face's `tangent_basis`, the offset rate), with the
+            fit's tilt and offset marginalised out; None: `plane_rate_rows` weighs each face
+            by its weight, time variance and spread, as if those were uncorrelated.
     """
 
     normal_rate: Float[Array, "T 3"]
     offset_rate: Float[Array, " T"]
     time_variance: Float[Array, " T"]
+    information: Float[Array, "T 3 3"] | None = None
 
 
 def fit_rates(
@@ -529,6 +534,8 @@ def plane_rate_rows(
     m/s) of the faces' plane rates (`_twist_error`), face weights `weight` (T,)."""
     dtype = rates.normal_rate.dtype
     sigma2 = options.range_sigma**2
+    if rates.information is not None:
+        return _plane_rate_rows_information(rates, faces, weight, sigma2)
     eye3 = jnp.eye(3, dtype=dtype)
     outer = faces.normal[:, :, None] * faces.normal[:, None, :]
     normal_weight = weight * rates.time_variance * planes.spread / sigma2
@@ -542,6 +549,25 @@ def plane_rate_rows(
             jnp.einsum("t,tk,t->k", offset_weight, faces.normal, rates.offset_rate),
         ]
     )
+    return system, rhs
+
+
+def _plane_rate_rows_information(rates: FaceRates, faces: Faces, weight, sigma2):
+    """`plane_rate_rows` with each face's rate information matrix: rows H (3,6) per face,
+    the tangent normal rate -B (omega x n)... = -B [n]x omega and the offset rate n . v."""
+    dtype = rates.normal_rate.dtype
+    basis = tangent_basis(faces.normal)  # (T, 2, 3)
+    used = (weight > 0).astype(dtype)
+    rows = jnp.zeros((faces.normal.shape[0], 3, 6), dtype)
+    rows = rows.at[:, :2, :3].set(-jnp.einsum("tai,tij->taj", basis, hat(faces.normal)))
+    rows = rows.at[:, 2, 3:].set(faces.normal)
+    measured = jnp.concatenate(
+        [jnp.einsum("tai,ti->ta", basis, rates.normal_rate), rates.offset_rate[:, None]], axis=-1
+    )
+    information = rates.information * (used / sigma2)[:, None, None]
+    weighted_rows = jnp.einsum("tab,tbj->taj", information, rows)
+    system = jnp.einsum("tai,taj->ij", rows, weighted_rows)
+    rhs = jnp.einsum("taj,ta->j", weighted_rows, measured)
     return system, rhs
 
 
