@@ -273,10 +273,10 @@ def roll_pitch_yaw(R: np.ndarray) -> np.ndarray:
 def pose_entry(pose: np.ndarray, frame_id: str | None) -> dict:
     """A pose (4, 4) as a ROS user reads it: position (m), quaternion (x, y, z, w), roll,
     pitch, yaw (deg, `roll_pitch_yaw`), and the frame it is in."""
-    from jaxscan.rosbag import _matrix_to_quat
+    from jaxscan.rosbag import matrix_to_quaternion
 
     pose = np.asarray(pose, dtype=np.float64)
-    w, x, y, z = _matrix_to_quat(pose[None, :3, :3])[0]
+    w, x, y, z = matrix_to_quaternion(pose[None, :3, :3])[0]
     return {
         "frame_id": frame_id,
         "position_m": [float(v) for v in pose[:3, 3]],

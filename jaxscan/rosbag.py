@@ -125,7 +125,7 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
-def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     """(m, 4) unit (w, x, y, z) quaternions, w >= 0, of rotation matrices (m, 3, 3).
 
     Shepperd's method: the best conditioned of the four formulas (largest of w^2, x^2, y^2,
@@ -1101,7 +1101,7 @@ def write_bag(
             pose_event(sensor_pose_topic, 0, k, recording.sensor_position[k], sensor_q[k])
         )
     if recording.target_pose is not None:
-        target_q = _matrix_to_quat(recording.target_pose[:, :3, :3])
+        target_q = matrix_to_quaternion(recording.target_pose[:, :3, :3])
         target_p = recording.target_pose[:, :3, 3].astype(np.float64)
         for k in range(recording.n_steps):
             events.append(pose_event(target_pose_topic, 1, k, target_p[k], target_q[k]))

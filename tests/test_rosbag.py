@@ -266,8 +266,8 @@ def test_numpy_slerp_and_matrix_helpers_match_lie(rng):
     np.testing.assert_allclose(rosbag._slerp(q0, q1, t), lie.slerp(q0, q1, t), atol=1e-12)
     R = np.asarray(lie.quat_to_matrix(q0))
     np.testing.assert_allclose(rosbag._quat_to_matrix(q0), R, atol=1e-12)
-    same_rotation(rosbag._matrix_to_quat(R), q0, atol=1e-12)
-    assert np.all(rosbag._matrix_to_quat(R)[:, 0] >= 0)
+    same_rotation(rosbag.matrix_to_quaternion(R), q0, atol=1e-12)
+    assert np.all(rosbag.matrix_to_quaternion(R)[:, 0] >= 0)
 
 
 def test_single_pose_is_fixed_and_time_increment_zero(tmp_path):
