@@ -11,7 +11,8 @@ Measures, float64, batch 1, `simulate.simulate(..., save="summary")`:
   error after 2 s;
 - moving targets (issue 9's comparison cases: 1-3 faces, noise, from 20 deg, 2 cm, +30 %,
   rotating 10 deg/s or translating 5 mm/s, the observer not told the motion), 3 s, default
-  gains and options.
+  options and gains, with the twist paths off (the default) and at `recursive.TWIST_GAIN`
+  (what a case that turns them on runs), 4 noise keys each (`simulate_batch`).
 
 Writes benchmarks/results/recursive.json.
 """
@@ -87,9 +88,15 @@ def default_scene(seeds: int = 8, duration: float = 5.0) -> list[dict]:
     return rows
 
 
-def moving(duration: float = 3.0, faces_list=(1, 2, 3)) -> list[dict]:
+def moving(duration: float = 3.0, faces_list=(1, 2, 3), seeds: int = 4) -> list[dict]:
+    import dataclasses
+
+    import jax
+    import numpy as np
+
     from experiments import goals
     from jaxscan import config as config_lib
+    from jaxscan import recursive
     from jaxscan import simulate as sim
 
     rows = []
@@ -105,19 +112,25 @@ def moving(duration: float = 3.0, faces_list=(1, 2, 3)) -> list[dict]:
             data["observer"] = {"variant": "recursive"}
             data["run"] = {"duration": duration}
             scenario, gains = config_lib.build(config_lib.config_from_dict(data))
-            summary = sim.simulate(scenario, gains, save="summary").summary
-            rows.append(
-                {
-                    "faces": faces,
-                    "motion": motion,
-                    "final_orientation_deg": float(
-                        sim.jnp.rad2deg(summary.final_orientation_error)
-                    ),
-                    "final_position_mm": 1e3 * float(summary.final_position_error),
-                    "final_size_pct": 100 * float(summary.final_size_error),
-                }
-            )
-            print(rows[-1], flush=True)
+            keys = jax.random.split(jax.random.key(0), seeds)
+            for twist in (0.0, recursive.TWIST_GAIN):
+                twisted = dataclasses.replace(gains, omega=twist, v=twist)
+                summary = sim.simulate_batch(scenario, twisted, keys=keys).summary
+                rows.append(
+                    {
+                        "faces": faces,
+                        "motion": motion,
+                        "twist_gain": twist,
+                        "final_orientation_deg": np.rad2deg(
+                            np.asarray(summary.final_orientation_error)
+                        ).tolist(),
+                        "final_position_mm": (
+                            1e3 * np.asarray(summary.final_position_error)
+                        ).tolist(),
+                        "final_size_pct": (100 * np.asarray(summary.final_size_error)).tolist(),
+                    }
+                )
+                print(rows[-1], flush=True)
     return rows
 
 

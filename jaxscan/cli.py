@@ -188,6 +188,12 @@ def _replay(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     scenario, gains = config_lib.build(config)
+    if args.moving:
+        try:
+            gains = replay.moving_gains(gains, scenario.observer.variant)
+        except ValueError as error:
+            print(f"jaxscan replay: {error}", file=sys.stderr)
+            return 2
     info: dict = {}
     # Progress as in `simulate`: the step bar is a host callback inside the observer's
     # program, which JAX's persistent cache does not keep; with the cache on, seconds.
@@ -381,6 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="ROS bags: the target's true size (m), for the size error",
+    )
+    replay.add_argument(
+        "--moving",
+        action="store_true",
+        help="the target moves: estimate its twist too (the recursive observer's twist paths "
+        "omega and v at recursive.TWIST_GAIN where the config leaves them 0; off by default: "
+        "on a still target they cost accuracy)",
     )
     replay.add_argument("--no-progress", action="store_true", help="no progress bar")
     replay.set_defaults(func=_replay)

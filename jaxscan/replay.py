@@ -137,6 +137,26 @@ def default_observer(target: Mesh | None = None) -> obs.ObserverConfig:
     return dataclasses.replace(observer, target=cube(1.0) if target is None else target)
 
 
+def moving_gains(gains: obs.Gains, variant: str) -> obs.Gains:
+    """`gains` for a target that moves (`jaxscan replay --moving`): the twist paths omega and
+    v on at `recursive.TWIST_GAIN` where they are 0 (a value the config gives is kept). Only
+    for variant "recursive", the default observer; the twist paths are off by default because
+    on a still target they cost accuracy (`jaxscan.recursive`'s docstring)."""
+    import dataclasses
+
+    from jaxscan import recursive
+
+    if variant != "recursive":
+        raise ValueError(
+            f"--moving: variant {variant!r} has no default twist gain; set [gains] omega and v"
+        )
+    return dataclasses.replace(
+        gains,
+        omega=gains.omega if float(gains.omega) > 0 else recursive.TWIST_GAIN,
+        v=gains.v if float(gains.v) > 0 else recursive.TWIST_GAIN,
+    )
+
+
 def replay(
     recording: Recording,
     gains: obs.Gains | None = None,

@@ -149,6 +149,25 @@ def test_replay_command_writes_outputs(direct, tmp_path):
     bad.write_bytes(b"not a zip")
     assert cli.main(["replay", "--input", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+    # --moving is the default observer's twist paths: refused for the thesis observer, before
+    # anything is written.
+    moving_out = tmp_path / "moving"
+    argv = ["replay", "--input", str(tmp_path / "run.npz"), "--out", str(moving_out)]
+    assert cli.main([*argv, "--config", str(config), "--moving"]) == 2
+    assert not moving_out.exists()
+
+
+def test_moving_turns_on_the_twist_paths_and_keeps_given_values():
+    from jaxscan import recursive
+
+    gains = replay.moving_gains(recursive.default_gains(), "recursive")
+    assert float(gains.omega) == float(gains.v) == recursive.TWIST_GAIN
+    assert (float(gains.R), float(gains.p), float(gains.s)) == (0.02, 0.02, 0.02)
+    given = dataclasses.replace(recursive.default_gains(), omega=0.01)
+    kept = replay.moving_gains(given, "recursive")
+    assert float(kept.omega) == 0.01 and float(kept.v) == recursive.TWIST_GAIN
+    with pytest.raises(ValueError, match="variant 'thesis'"):
+        replay.moving_gains(GAINS, "thesis")
 
 
 def test_replay_of_a_ros_bag_is_close_to_the_direct_run(direct, tmp_path):
