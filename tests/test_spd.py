@@ -3,17 +3,10 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxscan import spd
 
-
-@pytest.fixture(autouse=True)
-def _x64():
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", previous)
+# float64: tests/conftest.py turns jax_enable_x64 on for the whole suite.
 
 
 def test_solve_spd_matches_numpy():
