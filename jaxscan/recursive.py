@@ -82,7 +82,7 @@ once, so an update costs O(new rays):
   age^2 ones the rate fit reads follow (the age^3 ones, which would need age^4 ones, stay).
   Measured with the twist paths on (issue 9's cases, 0.002, 4 noise keys): keeping only up
   to age^2, as at first, left the age^2 sums off after each twist correction, and 3 faces
-  translating ended 32 deg off on one key, 3 faces stationary 7.5 deg (0.86 and 0.54 deg
+  translating ended 32 deg off on one key, 3 faces stationary 7.5 deg (0.94 and 0.64 deg
   with the age^3 sums). Without this transform the plane rates would report a twist error
   already corrected until it is forgotten, and the twist paths would overshoot. A wrench
   correction's effect on past points (order tau^2) is neglected likewise.
