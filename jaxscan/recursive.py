@@ -306,13 +306,13 @@ sums exact to first order under a twist correction (`twist_transform`)."""
 
 
 class FaceMoments(eqx.Module):
-    """Forgetting-weighted sums over each face's body-frame points, by power k = 0, 1, 2 of
-    the points' age tau (s, <= 0, relative to the latest update).
+    """Forgetting-weighted sums over each face's body-frame points, by power k = 0 .. n-1
+    of the points' age tau (s, <= 0, relative to the latest update); n = `FACE_AGE_POWERS`.
 
     Attributes:
-        weight: (3,T) sum w tau^k.
-        point: (3,T,3) sum w tau^k q, m.
-        scatter: (3,T,3,3) sum w tau^k q q^T, m^2.
+        weight: (n,T) sum w tau^k.
+        point: (n,T,3) sum w tau^k q, m.
+        scatter: (n,T,3,3) sum w tau^k q q^T, m^2.
     """
 
     weight: Float[Array, "n T"]
