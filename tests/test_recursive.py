@@ -170,10 +170,10 @@ def test_rate_information_sees_a_pan_confound_tilt_and_offset_rate():
     points = 0.05 * faces.normal[face] + along[:, None] * basis[face, 0]
     points = points + across[:, None] * basis[face, 1]
     membership = jnp.zeros((400, 12)).at[:, face].set(1.0)
-    swept = -0.5 + along / 0.08  # ages -0.5 .. 0.5 s, with the place along the face
-    mixed = -0.5 + jax.random.uniform(jax.random.key(8), (400,)) - 0.5
+    swept = along / 0.08 - 0.5  # ages -1 .. 0 s, with the place along the face
+    mixed = jax.random.uniform(jax.random.key(8), (400,)) - 1.0  # ages -1 .. 0 s, any place
     information = {}
-    for name, ages in (("swept", swept - 0.5), ("mixed", mixed)):
+    for name, ages in (("swept", swept), ("mixed", mixed)):
         moments = _moments(points, ages, membership)
         planes = recursive.face_planes(moments, faces.normal, 0.003)
         rates = recursive.face_rates(moments, planes, faces.normal, 0.003, 0.1)
