@@ -238,6 +238,17 @@ def default_window_size(variant: str = "thesis") -> int:
     return getattr(_variant_module(variant), "DEFAULT_WINDOW", 0)
 
 
+def resolve_config(config: ObserverConfig, gains: Gains) -> ObserverConfig:
+    """The configuration a run with `gains` compiles: a variant may decide options left open
+    from the gains (its module's `resolve_config`; e.g. the recursive variant leaves its
+    twist paths out of the program where omega and v are 0). Called where a run starts,
+    outside any trace (traced gains decide nothing); the same config otherwise."""
+    if config.variant == "thesis":
+        return config
+    resolve = getattr(_variant_module(config.variant), "resolve_config", None)
+    return config if resolve is None else resolve(config, gains)
+
+
 def variant_module(variant: str):
     """The module implementing a non-thesis variant, e.g. `jaxscan.robust` for "robust"
     (imported lazily: the variants import this one)."""

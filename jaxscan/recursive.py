@@ -57,7 +57,7 @@ once, so an update costs O(new rays):
   once that face holds `min_face_points` of weight.
 - **Forgetting.** Every sum decays as exp(-age / `time_constant`) (infinite: plain sums).
   Ages are kept relative to the latest update: when the time moves on by dt, the moments of
-  tau, tau^2 shift binomially (`shift_moments`) before the decay.
+  tau, tau^2 shift binomially (`face_sums.shift_moments`) before the decay.
 - **Settling.** A face is assigned once, by the estimate of the ray's arrival; the robust
   variant re-assigns its whole window every update. Points assigned while the estimate was
   far off would stay for `time_constant`, so the sums also forget at (1 - fit) /
@@ -68,7 +68,7 @@ once, so an update costs O(new rays):
 - **Corrections move the statistics, not the points.** A correction T <- T C, C = (Rc, tc)
   (rotation Rc = exp(R theta), translation tc = p dp, in {B}) moves every stored body-frame
   point by the same rigid map q -> Rc^T (q - tc), so the sums transform in closed form
-  (`rigid_transform`: sum -> Rc^T (sum - N tc), scatter -> Rc^T (S - sum tc^T - tc sum^T +
+  (`face_sums.rigid_transform`: sum -> Rc^T (sum - N tc), scatter -> Rc^T (S - sum tc^T - tc sum^T +
   N tc tc^T) Rc), exactly. A silhouette pair moves as b -> b - H delta (first order: its
   Jacobians are the ones of each row's arrival).
 - **The estimate's own motion.** A point is put into {B} at its own step, with the estimate
@@ -77,9 +77,11 @@ once, so an update costs O(new rays):
   The robust variant instead re-maps each window point with the *current* twist; a twist
   correction (omega_e, v_e) applied now moves a point of age tau (< 0) by
   -tau (omega_e x q + v_e) (first order), which is what the plane rates measure. The sums
-  follow in closed form to first order (`twist_transform`): each age-k moment takes the
-  next one's share, so the sums keep age^3 moments too (`FACE_AGE_POWERS`), only so that the
-  age^2 ones the rate fit reads follow (the age^3 ones, which would need age^4 ones, stay).
+  follow in closed form to first order (`face_sums.twist_transform`): each age-k moment
+  takes the next one's share, so the sums keep age^3 moments too
+  (`face_sums.FACE_AGE_POWERS`), only so that the age^2 ones the rate fit reads follow (the
+  age^3 ones, which would need age^4 ones, stay). Without the twist paths
+  (`RecursiveOptions.twist_paths`, off where omega = v = 0) only the age^0 sums are kept.
   Measured with the twist paths on (issue 9's cases, 0.002, 4 noise keys): keeping only up
   to age^2, as at first, left the age^2 sums off after each twist correction, and 3 faces
   translating ended 32 deg off on one key, 3 faces stationary 7.5 deg (0.94 and 0.64 deg
@@ -87,11 +89,11 @@ once, so an update costs O(new rays):
   already corrected until it is forgotten, and the twist paths would overshoot. A wrench
   correction's effect on past points (order tau^2) is neglected likewise.
 - **The same least squares as robust**, from the sums: plane normals and offsets
-  (`face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
-  rates (`face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
+  (`face_sums.face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
+  rates (`face_sums.face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
   gains and size floor (`robust.correct`), with the same gains R, omega, alpha, p, v, a, s.
   One difference: each face's plane rates are weighted by their information with the
-  plane's tilt and offset marginalised out (`FaceRates.information`), where robust weighs
+  plane's tilt and offset marginalised out (`robust.FaceRates.information`), where robust weighs
   each face by its weight, time variance and spread as if those were uncorrelated. Within
   one pan sweep a point's age goes with its place on the face, so a tilt reads as an offset
   rate and the uncorrelated weights overstate the rates (tests: about 60 times for a face
@@ -107,19 +109,32 @@ once, so an update costs O(new rays):
 
 from __future__ import annotations
 
-import math
+import dataclasses
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import _options, robust
 from jaxscan import observer as obs
-from jaxscan.faces import Faces, mesh_faces, tangent_basis
-from jaxscan.lie import hat, small_matmul, so3_exp
+from jaxscan.face_sums import (
+    FACE_AGE_POWERS,
+    EdgeMoments,
+    FaceMoments,
+    decay,
+    face_planes,
+    face_rates,
+    matvec,
+    rigid_transform,
+    shift_moments,
+    twist_transform,
+)
+from jaxscan.faces import Faces, mesh_faces
+from jaxscan.lie import so3_exp
 from jaxscan.raycast import raycast
-from jaxscan.spd import solve_spd, solve_spd_checked
+from jaxscan.spd import solve_spd
 
 USES_EDGES = True
 """`observer.uses_edges`: the simulation passes each update's silhouette mid-rays."""
@@ -169,6 +184,16 @@ class RecursiveOptions(robust.RobustOptions):
             (inf: not at all). The first solves, from a few points assigned by an estimate
             20 deg off, asked for corrections of ~90 deg: measured, the estimate went from
             20 to 40 deg within 0.05 s and some runs never recovered (module docstring).
+        twist_paths: whether the program computes the twist paths' plane-rate fit (and keeps
+            the age moments and the twist transform of the sums it needs). True: always;
+            False: never (omega and v must then be 0: a traced nonzero value has no
+            effect); None (default): decided where a run starts (`resolve_config`), from the
+            gains: off where omega and v are 0 (the default gains), on where they are not
+            or are traced (under `jax.grad`, e.g. the tuner). Off is the same run as on with
+            omega = v = 0 (to float rounding) in a smaller program: measured (default
+            scene, 1 s, float64, 2-core machine, one process each), first call 15.6 ->
+            12.2 s at batch 1, 21.5 -> 16.3 s at 64; steady 0.026 -> 0.024 s per simulated
+            second at batch 1, 4.0e6 -> 4.7e6 scenario-steps/s at 64, 4.3e6 -> 5.0e6 at 1024.
     """
 
     time_constant: float = eqx.field(default=5.0, static=True)
@@ -184,8 +209,19 @@ class RecursiveOptions(robust.RobustOptions):
     solve_every: int = eqx.field(default=8, static=True)
     trust_angle: float = eqx.field(default=0.2, static=True)
     trust_length: float = eqx.field(default=0.02, static=True)
+    twist_paths: bool | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
+        if not (self.twist_paths is None or isinstance(self.twist_paths, bool)):
+            raise ValueError(
+                f"RecursiveOptions.twist_paths = {self.twist_paths!r}: must be true, false or "
+                "None (decided from the gains)"
+            )
+        if self.twist_paths is False and self.silhouette_rates:
+            raise ValueError(
+                "RecursiveOptions.silhouette_rates = True needs the twist paths: "
+                "twist_paths = False leaves them out"
+            )
         for name, unit in (("time_constant", "s"), ("settle_time", "s"), ("gate_distance", "m")):
             value = getattr(self, name)
             if not value > 0:
@@ -241,6 +277,7 @@ def options_from_dict(values: dict) -> RecursiveOptions:
     allowed |= {"gate_distance": float, "silhouette_rates": bool, "mismatch_time": float}
     allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
     allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
+    allowed |= {"twist_paths": bool}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -267,6 +304,32 @@ def _options_of(config: obs.ObserverConfig) -> RecursiveOptions:
     return config.options if config.options is not None else RecursiveOptions()
 
 
+def _twist_paths_on(options: RecursiveOptions) -> bool:
+    """Whether the program has the twist paths (None, undecided, keeps them)."""
+    return options.twist_paths is not False
+
+
+def resolve_config(config: obs.ObserverConfig, gains: obs.Gains) -> obs.ObserverConfig:
+    """`observer.resolve_config`: `twist_paths` = None decided from `gains` (False where
+    omega and v are concretely 0 everywhere, True otherwise; traced gains leave None, which
+    keeps the paths). Raises ValueError for twist_paths = False with a concrete nonzero
+    omega or v."""
+    options = _options_of(config)
+    twist_gains = {"omega": gains.omega, "v": gains.v}
+    if any(isinstance(g, jax.core.Tracer) for g in twist_gains.values()):
+        return config
+    nonzero = [name for name, g in twist_gains.items() if np.any(np.asarray(g) != 0)]
+    if options.twist_paths is False and nonzero:
+        raise ValueError(
+            f"Gains.{nonzero[0]} is nonzero but RecursiveOptions.twist_paths = False leaves "
+            "the twist paths out: set twist_paths = true (or leave it unset) or the gain to 0"
+        )
+    if options.twist_paths is not None:
+        return config
+    resolved = dataclasses.replace(options, twist_paths=bool(nonzero))
+    return dataclasses.replace(config, options=resolved)
+
+
 def _clipped_norm(vector, limit):
     """vector scaled to norm <= limit (unchanged below it; a finite gradient at 0)."""
     squared = jnp.sum(vector * vector)
@@ -288,51 +351,6 @@ def _trusted(solution, options: RecursiveOptions):
 def block_size(config: obs.ObserverConfig) -> int:
     """`observer.update_block`: the run engine passes `solve_every` update rays an update."""
     return _options_of(config).solve_every
-
-
-def _quadratic(basis_a, matrix, basis_b):
-    """basis_a matrix basis_b^T per batch element (small matrices, fusible)."""
-    return small_matmul(small_matmul(basis_a, matrix), jnp.swapaxes(basis_b, -1, -2))
-
-
-def _apply(matrix, vector):
-    """matrix @ vector over the batch axes (small, fusible)."""
-    return jnp.sum(matrix * vector[..., None, :], axis=-1)
-
-
-FACE_AGE_POWERS = 4
-"""Age powers k = 0 .. 3 of the face sums: the rate fit reads k <= 2; k = 3 keeps the k = 2
-sums exact to first order under a twist correction (`twist_transform`)."""
-
-
-class FaceMoments(eqx.Module):
-    """Forgetting-weighted sums over each face's body-frame points, by power k = 0 .. n-1
-    of the points' age tau (s, <= 0, relative to the latest update); n = `FACE_AGE_POWERS`.
-
-    Attributes:
-        weight: (n,T) sum w tau^k.
-        point: (n,T,3) sum w tau^k q, m.
-        scatter: (n,T,3,3) sum w tau^k q q^T, m^2.
-    """
-
-    weight: Float[Array, "n T"]
-    point: Float[Array, "n T 3"]
-    scatter: Float[Array, "n T 3 3"]
-
-
-class EdgeMoments(eqx.Module):
-    """Forgetting-weighted sums over the silhouette rows (J (7,), residual r, weight w), by
-    power k = 0, 1, 2 of their age tau (s).
-
-    Attributes:
-        weight: (3,) sum w tau^k.
-        information: (3,7,7) sum w tau^k J J^T.
-        vector: (3,7) sum w tau^k J r.
-    """
-
-    weight: Float[Array, " 3"]
-    information: Float[Array, "3 7 7"]
-    vector: Float[Array, "3 7"]
 
 
 class RecursiveState(eqx.Module):
@@ -367,20 +385,24 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
     """Empty statistics (`observer.init_state` calls this)."""
     n_slots = config.target.triangles.shape[0]
     zeros = jnp.zeros
+    # Without the twist paths only the age^0 sums are read (the rate fit needs the others).
+    on = _twist_paths_on(_options_of(config))
+    face_powers = FACE_AGE_POWERS if on else 1
+    edge_powers = 3 if on else 1
     return RecursiveState(
         step=jnp.asarray(-1, jnp.int32),
         mismatch=jnp.ones((), dtype),
         correction=zeros((7,), dtype),
         run_length=jnp.asarray(0, jnp.int32),
         faces=FaceMoments(
-            weight=zeros((FACE_AGE_POWERS, n_slots), dtype),
-            point=zeros((FACE_AGE_POWERS, n_slots, 3), dtype),
-            scatter=zeros((FACE_AGE_POWERS, n_slots, 3, 3), dtype),
+            weight=zeros((face_powers, n_slots), dtype),
+            point=zeros((face_powers, n_slots, 3), dtype),
+            scatter=zeros((face_powers, n_slots, 3, 3), dtype),
         ),
         edges=EdgeMoments(
-            weight=zeros((3,), dtype),
-            information=zeros((3, 7, 7), dtype),
-            vector=zeros((3, 7), dtype),
+            weight=zeros((edge_powers,), dtype),
+            information=zeros((edge_powers, 7, 7), dtype),
+            vector=zeros((edge_powers, 7), dtype),
         ),
         pending_present=jnp.asarray(False),
         pending_origin=zeros((3,), dtype),
@@ -401,244 +423,14 @@ def block_gains(gains: obs.Gains, count: Float[Array, ""]) -> obs.Gains:
     return jax.tree.map(one, gains)
 
 
-def shift_moments(moments, elapsed: Float[Array, ""]):
-    """Age moments (leading axis n: k = 0 .. n-1) re-referenced `elapsed` seconds later:
-    tau -> tau - elapsed, so sum tau'^k x = binomial sums of the old moments."""
-
-    def one(x):
-        e = -jnp.asarray(elapsed, x.dtype)
-        shifted = [
-            sum(math.comb(k, j) * e ** (k - j) * x[j] for j in range(k + 1))
-            for k in range(x.shape[0])
-        ]
-        return jnp.stack(shifted)
-
-    return jax.tree.map(one, moments)
-
-
-def decay(moments, factor: Float[Array, ""]):
-    """Every sum times `factor` (the forgetting over the elapsed time)."""
-    return jax.tree.map(lambda x: x * jnp.asarray(factor, x.dtype), moments)
-
-
-def rigid_transform(
-    moments: FaceMoments, rotation: Float[Array, "3 3"], translation: Float[Array, "3"]
-) -> FaceMoments:
-    """The sums of the points q' = rotation^T (q - translation) (a correction T <- T C with
-    C = (rotation, translation) seen from the corrected frame), exactly."""
-    weight, point, scatter = moments.weight, moments.point, moments.scatter
-    moved = point - weight[..., None] * translation  # sum w tau^k (q - t)
-    outer = point[..., :, None] * translation[None, None, None, :]
-    centred = (
-        scatter
-        - outer
-        - jnp.swapaxes(outer, -1, -2)
-        + weight[..., None, None] * jnp.outer(translation, translation)
-    )
-    return FaceMoments(
-        weight=weight,
-        point=_apply(rotation.T, moved),
-        scatter=_quadratic(rotation.T, centred, rotation.T),
-    )
-
-
-def twist_transform(
-    moments: FaceMoments, omega: Float[Array, "3"], velocity: Float[Array, "3"]
-) -> FaceMoments:
-    """The sums after a twist correction (omega, velocity) (body frame, rad/s, m/s): a point
-    of age tau moves to q - tau (omega x q + velocity), to first order in the correction; the
-    highest age moments are left unchanged (they would need the next ones; module
-    docstring)."""
-    weight, point, scatter = moments.weight, moments.point, moments.scatter
-    a = -omega
-    b = -velocity
-    cross = hat(a)
-    last = weight.shape[0] - 1
-    later_point = point[1:]  # k + 1 for k = 0 .. last - 1
-    new_point = point[:last] + _apply(cross, later_point) + weight[1:, :, None] * b
-    turned = small_matmul(cross, scatter[1:])
-    moved = later_point[..., :, None] * b[None, None, None, :]
-    new_scatter = (
-        scatter[:last] + turned + jnp.swapaxes(turned, -1, -2) + moved + jnp.swapaxes(moved, -1, -2)
-    )
-    return FaceMoments(
-        weight=weight,
-        point=jnp.concatenate([new_point, point[last:]]),
-        scatter=jnp.concatenate([new_scatter, scatter[last:]]),
-    )
-
-
-def _centred(moments: FaceMoments, about_time: Float[Array, " T"], centroid):
-    """Moments of tau - about_time (per face) of the deviations q - centroid: (3,T) weights,
-    (3,T,3) deviation sums, (3,T,3,3) deviation scatters."""
-
-    def shift(x):
-        e = about_time.reshape(about_time.shape + (1,) * (x.ndim - 2))
-        return jnp.stack([x[0], x[1] - e * x[0], x[2] - 2.0 * e * x[1] + e * e * x[0]])
-
-    weight, point, scatter = shift(moments.weight), shift(moments.point), shift(moments.scatter)
-    deviation = point - weight[..., None] * centroid
-    outer = point[..., :, None] * centroid[None, :, None, :]
-    deviation_scatter = (
-        scatter
-        - outer
-        - jnp.swapaxes(outer, -1, -2)
-        + weight[..., None, None] * (centroid[:, :, None] * centroid[:, None, :])
-    )
-    return weight, deviation, deviation_scatter
-
-
-def face_planes(
-    moments: FaceMoments, face_normals: Float[Array, "T 3"], flat_length: float
-) -> robust.FacePlanes:
-    """`robust.fit_planes` (one unweighted pass) from the sums: each face's plane through
-    its centroid, the predicted normal tilted in its tangent plane (damped by
-    `flat_length`^2). `point_weight` is (0,T): there are no points."""
-    dtype = moments.weight.dtype
-    total = moments.weight[0]
-    safe_total = jnp.maximum(total, 1e-12)
-    centroid = moments.point[0] / safe_total[:, None]
-    covariance = moments.scatter[0] / safe_total[:, None, None]
-    covariance = covariance - centroid[:, :, None] * centroid[:, None, :]
-    basis = tangent_basis(face_normals)  # (T, 2, 3)
-    spread = _quadratic(basis, covariance, basis)
-    coupling = _apply(basis, _apply(covariance, face_normals))
-    tangent_variance = jnp.maximum(0.5 * (spread[:, 0, 0] + spread[:, 1, 1]), 0.0)
-    spread = spread + flat_length**2 * jnp.eye(2, dtype=dtype)
-    delta, positive = solve_spd_checked(spread, coupling)  # (T, 2)
-    # As in `face_rates`: `twist_transform` moves the scatter to first order only, and after
-    # twist corrections a face's tangent scatter can turn indefinite (measured: pivots down
-    # to -3e-6 m^2 in tuning runs, NaN gradients). Such a face keeps its predicted normal.
-    delta = jnp.where(positive[:, None], -delta, 0.0)
-    tilted = face_normals + jnp.sum(delta[:, :, None] * basis, axis=1)
-    normal = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
-    squared_tilt = jnp.sum(delta * delta, axis=-1)
-    # sqrt's gradient at 0 is infinite: the double where.
-    safe_tilt = jnp.where(squared_tilt > 0, squared_tilt, 1.0)
-    tilt = jnp.where(squared_tilt > 0, jnp.arctan(jnp.sqrt(safe_tilt)), 0.0)
-    return robust.FacePlanes(
-        weight=total,
-        centroid=centroid,
-        normal=normal,
-        tilt_angle=tilt,
-        point_weight=jnp.zeros((0, total.shape[0]), dtype),
-        spread=tangent_variance,
-    )
-
-
-def face_rates(
-    moments: FaceMoments,
-    planes: robust.FacePlanes,
-    face_normals: Float[Array, "T 3"],
-    flat_length: float,
-    rate_time: float,
-) -> robust.FaceRates:
-    """`robust.fit_rates` from the sums: per face, the plane (n + delta + tau rho) . q' =
-    d0 + tau d1 about the centroid and the points' mean age, the same six unknowns and
-    damping."""
-    dtype = moments.weight.dtype
-    total = jnp.maximum(moments.weight[0], 1e-12)
-    mean_time = moments.weight[1] / total
-    weight, deviation, scatter = _centred(moments, mean_time, planes.centroid)
-    basis = tangent_basis(face_normals)  # (T, 2, 3)
-    # Features (B d, tau B d, -1, -tau), target -n . d (robust.fit_rates).
-    tangent_scatter = _quadratic(basis, scatter, basis)  # (3,T,2,2)
-    tangent_sum = _apply(basis, deviation)  # (3,T,2)
-    normal_scatter = _apply(basis, _apply(scatter, face_normals))  # (3,T,2)
-    normal_sum = jnp.sum(deviation * face_normals, axis=-1)  # (3,T)
-    top = jnp.concatenate(
-        [
-            jnp.concatenate([tangent_scatter[0], tangent_scatter[1]], axis=-1),
-            jnp.concatenate([tangent_scatter[1], tangent_scatter[2]], axis=-1),
-        ],
-        axis=-2,
-    )  # (T,4,4)
-    cross = -jnp.stack(
-        [
-            jnp.concatenate([tangent_sum[0], tangent_sum[1]], axis=-1),
-            jnp.concatenate([tangent_sum[1], tangent_sum[2]], axis=-1),
-        ],
-        axis=-1,
-    )  # (T,4,2)
-    corner = jnp.stack(
-        [jnp.stack([weight[0], weight[1]], -1), jnp.stack([weight[1], weight[2]], -1)], -2
-    )  # (T,2,2)
-    system = jnp.concatenate(
-        [
-            jnp.concatenate([top, cross], axis=-1),
-            jnp.concatenate([jnp.swapaxes(cross, -1, -2), corner], axis=-1),
-        ],
-        axis=-2,
-    )  # (T,6,6)
-    rhs = jnp.concatenate(
-        [-normal_scatter[0], -normal_scatter[1], normal_sum[0][:, None], normal_sum[1][:, None]],
-        axis=-1,
-    )  # (T,6)
-    system = system / total[:, None, None]
-    rhs = rhs / total[:, None]
-    tilt_damping = flat_length**2
-    damping = jnp.asarray(
-        [
-            tilt_damping,
-            tilt_damping,
-            tilt_damping * rate_time**2,
-            tilt_damping * rate_time**2,
-            1e-9,
-            rate_time**2,
-        ],
-        dtype,
-    )
-    damped = system + jnp.diag(damping)
-    solution, positive = solve_spd_checked(damped, rhs)
-    # The sums of a face are a Gram matrix of its points' features, positive definite with
-    # the damping, but `twist_transform` moves their age moments to first order only (the
-    # highest ones stay): after twist corrections a face's system can lose definiteness, and
-    # its solve would be NaN (and NaN the gains' gradient). Such a face measures no rate.
-    time_variance = weight[2] / total
-    measured = positive & (time_variance > 0)
-    normal_rate = jnp.sum(solution[:, 2:4, None] * basis, axis=1)
-    offset_rate = solution[:, 5] + jnp.sum(normal_rate * planes.centroid, axis=-1)
-    information = _rate_information(damped, total, basis, planes.centroid)
-    information = jnp.where(measured[:, None, None], information, 0.0)
-    return robust.FaceRates(
-        normal_rate=jnp.where(measured[:, None], normal_rate, 0.0),
-        offset_rate=jnp.where(measured, offset_rate, 0.0),
-        time_variance=jnp.where(measured, time_variance, 0.0),
-        information=information,
-    )
-
-
-def _rate_information(damped, total, basis, centroid):
-    """Per face (T,3,3): the information (times sigma^2) of (the normal rate in `basis`, the
-    offset rate from the origin), from the rate fit's normalised system `damped` (T,6,6;
-    unknowns tilt (2), normal rate (2), offset (1), offset rate about the centroid (1)) with
-    the tilt and offset marginalised out (Schur complement): within one pan sweep a point's
-    age and its place on the face go together, so a tilt reads as an offset rate, and the
-    marginal information says how much of the rate the data really tell."""
-    rates = jnp.asarray([2, 3, 5])
-    nuisance = jnp.asarray([0, 1, 4])
-    a_rr = damped[:, rates][:, :, rates]
-    a_rn = damped[:, rates][:, :, nuisance]
-    a_nn = damped[:, nuisance][:, :, nuisance]
-    columns = [solve_spd(a_nn, jnp.swapaxes(a_rn, -1, -2)[..., j]) for j in range(3)]
-    schur = a_rr - small_matmul(a_rn, jnp.stack(columns, axis=-1))
-    schur = 0.5 * (schur + jnp.swapaxes(schur, -1, -2)) * total[:, None, None]
-    # offset rate from the origin = d1 + (B^T rho) . centroid: (rho, d1) -> (rho, that).
-    lever = _apply(basis, centroid)  # (T, 2)
-    dtype = damped.dtype
-    inverse_map = jnp.broadcast_to(jnp.eye(3, dtype=dtype), schur.shape)
-    inverse_map = inverse_map.at[:, 2, :2].set(-lever)
-    return _quadratic(jnp.swapaxes(inverse_map, -1, -2), schur, jnp.swapaxes(inverse_map, -1, -2))
-
-
 def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
     """The block's rays ii (K,) in {B} of X[ii], each at its own step (the estimate
     propagated from `at_step` with its motion): body-frame points (K,3), whether each
     counts (K,), and its face (K,)."""
     poses = robust.window_poses(at_step.estimate, at_step.step, inputs.step, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
-    origins = _apply(transposed, inputs.origins[:, 0] - poses[:, :3, 3])
-    directions = _apply(transposed, inputs.directions[:, 0])
+    origins = matvec(transposed, inputs.origins[:, 0] - poses[:, :3, 3])
+    directions = matvec(transposed, inputs.directions[:, 0])
     hits = raycast(
         origins, directions, at_step.size * config.target.vertices, config.target.triangles
     )
@@ -697,8 +489,8 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     steps = jnp.concatenate([inputs.step, inputs.step, state.pending_step[None]])
     poses = robust.window_poses(at_step.estimate, at_step.step, steps, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
-    body_origins = _apply(transposed, origins - poses[:, :3, 3])
-    body_directions = _apply(transposed, directions)
+    body_origins = matvec(transposed, origins - poses[:, :3, 3])
+    body_directions = matvec(transposed, directions)
     # The exact derivative of the run (the weight is computed once, on arrival): with the
     # weight's gradient stopped, d/ds and d/dp of a run were 15-23 % off central differences.
     jacobian, error, weight = robust.silhouette_chords(
@@ -759,7 +551,9 @@ def update(
         settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
         ratio = (options.walk_step / options.range_sigma) ** 2 * settled
         weight = weight / (1.0 + ratio * run_length.astype(dtype))
-    powers = jnp.stack([age**k for k in range(FACE_AGE_POWERS)])  # (FACE_AGE_POWERS, K)
+    twist_paths = _twist_paths_on(options)
+    # (n, K): the age powers the face sums keep (FACE_AGE_POWERS, or 1 without twist paths).
+    powers = jnp.stack([age**k for k in range(state.faces.weight.shape[0])])
     onehot = (face[:, None] == jnp.arange(faces.label.shape[0])).astype(dtype)  # (K, T)
     weighted = powers[:, :, None] * (weight[:, None] * onehot)[None]  # (3, K, T)
     outer = points[:, :, None] * points[:, None, :]  # (K, 3, 3)
@@ -777,6 +571,7 @@ def update(
         edge_weight = edge_weight * jnp.exp(jnp.minimum(edge_age, 0.0) * rate)
         edge_age = jnp.where(edge_weight > 0, edge_age, 0.0)
         edge_powers = jnp.stack([jnp.ones_like(edge_age), edge_age, edge_age * edge_age])
+        edge_powers = edge_powers[: state.edges.weight.shape[0]]
         rows = (edge_powers * edge_weight[None])[:, :, None] * jacobian[None]  # (3, E, 7)
         edge_moments = EdgeMoments(
             weight=edge_moments.weight + jnp.sum(edge_powers * edge_weight[None], axis=1),
@@ -804,15 +599,16 @@ def update(
         rhs = rhs + edge_moments.vector[0] * active
     solution = robust.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
     solution = _trusted(solution, options)
-    rates = face_rates(
-        face_moments,
-        planes,
-        faces.normal,
-        options.flat_length,
-        options.rate_time,
-    )
-    twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
-    if use_edges and options.silhouette_rates:
+    if twist_paths:
+        rates = face_rates(
+            face_moments,
+            planes,
+            faces.normal,
+            options.flat_length,
+            options.rate_time,
+        )
+        twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
+    if twist_paths and use_edges and options.silhouette_rates:
         # Silhouettes inform v only (robust._twist_error): rows tau J_p about their mean age,
         # residuals after this update's correction.
         total = jnp.maximum(edge_moments.weight[0], 1e-12)
@@ -822,22 +618,29 @@ def update(
         centred = information[2] - 2.0 * mean_age * information[1]
         centred = centred + mean_age**2 * information[0]
         first = information[1] - mean_age * information[0]
-        rate_rhs = vector[1] - mean_age * vector[0] - _apply(first, solution)
+        rate_rhs = vector[1] - mean_age * vector[0] - matvec(first, solution)
         twist_system = twist_system.at[3:, 3:].add(centred[3:6, 3:6])
         twist_rhs = twist_rhs.at[3:].add(rate_rhs[3:6])
-    twist_error = robust.solve_twist(twist_system, twist_rhs, planes, weight, options, solve_spd)
+    if twist_paths:
+        twist_error = robust.solve_twist(
+            twist_system, twist_rhs, planes, weight, options, solve_spd
+        )
+    else:
+        twist_error = jnp.zeros((6,), dtype)
     new_state, applied, twist_step = robust.correct(
         at_step, at_step.step, solution, twist_error, config, options, solve_gains
     )
 
     # The correction moves every stored point (and silhouette row) by the same map.
     face_moments = rigid_transform(face_moments, so3_exp(applied[:3]), applied[3:6])
-    face_moments = twist_transform(face_moments, twist_step[:3], twist_step[3:])
+    if twist_paths:
+        face_moments = twist_transform(face_moments, twist_step[:3], twist_step[3:])
     if use_edges:
-        twist_delta = jnp.concatenate([twist_step, jnp.zeros((1,), dtype)])
-        vector = edge_moments.vector - _apply(edge_moments.information, applied)
-        later = _apply(edge_moments.information[1:], twist_delta)  # (2, 7)
-        vector = vector - jnp.concatenate([later, jnp.zeros((1, 7), dtype)])
+        vector = edge_moments.vector - matvec(edge_moments.information, applied)
+        if twist_paths:
+            twist_delta = jnp.concatenate([twist_step, jnp.zeros((1,), dtype)])
+            later = matvec(edge_moments.information[1:], twist_delta)  # (2, 7)
+            vector = vector - jnp.concatenate([later, jnp.zeros((1, 7), dtype)])
         edge_moments = eqx.tree_at(lambda m: m.vector, edge_moments, vector)
 
     # The misfit that drives the settling forgetting, from the corrections averaged over

@@ -57,6 +57,7 @@ __all__ = [
     # Defined here.
     "observe",
     "prepare",
+    "resolve_observer",
     "simulate",
     "simulate_batch",
     "simulate_many",
@@ -151,6 +152,16 @@ def _static_length(max_updates, is_target, name: str, *trees) -> int:
     return _count_updates(is_target)
 
 
+def resolve_observer(scenario: Scenario, gains: obs.Gains) -> Scenario:
+    """`scenario` with its observer configuration as a run with `gains` compiles it
+    (`observer.resolve_config`: e.g. the recursive observer's twist paths left out where
+    omega = v = 0); the run engines call this where a run starts."""
+    config = obs.resolve_config(scenario.observer, gains)
+    if config is scenario.observer:
+        return scenario
+    return eqx.tree_at(lambda s: s.observer, scenario, config)
+
+
 def simulate(
     scenario: Scenario,
     gains: obs.Gains | None = None,
@@ -239,6 +250,7 @@ def _run(
     checkpoint=False,
 ):
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
+    scenario = resolve_observer(scenario, gains)
     max_updates = _static_length(max_updates, is_target, "simulate", scenario, gains)
     arguments = (scenario, gains, truth, measured, is_target, max_updates, save, save_every)
     if not progress:
@@ -287,6 +299,7 @@ def simulate_batch(
     _check_save(save, save_every)
     segment_steps = segmented.check_segment_steps(scenario, segment_steps)
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
+    scenario = resolve_observer(scenario, gains)
     sizes = []
     if keys is not None:
         sizes.append(jnp.shape(jax.random.key_data(keys))[0])
@@ -505,6 +518,7 @@ def simulate_many(
     if not scenarios:
         raise ValueError("simulate_many: scenarios is empty")
     gains = obs.default_gains(scenarios[0].observer.variant) if gains is None else gains
+    scenarios = [resolve_observer(scenario, gains) for scenario in scenarios]
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
     prepared = _prepare_many(stacked)
     max_updates = _static_length(max_updates, prepared[2], "simulate_many", stacked, gains)
