@@ -110,6 +110,7 @@ once, so an update costs O(new rays):
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import equinox as eqx
 import jax
@@ -147,7 +148,9 @@ class RecursiveOptions(robust.RobustOptions):
 
     Arguments:
         time_constant: s, in (0, inf]; the statistics forget as exp(-age / time_constant)
-            (inf: plain sums, nothing forgotten) once the estimate fits them.
+            (inf: plain sums, nothing forgotten) once the estimate fits them. A number (one
+            compiled program per value, as every other option) or a scalar array (traced:
+            what `jaxscan tune` tunes and differentiates; not range-checked here).
         settle_time: s, in (0, inf]; while it does not (the misfit gate `robust.fit_gate`
             of the full corrections averaged over `mismatch_time`, below 1), they also forget
             at rate (1 - gate) / settle_time: points assigned to faces by an estimate far off
@@ -196,7 +199,9 @@ class RecursiveOptions(robust.RobustOptions):
             second at batch 1, 4.0e6 -> 4.7e6 scenario-steps/s at 64, 4.3e6 -> 5.0e6 at 1024.
     """
 
-    time_constant: float = eqx.field(default=5.0, static=True)
+    # Not static: the tuner passes it as a traced array (a Python number stays a static
+    # leaf under `equinox.filter_jit`, one program per value, like the static options).
+    time_constant: float | Float[Array, ""] = 5.0
     settle_time: float = eqx.field(default=0.05, static=True)
     mismatch_time: float = eqx.field(default=0.1, static=True)
     walk_step: float = eqx.field(default=0.0009, static=True)
@@ -224,7 +229,9 @@ class RecursiveOptions(robust.RobustOptions):
             )
         for name, unit in (("time_constant", "s"), ("settle_time", "s"), ("gate_distance", "m")):
             value = getattr(self, name)
-            if not value > 0:
+            if isinstance(value, jax.Array | jax.core.Tracer):
+                continue  # a traced time constant (the tuner's): checked where it is made
+            if not (isinstance(value, numbers.Real) and value > 0):
                 raise ValueError(f"RecursiveOptions.{name} = {value!r}: must be in (0, inf] {unit}")
         for name, unit in (
             ("settled_angle", "rad"),

@@ -149,17 +149,28 @@ def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     # forward program is then compiled once (for the six differences), the gradient once.
     max_updates = sim._count_updates(sim.prepare(scenario)[2])
 
-    def loss(gains):
-        summary = sim.simulate(scenario, gains, save="summary", max_updates=max_updates).summary
+    def loss(gains, time_constant=5.0):
+        # The forgetting time constant as an array: traced, as the tuner passes it.
+        options = recursive.RecursiveOptions(time_constant=jnp.asarray(time_constant))
+        config = dataclasses.replace(scenario.observer, options=options)
+        run = dataclasses.replace(scenario, observer=config)
+        summary = sim.simulate(run, gains, save="summary", max_updates=max_updates).summary
         return summary.final_orientation_error + summary.final_size_error**2
 
     gains = recursive.default_gains()
-    value, gradient = jax.value_and_grad(loss)(gains)
+    value, (gradient, time_gradient) = jax.value_and_grad(loss, argnums=(0, 1))(
+        gains, jnp.asarray(5.0)
+    )
     # Traced gains keep the twist paths in the program (`RecursiveOptions.twist_paths`
     # None); the concrete default gains leave them out: the same run to rounding.
     np.testing.assert_allclose(float(loss(gains)), float(value), rtol=1e-10)
     values = np.array(list(gradient.to_dict().values()))
     assert np.all(np.isfinite(values))
+    # d/d time_constant too (the same forward program: the value is an argument).
+    step = 0.05
+    numeric = float(loss(gains, 5.0 + step) - loss(gains, 5.0 - step))
+    np.testing.assert_allclose(float(time_gradient), numeric / (2 * step), rtol=1e-3)
+    assert float(time_gradient) != 0
     assert float(gradient.s) != 0 and float(gradient.p) != 0
     # Every gain on a path matches central differences (measured to 6 digits: R -0.63076,
     # s -0.048831, p 0.00041896). With the silhouette weights' gradient stopped (as the

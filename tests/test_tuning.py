@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import tomllib
 
 import equinox as eqx
 import jax
@@ -22,6 +23,7 @@ from hypothesis import strategies as st
 
 from jaxscan import config as config_lib
 from jaxscan import observer as obs
+from jaxscan import recursive
 from jaxscan import simulate as sim
 from jaxscan.lie import make_pose, so3_exp
 from jaxscan.mesh import Mesh, cube
@@ -370,6 +372,51 @@ def test_bad_tuning_config_names_the_key(change, message):
         tuning_config_from_dict(data)
 
 
+def test_time_constant_is_tuned_as_the_recursive_observers_option():
+    """`time_constant` in [gains] tune: the recursive observer's forgetting, traced through
+    the scenarios' options (`tuning.problem.Tunables`): the same summaries as the option
+    set in [observer_options] (a static value, compiled in), and a value that matters."""
+    from tuning.problem import build_batch, summaries, tunables_of
+
+    data = copy.deepcopy(TINY)
+    data["simulation"]["observer"] = {"variant": "recursive"}
+    data["method"]["temperatures"] = []
+    data["gains"] = {
+        "tune": ["s", "time_constant"],
+        "bounds": {"s": [1e-3, 0.1], "time_constant": [0.05, 50.0]},
+    }
+    config = tuning_config_from_dict(data)
+    assert config.tuned == ("s", "time_constant") and config.tuned_options == ("time_constant",)
+    assert config.base_parameters()["time_constant"] == 5.0
+    assert config.initial["time_constant"] == 5.0
+    batch = build_batch(config, config.training)
+    run = eqx.filter_jit(summaries)  # one program for every traced value
+    values = config.base_gains() | {"time_constant": 0.05}
+    traced = run(tunables_of(values, config.tuned, jnp.float64), batch)
+    # The same value as a static option (what an [observer_options] table builds).
+    assert batch.stacked is not None  # the groups run as one program (`Batch.stacked`)
+    static = eqx.tree_at(
+        lambda b: b.stacked.scenario.observer.options,
+        batch,
+        recursive.RecursiveOptions(time_constant=0.05),
+        is_leaf=lambda x: x is None,
+    )
+    expected = summaries(obs.Gains(**config.base_gains()), static)
+    for a, b in zip(jax.tree.leaves(traced), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13)
+    default = run(tunables_of(values | {"time_constant": 5.0}, config.tuned, jnp.float64), batch)
+    assert not np.allclose(traced.mean_size_error, default.mean_size_error, rtol=1e-6)
+    # The tuned file carries it as an observer option.
+    from tuning.cli import _gains_toml
+
+    written = tomllib.loads(_gains_toml(values, ["header"]))
+    assert written["observer_options"] == {"time_constant": 0.05}
+    # Only the recursive observer has it.
+    data["simulation"]["observer"] = {"variant": "thesis"}
+    with pytest.raises(ValueError, match="'time_constant' is an option of the recursive"):
+        tuning_config_from_dict(data)
+
+
 def test_tune_cli_rejects_bad_config(tmp_path, capsys):
     from jaxscan.cli import main
 
@@ -387,7 +434,7 @@ def test_default_tuning_config_is_valid():
     from tuning.problem import cases
 
     config = load_tuning_config()
-    assert config.tuned == obs.Gains.names()
+    assert config.tuned == obs.Gains.names() + ("time_constant",)
     # The default observer of `jaxscan simulate`, its default gains the baseline.
     assert config.simulation.observer == config_lib.SimulationConfig().observer
     assert config.simulation.observer.variant == "recursive"
@@ -528,16 +575,21 @@ def test_groups_run_stacked_as_one_program_like_one_program_each():
 
 @settings(max_examples=60, deadline=None)
 @given(
-    tuned=st.lists(st.sampled_from(obs.Gains.names()), min_size=1, max_size=7, unique=True),
+    tuned=st.lists(
+        st.sampled_from(obs.Gains.names() + ("time_constant",)), min_size=1, max_size=8, unique=True
+    ),
     low_exponent=st.floats(-6.0, -1.0),
     decades=st.floats(0.5, 4.0),
     place=st.floats(0.0, 1.0),
 )
 def test_log_space_parametrisation_round_trips(tuned, low_exponent, decades, place):
-    """u <-> gains <-> theta: a gain inside its bounds comes back from its u and its theta
-    (float64); the frozen gains keep their values; theta = logit(u) inverts the sigmoid."""
-    from tuning.config import GAIN_NAMES
+    """u <-> gains <-> theta: a gain (or the time constant) inside its bounds comes back from
+    its u and its theta (float64); the frozen gains keep their values; theta = logit(u)
+    inverts the sigmoid."""
+    from tuning.config import GAIN_NAMES, PARAMETER_NAMES
     from tuning.problem import Parametrisation, gains_dict, logit
+
+    tuned = [name for name in PARAMETER_NAMES if name in tuned]  # the configuration's order
 
     low, high = 10.0**low_exponent, 10.0 ** (low_exponent + decades)
     fixed = np.arange(1.0, 8.0) * 1e-3
@@ -551,15 +603,18 @@ def test_log_space_parametrisation_round_trips(tuned, low_exponent, decades, pla
     unit = (place + np.arange(len(tuned)) / 7.0) % 1.0
     values = {name: float(low * (high / low) ** u) for name, u in zip(tuned, unit, strict=True)}
     np.testing.assert_allclose(parametrisation.unit_of(values), unit, atol=1e-12)
-    back = gains_dict(parametrisation.gains_from_unit(jnp.asarray(unit)))
+    back = gains_dict(parametrisation.tunables_from_unit(jnp.asarray(unit)))
     for name in GAIN_NAMES:
         expected = values[name] if name in tuned else fixed[GAIN_NAMES.index(name)]
         np.testing.assert_allclose(back[name], expected, rtol=1e-12)
+    assert ("time_constant" in back) == ("time_constant" in tuned)
+    if "time_constant" in tuned:
+        np.testing.assert_allclose(back["time_constant"], values["time_constant"], rtol=1e-12)
     inside = np.clip(unit, 0.02, 0.98)
     theta = parametrisation.theta_of(values)
     np.testing.assert_allclose(theta, logit(inside), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.asarray(jax.nn.sigmoid(jnp.asarray(theta))), inside, atol=1e-12)
-    through_theta = gains_dict(parametrisation.gains(jnp.asarray(theta)))
+    through_theta = gains_dict(parametrisation.tunables(jnp.asarray(theta)))
     for name in tuned:
         expected = low * (high / low) ** inside[tuned.index(name)]
         np.testing.assert_allclose(through_theta[name], expected, rtol=1e-10)

@@ -6,8 +6,11 @@ evaluates the default gains and every run's gains on the held-out batch with the
 simulation, and writes, each atomically:
 
 - `DIR/tuned_gains.toml`: a [gains] table with all seven gains (the frozen ones included),
-  loadable by `jaxscan simulate --gains` (`jaxscan.config.gains_from_toml`): the chosen
-  tuner's run with the lowest training loss;
+  loadable by `jaxscan simulate --gains` (`jaxscan.config.gains_from_toml`), and where
+  observer options were tuned (`tuning.config.OPTION_NAMES`, e.g. `time_constant`) an
+  [observer_options] table with them (`--gains` reads the gains only; put the options in the
+  `--config` file's [observer_options]): the chosen tuner's run with the lowest training
+  loss;
 - `DIR/tuning_report.json`: held-out losses (`heldout_loss_default`, `heldout_loss_tuned`,
   each peer's median `heldout_loss_random_search`, `heldout_loss_cmaes`, `heldout_loss_tpe`;
   `heldout_loss_median`, `heldout_loss_range` and `heldout_loss_by_seed` of every tuner;
@@ -95,8 +98,14 @@ def _row(tree, index: int):
 def _gains_toml(gains: dict[str, float], header: list[str]) -> str:
     import tomli_w
 
+    from tuning.config import OPTION_NAMES
+
     comments = "".join(f"# {line}\n" for line in header)
-    return comments + tomli_w.dumps({"gains": {name: gains[name] for name in GAIN_NAMES}})
+    tables = {"gains": {name: gains[name] for name in GAIN_NAMES}}
+    options = {name: gains[name] for name in OPTION_NAMES if name in gains}
+    if options:
+        tables["observer_options"] = options
+    return comments + tomli_w.dumps(tables)
 
 
 def _plot(results: dict, default_loss: float, path: Path) -> None:
@@ -177,7 +186,6 @@ def run_tune(
     import jax.numpy as jnp
 
     from jaxscan import _files
-    from jaxscan.observer import Gains
     from tuning import search
     from tuning.problem import (
         build_problem,
@@ -185,6 +193,7 @@ def run_tune(
         losses_by_group,
         losses_from_summaries,
         population_summaries,
+        tunables_of,
     )
 
     def say(message: str) -> None:
@@ -219,10 +228,11 @@ def run_tune(
             seed = config.method.seed + index
             say(f"running {name} (seed {seed}, budget {config.method.budget} simulations)")
             results[name].append(search.TUNERS[name](problem, config, log=say, seed=seed))
-    base = config.base_gains()
+    base = config.base_parameters()
 
     def gains_of(result) -> dict[str, float]:
-        return gains_dict(parametrisation.gains_from_unit(jnp.asarray(result.unit, problem.dtype)))
+        unit = jnp.asarray(result.unit, problem.dtype)
+        return gains_dict(parametrisation.tunables_from_unit(unit))
 
     say("evaluating on the held-out scenarios (exact simulation)")
     heldout = problem.heldout.with_temperature(None)
@@ -230,7 +240,7 @@ def run_tune(
     def evaluate(gains: dict[str, float]):
         # One set of gains at a time: the default gains may lie outside the tuned gains'
         # bounds (a zero gain): they are evaluated as they are, not clipped into the box.
-        one = Gains(**{n: jnp.asarray([gains[n]], problem.dtype) for n in GAIN_NAMES})
+        one = tunables_of(gains, config.tuned, problem.dtype, batch=1)
         summary = jax.device_get(population_summaries(one, heldout))
         value = float(losses_from_summaries(summary, heldout, problem.weights)[0])
         per_group = losses_by_group(_row_of(summary, 0), heldout, problem.weights)
@@ -279,7 +289,7 @@ def run_tune(
     say("checking the gradient at the tuned gains against central differences")
     check = search.gradient_check(problem, config, results["gradient"][0].unit)
     training_batch = problem.training.with_temperature(None)
-    default_only = Gains(**{n: jnp.asarray([base[n]], problem.dtype) for n in GAIN_NAMES})
+    default_only = tunables_of(base, config.tuned, problem.dtype, batch=1)
     default_training = float(
         losses_from_summaries(
             population_summaries(default_only, training_batch), training_batch, problem.weights

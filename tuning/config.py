@@ -24,7 +24,8 @@ per_motion = 32
 seed = 1                # must differ from [scenarios] seed; ranges default to [scenarios]'
 
 [gains]
-tune = ["R", "omega", "alpha", "p", "v", "a", "s"]  # default: all seven less `frozen`
+tune = ["R", "omega", "alpha", "p", "v", "a", "s"]  # default: all seven less `frozen`;
+                        # "time_constant" too (variant "recursive": its forgetting, s)
 frozen = []             # kept at their [simulation] values
 bounds = { R = [1e-4, 0.1], s = [1e-4, 0.1] }        # required for every tuned gain
 initial = { R = 0.005 } # start of the gradient and CMA-ES: default the [simulation] gain
@@ -68,6 +69,13 @@ import tomli_w
 from jaxscan import config as config_lib
 
 GAIN_NAMES = ("R", "omega", "alpha", "p", "v", "a", "s")
+OPTION_NAMES = ("time_constant",)
+"""Observer options the tuners can tune beside the gains ([gains] tune, bounds, initial), and
+the variant each belongs to (`OPTION_VARIANTS`): the recursive observer's forgetting time
+constant, s (`jaxscan.recursive.RecursiveOptions.time_constant`)."""
+OPTION_VARIANTS = {"time_constant": "recursive"}
+PARAMETER_NAMES = GAIN_NAMES + OPTION_NAMES
+"""Everything [gains] tune may name, in the order of the tuned vector u."""
 METHODS = ("gradient", "cmaes", "random", "tpe")
 OPTIMISERS = ("bfgs", "adam")
 SIZE_SIGNS = ("random", "positive", "negative")
@@ -128,9 +136,10 @@ class TuningConfig:
             default gains and the values of frozen gains, [run] duration and dtype).
         motions: the [motion] sections of the scenarios (at least one).
         training, heldout: how the two batches are drawn.
-        tuned: names of the tuned gains (in `GAIN_NAMES` order); the others are frozen.
-        bounds: (low, high) of each tuned gain, 0 < low < high (the search is log-uniform).
-        initial: the starting value of each tuned gain, inside its bounds.
+        tuned: names of the tuned gains and options (in `PARAMETER_NAMES` order); the gains
+            not named are frozen, the options not named keep their [simulation] values.
+        bounds: (low, high) of each tuned name, 0 < low < high (the search is log-uniform).
+        initial: the starting value of each tuned name, inside its bounds.
         loss: the loss weights and floors.
         method: the tuner and its budget.
         source: the file it was read from (None: built in Python).
@@ -164,6 +173,17 @@ class TuningConfig:
     def base_gains(self) -> dict[str, float]:
         """The [simulation] gains (the variant's defaults where left out)."""
         return config_lib.resolved_gains(self.simulation)
+
+    @property
+    def tuned_options(self) -> tuple[str, ...]:
+        """The tuned observer options (of `OPTION_NAMES`)."""
+        return tuple(name for name in self.tuned if name in OPTION_NAMES)
+
+    def base_parameters(self) -> dict[str, float]:
+        """The [simulation] gains and the value of every tuned option there (the starting
+        point that "default" means in the report)."""
+        options = base_options(self.simulation)
+        return self.base_gains() | {name: options[name] for name in self.tuned_options}
 
     def with_method(self, name: str) -> TuningConfig:
         """The same configuration with another tuner (`--method`), validated."""
@@ -321,25 +341,55 @@ def _draws(section: str, table: dict[str, Any], base: Draws) -> Draws:
     return dataclasses.replace(base, **values)
 
 
-def _names(where: str, value: Any) -> tuple[str, ...]:
+def _names(where: str, value: Any, allowed: tuple[str, ...] = GAIN_NAMES) -> tuple[str, ...]:
     _check(
         where,
-        isinstance(value, list) and all(v in GAIN_NAMES for v in value),
+        isinstance(value, list) and all(v in allowed for v in value),
         value,
-        "must be an array of gain names from " + ", ".join(GAIN_NAMES),
+        "must be an array of names from " + ", ".join(allowed),
     )
     _check(where, len(set(value)) == len(value), value, "must not repeat a gain")
     return tuple(value)
 
 
-def _gains(table: dict[str, Any], base_gains: dict[str, float]):
+def base_options(simulation: config_lib.SimulationConfig) -> dict[str, float]:
+    """The value each of `OPTION_NAMES` has in `simulation` (its [observer_options], else the
+    variant's default); only the options of `simulation`'s variant."""
+    from jaxscan import observer
+
+    variant = simulation.observer.variant
+    values = {}
+    for name in OPTION_NAMES:
+        if OPTION_VARIANTS[name] != variant:
+            continue
+        options = observer.variant_module(variant).options_from_dict(
+            simulation.observer_options.as_dict()
+        )
+        values[name] = float(getattr(options, name))
+    return values
+
+
+def _gains(table: dict[str, Any], base_gains: dict[str, float], variant: str = "recursive"):
     _known("[gains]", table, ("tune", "frozen", "bounds", "initial"))
     frozen = _names("[gains] frozen", table.get("frozen", []))
-    tune = _names("[gains] tune", table.get("tune", [n for n in GAIN_NAMES if n not in frozen]))
+    tune = _names(
+        "[gains] tune",
+        table.get("tune", [n for n in GAIN_NAMES if n not in frozen]),
+        PARAMETER_NAMES,
+    )
     both = [name for name in tune if name in frozen]
     _check("[gains] tune", not both, list(tune), f"{both} also listed in [gains] frozen")
     _check("[gains] tune", len(tune) >= 1, list(tune), "must name at least one gain")
-    tuned = tuple(name for name in GAIN_NAMES if name in tune)
+    for name in tune:
+        if name in OPTION_VARIANTS:
+            _check(
+                "[gains] tune",
+                OPTION_VARIANTS[name] == variant,
+                list(tune),
+                f"{name!r} is an option of the {OPTION_VARIANTS[name]} observer, not of "
+                f"[simulation.observer] variant = {variant!r}",
+            )
+    tuned = tuple(name for name in PARAMETER_NAMES if name in tune)
     bounds_table = _table("[gains] bounds", table.get("bounds", {}))
     _known("[gains] bounds", bounds_table, tuned)
     bounds = {}
@@ -514,7 +564,9 @@ def tuning_config_from_dict(data: dict[str, Any], source: Path | None = None) ->
         f"must differ from [scenarios] seed = {training.seed} (held-out keys must be new)",
     )
     tuned, bounds, initial = _gains(
-        _table("[gains]", data.get("gains", {})), config_lib.resolved_gains(simulation)
+        _table("[gains]", data.get("gains", {})),
+        config_lib.resolved_gains(simulation) | base_options(simulation),
+        simulation.observer.variant,
     )
     config = TuningConfig(
         simulation=simulation,

@@ -38,7 +38,7 @@ from jaxscan import metrics
 from jaxscan import simulate as sim
 from jaxscan.lie import so3_exp
 from jaxscan.observer import Gains
-from tuning.config import GAIN_NAMES, Draws, TuningConfig
+from tuning.config import GAIN_NAMES, OPTION_NAMES, Draws, TuningConfig
 
 
 class Group(eqx.Module):
@@ -105,11 +105,25 @@ class Batch(eqx.Module):
         )
 
 
-class Parametrisation(eqx.Module):
-    """The tuned gains as a point of the log-uniform box (see the module doc).
+class Tunables(eqx.Module):
+    """What one loss evaluation runs with: the gains, and the tuned observer options.
 
     Arguments:
-        tuned: names of the tuned gains (static).
+        gains: the seven gains.
+        options: {name: scalar} for the tuned ones of `tuning.config.OPTION_NAMES` (e.g. the
+            recursive observer's time_constant, s), set into every scenario's observer
+            options; empty: the scenarios' own.
+    """
+
+    gains: Gains
+    options: dict[str, Float[Array, ""]] = eqx.field(default_factory=dict)
+
+
+class Parametrisation(eqx.Module):
+    """The tuned gains and options as a point of the log-uniform box (see the module doc).
+
+    Arguments:
+        tuned: names of the tuned gains and options (static; `PARAMETER_NAMES` order).
         log_low, log_high: (k,) log of the bounds.
         fixed: (7,) the value of every gain (those of the tuned ones are overwritten).
     """
@@ -119,17 +133,34 @@ class Parametrisation(eqx.Module):
     log_high: Float[Array, " k"]
     fixed: Float[Array, "7"]
 
-    def gains_from_unit(self, unit: Float[Array, " k"]) -> Gains:
-        """Gains at u in [0, 1]^k (clipped into it)."""
+    def _values(self, unit: Float[Array, " k"]) -> Float[Array, " k"]:
         unit = jnp.clip(unit, 0.0, 1.0)
         values = jnp.exp(self.log_low + (self.log_high - self.log_low) * unit)
-        index = jnp.asarray([GAIN_NAMES.index(name) for name in self.tuned])
-        full = self.fixed.at[index].set(values.astype(self.fixed.dtype))
+        return values.astype(self.fixed.dtype)
+
+    def gains_from_unit(self, unit: Float[Array, " k"]) -> Gains:
+        """Gains at u in [0, 1]^k (clipped into it); tuned options are left out."""
+        values = self._values(unit)
+        tuned = [(i, name) for i, name in enumerate(self.tuned) if name in GAIN_NAMES]
+        full = self.fixed
+        if tuned:
+            index = jnp.asarray([GAIN_NAMES.index(name) for _, name in tuned])
+            full = full.at[index].set(values[jnp.asarray([i for i, _ in tuned])])
         return Gains(**{name: full[i] for i, name in enumerate(GAIN_NAMES)})
+
+    def tunables_from_unit(self, unit: Float[Array, " k"]) -> Tunables:
+        """The gains and the tuned options at u in [0, 1]^k (clipped into it)."""
+        values = self._values(unit)
+        options = {name: values[i] for i, name in enumerate(self.tuned) if name in OPTION_NAMES}
+        return Tunables(gains=self.gains_from_unit(unit), options=options)
 
     def gains(self, theta: Float[Array, " k"]) -> Gains:
         """Gains at the unconstrained theta (u = sigmoid(theta))."""
         return self.gains_from_unit(jax.nn.sigmoid(theta))
+
+    def tunables(self, theta: Float[Array, " k"]) -> Tunables:
+        """Gains and tuned options at the unconstrained theta (u = sigmoid(theta))."""
+        return self.tunables_from_unit(jax.nn.sigmoid(theta))
 
     def unit_of(self, values: dict[str, float]) -> np.ndarray:
         """u of the tuned gains' values (clipped into [0, 1])."""
@@ -150,8 +181,43 @@ def logit(unit) -> np.ndarray:
     return np.log(unit) - np.log1p(-unit)
 
 
-def gains_dict(gains: Gains) -> dict[str, float]:
+def gains_dict(gains: Gains | Tunables) -> dict[str, float]:
+    """{name: value} of the gains (and of the tuned options, for `Tunables`)."""
+    if isinstance(gains, Tunables):
+        options = {name: float(value) for name, value in gains.options.items()}
+        return gains_dict(gains.gains) | options
     return {name: float(getattr(gains, name)) for name in GAIN_NAMES}
+
+
+def tunables_of(values: dict[str, float], tuned: tuple[str, ...], dtype, batch: int | None = None):
+    """`Tunables` of a {name: value} dict (every gain; the options named in `tuned`), each a
+    scalar, or (batch,) with `batch` given (host side)."""
+
+    def array(value):
+        value = jnp.asarray(value, dtype)
+        return value if batch is None else jnp.broadcast_to(value, (batch,))
+
+    return Tunables(
+        gains=Gains(**{name: array(values[name]) for name in GAIN_NAMES}),
+        options={name: array(values[name]) for name in tuned if name in OPTION_NAMES},
+    )
+
+
+def _with_options(scenario: sim.Scenario, options: dict) -> sim.Scenario:
+    """`scenario` with the tuned observer options set (none: unchanged)."""
+    if not options:
+        return scenario
+    from jaxscan import observer as obs
+
+    config = scenario.observer
+    current = config.options
+    if current is None:
+        current = obs.variant_module(config.variant).options_from_dict({})
+    names = list(options)
+    current = eqx.tree_at(
+        lambda o: [getattr(o, name) for name in names], current, [options[n] for n in names]
+    )
+    return eqx.tree_at(lambda s: s.observer.options, scenario, current, is_leaf=lambda x: x is None)
 
 
 class Problem(eqx.Module):
@@ -343,10 +409,13 @@ def build_problem(config: TuningConfig) -> Problem:
     )
 
 
-def summaries(gains: Gains, batch: Batch, checkpoint: bool = False) -> sim.Summary:
+def summaries(gains: Gains | Tunables, batch: Batch, checkpoint: bool = False) -> sim.Summary:
     """The observer's Summary of every scenario of the batch (leading axis: the batch, the
-    groups in order). Exact or relaxed as the batch's observers say. `checkpoint`: for
-    gradients, each update recomputed in the reverse pass (`jaxscan.simulate.observe`)."""
+    groups in order) with `gains` (and the tuned options of a `Tunables`). Exact or relaxed
+    as the batch's observers say. `checkpoint`: for gradients, each update recomputed in the
+    reverse pass (`jaxscan.simulate.observe`)."""
+    options = gains.options if isinstance(gains, Tunables) else {}
+    gains = gains.gains if isinstance(gains, Tunables) else gains
     if batch.stacked is not None:
         stacked = batch.stacked
 
@@ -357,6 +426,7 @@ def summaries(gains: Gains, batch: Batch, checkpoint: bool = False) -> sim.Summa
                     stacked.scenario,
                     (key, initial_error, motion),
                 )
+                member = _with_options(member, options)
                 result = sim.observe(
                     member,
                     gains,
@@ -385,6 +455,7 @@ def summaries(gains: Gains, batch: Batch, checkpoint: bool = False) -> sim.Summa
             member = eqx.tree_at(
                 lambda s: (s.key, s.initial_error), group.scenario, (key, initial_error)
             )
+            member = _with_options(member, options)
             result = sim.observe(
                 member,
                 gains,
@@ -411,7 +482,7 @@ def normalised_errors(summary: sim.Summary, batch: Batch) -> Float[Array, "N 3"]
 
 
 def loss(
-    gains: Gains, batch: Batch, weights: Float[Array, "3"], checkpoint: bool = False
+    gains: Gains | Tunables, batch: Batch, weights: Float[Array, "3"], checkpoint: bool = False
 ) -> Float[Array, ""]:
     """The loss of the module doc (weights summing to 1) over the batch."""
     return jnp.mean(normalised_errors(summaries(gains, batch, checkpoint), batch) @ weights)
@@ -458,6 +529,6 @@ def losses_by_group(summary: sim.Summary, batch: Batch, weights) -> dict[str, di
 
 
 @eqx.filter_jit
-def population_summaries(gains: Gains, batch: Batch) -> sim.Summary:
-    """Summaries (P, N) for P stacked Gains (leading axis P on every field)."""
+def population_summaries(gains: Gains | Tunables, batch: Batch) -> sim.Summary:
+    """Summaries (P, N) for P stacked Gains or Tunables (leading axis P on every field)."""
     return jax.vmap(lambda g: summaries(g, batch))(gains)

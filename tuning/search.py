@@ -89,7 +89,7 @@ def exact_losses(problem: Problem, units, batch=None) -> np.ndarray:
     batched simulation of P x N scenarios; NaN and inf read as inf."""
     batch = (problem.training if batch is None else batch).with_temperature(None)
     units = jnp.asarray(np.atleast_2d(units), problem.dtype)
-    gains = jax.vmap(problem.parametrisation.gains_from_unit)(units)
+    gains = jax.vmap(problem.parametrisation.tunables_from_unit)(units)
     summary = population_summaries(gains, batch)
     return _finite_or_inf(losses_from_summaries(summary, batch, problem.weights))
 
@@ -119,7 +119,7 @@ def value_and_gradient(
     One compiled program per batch structure and temperature, whoever calls it: every seed
     of the gradient tuner, every step of its solver and `gradient_check` reuse it."""
     return jax.value_and_grad(
-        lambda t: loss(parametrisation.gains(t), batch, weights, checkpoint=True)
+        lambda t: loss(parametrisation.tunables(t), batch, weights, checkpoint=True)
     )(theta)
 
 
