@@ -398,6 +398,8 @@ def run_tune(
         f"default gains {default_value:.4f}",
         "load with: jaxscan simulate --gains tuned_gains.toml",
     ]
+    if config.tuned_options:
+        header[-1] += " (the gains; [observer_options] goes into a --config file)"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # Everything is computed before anything is written; each file is renamed into place.
