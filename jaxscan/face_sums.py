@@ -119,8 +119,8 @@ def twist_transform(
 ) -> FaceMoments:
     """The sums after a twist correction (omega, velocity) (body frame, rad/s, m/s): a point
     of age tau moves to q - tau (omega x q + velocity), to first order in the correction; the
-    highest age moments are left unchanged (they would need the next ones; module
-    docstring)."""
+    highest age moments are left unchanged (they would need the next ones; why the sums keep
+    one power more than the rate fit reads: `jaxscan.recursive`'s docstring)."""
     weight, point, scatter = moments.weight, moments.point, moments.scatter
     a = -omega
     b = -velocity
