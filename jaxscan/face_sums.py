@@ -248,18 +248,7 @@ def face_rates(
     )  # (T,6)
     system = system / total[:, None, None]
     rhs = rhs / total[:, None]
-    tilt_damping = flat_length**2
-    damping = jnp.asarray(
-        [
-            tilt_damping,
-            tilt_damping,
-            tilt_damping * rate_time**2,
-            tilt_damping * rate_time**2,
-            1e-9,
-            rate_time**2,
-        ],
-        dtype,
-    )
+    damping = robust.rate_damping(flat_length, rate_time, dtype)
     damped = system + jnp.diag(damping)
     solution, positive = solve_spd_checked(damped, rhs)
     # The sums of a face are a Gram matrix of its points' features, positive definite with

@@ -358,6 +358,24 @@ class FaceRates(eqx.Module):
     information: Float[Array, "T 3 3"] | None = None
 
 
+def rate_damping(flat_length: float, rate_time: float, dtype) -> Float[Array, "6"]:
+    """The diagonal damping of the plane-rate fit's six unknowns (tilt (2), normal rate (2),
+    offset, offset rate; `fit_rates`, `face_sums.face_rates`): tilts by `flat_length`^2,
+    rates by that times `rate_time`^2, the offset barely, the offset rate by `rate_time`^2."""
+    tilt_damping = flat_length**2
+    return jnp.asarray(
+        [
+            tilt_damping,
+            tilt_damping,
+            tilt_damping * rate_time**2,
+            tilt_damping * rate_time**2,
+            1e-9,
+            rate_time**2,
+        ],
+        dtype,
+    )
+
+
 def fit_rates(
     points: Float[Array, "W 3"],
     times: Float[Array, " W"],
@@ -399,18 +417,7 @@ def fit_rates(
     target = -jnp.einsum("wtk,tk->wt", deviation, face_normals)
     system = jnp.einsum("wt,wti,wtj->tij", weights, features, features) / total[:, None, None]
     rhs = jnp.einsum("wt,wti,wt->ti", weights, features, target) / total[:, None]
-    tilt_damping = flat_length**2
-    damping = jnp.asarray(
-        [
-            tilt_damping,
-            tilt_damping,
-            tilt_damping * rate_time**2,
-            tilt_damping * rate_time**2,
-            1e-9,
-            rate_time**2,
-        ],
-        dtype,
-    )
+    damping = rate_damping(flat_length, rate_time, dtype)
     solution = jnp.linalg.solve(system + jnp.diag(damping), rhs[..., None])[..., 0]
     normal_rate = jnp.einsum("ti,tik->tk", solution[:, 2:4], basis)
     offset_rate = solution[:, 5] + jnp.einsum("tk,tk->t", normal_rate, planes.centroid)

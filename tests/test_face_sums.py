@@ -5,20 +5,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxscan import face_sums, recursive, robust
 from jaxscan.faces import mesh_faces, tangent_basis
 from jaxscan.lie import so3_exp
 from jaxscan.mesh import cube
-
-
-@pytest.fixture(autouse=True)
-def _x64():
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", previous)
 
 
 def _points(seed, count=200):
