@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from jaxscan import atan, lie
+from jaxscan import atan, lie, thesis
 from jaxscan import observer as obs
 from jaxscan import raycast as raycast_lib
 from jaxscan.engine import gather_updates
@@ -328,9 +328,9 @@ def _body_rays(rotation, position, origins, directions):
 
 
 def _safe_norm3(x):
-    """`observer._safe_norm` of a 3-vector of arrays."""
+    """`thesis._safe_norm` of a 3-vector of arrays."""
     squared = dot3(x, x)
-    positive = squared > obs.EPS**2
+    positive = squared > thesis.EPS**2
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
 
 
@@ -342,7 +342,7 @@ def _safe_normalize3(x):
 
 
 def _safe_mean(values, present):
-    """`observer._safe_mean` over a list of (B,) values (or 3-tuples of them)."""
+    """`thesis._safe_mean` over a list of (B,) values (or 3-tuples of them)."""
     weights = [
         m.astype(values[0][0].dtype if isinstance(values[0], tuple) else values[0].dtype)
         for m in present
@@ -371,7 +371,7 @@ _TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
 
 
 def _plane_cross(points, present):
-    """The cross product (p2 - p1) x (p3 - p1) of `observer._plane_normal` (before the
+    """The cross product (p2 - p1) x (p3 - p1) of `thesis._plane_normal` (before the
     normalisation), p1, p2, p3 the first three present points: the cross product of each
     triple, selected by the presence pattern (the selection is exact)."""
 
@@ -394,7 +394,7 @@ def _plane_cross(points, present):
 
 
 def _update_vectors(size, origins, directions, measured_in, in_view, predicted, config):
-    """The update vectors (r_update (3), p_update (3), s_update) of `observer.update`
+    """The update vectors (r_update (3), p_update (3), s_update) of `thesis.update_state`
     (the exact rule) for the lanes; origins, directions (4, 3, B), measured_in, in_view,
     predicted (4, B)."""
     dtype = size.dtype
@@ -485,7 +485,7 @@ def _update_vectors(size, origins, directions, measured_in, in_view, predicted, 
 def _correct(
     rotation, position, twist, wrench, size, r_update, p_update, size_update, config, gains
 ):
-    """`observer._correct` for the lanes."""
+    """`thesis._correct` for the lanes."""
     new_rotation = matmul3(so3_exp(tuple(gains.R * c for c in r_update)), rotation)
     new_position = tuple(p + gains.p * u for p, u in zip(position, p_update, strict=True))
     r_body = rotate_transposed(rotation, r_update)

@@ -1,8 +1,17 @@
-"""The thesis observer (section 4.1.5, Algorithm 1): estimate, separate, update.
+"""The observer family (section 4.1.5, Algorithm 1): estimate, separate, dispatch.
 
 The observer estimates the target's pose S (in {F}), body-frame twist T and wrench W, and its
 size s, from the ranges of a scanning rangefinder. Every function here is pure, `jit`- and
 `vmap`-able; the caller decides on `jit`.
+
+This module owns what every variant shares: the types (`Gains`, `ObserverConfig`,
+`ObserverState`, `Window`, `EdgeRays`, `UpdateInputs`), the motion model (`propagate`,
+`estimate`), object separation (`identify`), the update inputs (`gather_inputs`,
+`edge_rays`, `window_source`, `with_window`), the range predictions against an estimate
+(`predict_ranges`, `predict_hits`), the bias compensation (`compensate_bias`) and the
+dispatch by variant name (`VARIANTS`, `variant_module`, `step`). Each variant's update rules
+are in its own module: "thesis" (section 4.1.5.3, `jaxscan.thesis`), "robust", "gauss_newton",
+"ekf" and "recursive" (`jaxscan.<variant>`).
 
 How Algorithm 1 maps onto these functions:
 
@@ -14,36 +23,15 @@ How Algorithm 1 maps onto these functions:
   ranges, masked where an index is negative, out of view or not identified as the target.
   They are the `xs` of the observer's `lax.scan` and need no buffer in its carry.
 - `step` is one pass of lines 13-18 for an update step ii: propagate the estimate to ii
-  (`estimate`), predict the four ranges, then X[ii+1] = update(estimate(X[ii]), ...).
-  Steps without an update only propagate the estimate, and since `estimate` integrates
-  eq. 4.8-4.10 over any number of steps in closed form, the scan visits update steps only.
+  (`estimate`), then the variant's `update` gives X[ii+1] (the thesis's, `thesis.update`:
+  predict the four ranges, then X[ii+1] = update_state(estimate(X[ii]), ...)). Steps without
+  an update only propagate the estimate, and since `estimate` integrates eq. 4.8-4.10 over
+  any number of steps in closed form, the scan visits update steps only.
 - Predicted ranges are by default recomputed against the *current* estimate X[ii] for all four
   rays (`predictions="current"`). The draft's own variant, predictions made when each ray was
   measured (`predictions="stored"`), keeps a short history of the estimates after the last
   updates in the carry and predicts each ray against the estimate that was current at its
   step. The two behave differently (THESIS-NOTES, "Design guidance").
-
-Update rules (variant "thesis"), with the decisions of THESIS-NOTES:
-
-- Orientation (eq. 4.24-4.31): the first three present indices of u(ii) (in the order ii,
-  ii-1, ii-n, ii-1-n) give three points per set; their plane normals are unit and unsigned
-  (psi is folded into [0, pi/2]); r_update = sign(pi/4 - psi) (n_pred x n_meas) in {F}, of
-  magnitude sin(psi). Screw: R <- exp(R_gain r_update^) R (the gain scales the rotation vector).
-  Twist/wrench: omega/alpha += gain * R^T r_update (rotated into {B}).
-- Position (eq. 4.32-4.36), as printed: p_update = diag(1/|p1-p0|, 1/|p2-p1|, 1/|p3-p2|)
-  (mean measured point - mean predicted point), with p0 the sensor position and
-  p_i = p0 + mu_r d. A zero scale distance (the pan turnaround, where eq. 4.4 repeats the end
-  pose) gives a zero scale for that axis instead of a division by zero. Screw: p += p_gain
-  p_update; twist/wrench: v/a += gain * R^T p_update (body frame, like omega and alpha).
-- Size (eq. 4.37-4.39): different patterns of present indices: s_update = sign_37 *
-  p_update . d(ii); the same pattern: s_update = sign_38 * (mean measured range - mean
-  predicted range). As printed both signs are +1, and a positive s_gain then grows the cube
-  when the surface is measured farther than predicted, the wrong direction. Default
-  `size_signs=(+1, -1)`: eq. 4.37 as printed, eq. 4.38 flipped, the combination the reference
-  implementation found to converge (THESIS-NOTES).
-
-Gradients: every division and normalisation of a possibly missing quantity uses the
-double-`where` pattern, so `jax.grad` of a loss with respect to `Gains` is finite.
 """
 
 from __future__ import annotations
@@ -58,15 +46,10 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import noise as noise_lib
 from jaxscan.kinematics import RigidState
-from jaxscan.lie import se3_exp, small_matmul, so3_exp
+from jaxscan.lie import se3_exp, small_matmul
 from jaxscan.mesh import Mesh
 from jaxscan.noise import NoiseModel
-from jaxscan.raycast import is_convex, raycast, soft_hits
-
-# Norms at or below this count as zero (`_safe_norm`); public for the batch-last copy of
-# the update (`jaxscan.lanes`), which must use the same threshold.
-EPS = 1e-12
-_EPS = EPS  # the name this module's own code uses
+from jaxscan.raycast import is_convex, raycast
 
 
 def _as_float(x) -> Array:
@@ -119,11 +102,11 @@ class ObserverConfig(eqx.Module):
         history_size: estimates kept for "stored" predictions; must cover the updates within
             n_scans + 2 steps (about 40 for a 0.1 m cube at 0.5 m).
         quarter_pi_rule: the sign switch of eq. 4.27.
-        size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see module doc).
-        variant: the update rules. "thesis" is section 4.1.5.3 with the fixes above (this
-            module); "robust" (`jaxscan.robust`), "gauss_newton" (`jaxscan.gauss_newton`),
-            "ekf" (`jaxscan.ekf`) and "recursive" (`jaxscan.recursive`) are the observers
-            beyond the thesis, each in its own module.
+        size_signs: the signs applied to eq. 4.37 and eq. 4.38 (see `jaxscan.thesis`).
+        variant: the update rules. "thesis" is section 4.1.5.3 with THESIS-NOTES's fixes
+            (`jaxscan.thesis`); "robust" (`jaxscan.robust`), "gauss_newton"
+            (`jaxscan.gauss_newton`), "ekf" (`jaxscan.ekf`) and "recursive"
+            (`jaxscan.recursive`) are the observers beyond the thesis, each in its own module.
         window_size: how many of the most recent target rays (update steps, newest first) each
             update sees in `UpdateInputs.window`; 0: none (the thesis uses u(ii) only).
         options: the variant's own options (`robust.RobustOptions`,
@@ -133,9 +116,9 @@ class ObserverConfig(eqx.Module):
         min_size: a floor on the estimated size (m); None: none (the thesis, whose size can
             be driven negative by strong gains).
         relaxation_temperature: None (default): the exact update. A number T > 0: the smooth
-            relaxation of the thesis update for gradient-based tuning (`update`; T rad for
-            the angle switches, T * size metres for the soft silhouette); variant "thesis",
-            predictions "current" and a convex target only.
+            relaxation of the thesis update for gradient-based tuning (`thesis.update_state`;
+            T rad for the angle switches, T * size metres for the soft silhouette); variant
+            "thesis", predictions "current" and a convex target only.
     """
 
     target: Mesh
@@ -250,8 +233,8 @@ def resolve_config(config: ObserverConfig, gains: Gains) -> ObserverConfig:
 
 
 def variant_module(variant: str):
-    """The module implementing a non-thesis variant, e.g. `jaxscan.robust` for "robust"
-    (imported lazily: the variants import this one)."""
+    """The module implementing a variant, e.g. `jaxscan.robust` for "robust", `jaxscan.thesis`
+    for "thesis" (imported lazily: the variants import this one)."""
     import importlib
 
     return importlib.import_module(f"jaxscan.{variant}")
@@ -614,42 +597,6 @@ def with_window(inputs: UpdateInputs, padded: Window, index, window_size: int) -
     return dataclasses.replace(inputs, window=window)
 
 
-def _safe_norm(x: Array, axis: int = -1) -> Array:
-    squared = jnp.sum(x * x, axis=axis)
-    positive = squared > _EPS**2
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
-
-
-def _safe_normalize(x: Array) -> Array:
-    norm = _safe_norm(x)
-    positive = norm > 0
-    return x * jnp.where(positive, 1.0 / jnp.where(positive, norm, 1.0), 0.0)[..., None]
-
-
-def _safe_mean(values: Array, mask: Array, axis: int = 0) -> Array:
-    """Mean of `values` over `mask` along `axis` (0 where the mask is empty)."""
-    weights = mask.astype(values.dtype)
-    if values.ndim > mask.ndim:
-        weights = weights[..., None]
-    count = jnp.sum(weights, axis=axis)
-    safe = jnp.where(weights > 0, values, 0.0)
-    return jnp.sum(safe, axis=axis) / jnp.maximum(count, 1.0)
-
-
-def _first_three(points: Float[Array, "4 3"], present: Bool[Array, "4"]) -> Float[Array, "3 3"]:
-    """The first three present points of u(ii) in the order ii, ii-1, ii-n, ii-1-n."""
-    rank = jnp.cumsum(present) - 1
-    select = present[None, :] & (rank[None, :] == jnp.arange(3)[:, None])
-    safe_points = jnp.where(present[:, None], points, 0.0)
-    return select.astype(points.dtype) @ safe_points
-
-
-def _plane_normal(points: Float[Array, "4 3"], present: Bool[Array, "4"]) -> Float[Array, "3"]:
-    """Unit normal of the plane through the first three present points (eq. 4.25)."""
-    p1, p2, p3 = _first_three(points, present)
-    return _safe_normalize(jnp.cross(p2 - p1, p3 - p1))
-
-
 def predict_ranges(
     pose: Float[Array, "4 4"],
     size: Float[Array, ""],
@@ -690,267 +637,6 @@ def predict_hits(
     return ranges.reshape(shape), incidence.reshape(shape)
 
 
-def predict_soft_hits(
-    pose: Float[Array, "4 4"],
-    size: Float[Array, ""],
-    origins: Float[Array, "*rays 3"],
-    directions: Float[Array, "*rays 3"],
-    target: Mesh,
-    temperature: float,
-):
-    """`raycast.SoftHits` (presence in [0, 1], signed distance to the silhouette and smooth
-    near range, each (*rays)) of rays against the convex target mesh scaled by `size` at
-    `pose` (one estimate for all rays): the soft band reaches temperature * |size| metres
-    either side of the silhouette. Used by the relaxed `update`."""
-    rotation = pose[:3, :3]
-    position = pose[:3, 3]
-    origins_body = (origins - position) @ rotation
-    directions_body = directions @ rotation
-    return soft_hits(
-        origins_body,
-        directions_body,
-        size * target.vertices,
-        target.triangles,
-        temperature * jnp.abs(size),
-    )
-
-
-def update(
-    propagated: RigidState,
-    size: Float[Array, ""],
-    inputs: UpdateInputs,
-    predicted: Float[Array, "4"],
-    config: ObserverConfig,
-    gains: Gains,
-) -> tuple[RigidState, Float[Array, ""]]:
-    """Algorithm 1 line 18 (`updatestate`): correct the propagated estimate X[ii+1].
-
-    Arguments:
-        propagated: the estimate after `estimate`, X[ii+1] before correction.
-        size: its size.
-        inputs: the u(ii) inputs (measured ranges NaN where not the target).
-        predicted: (4,) predicted ranges for the four rays, NaN where the estimate is missed.
-    Returns:
-        The corrected (RigidState, size).
-
-    With `config.relaxation_temperature` set, the smooth relaxation `_update_relaxed` runs
-    instead (for gradient-based tuning); None (the default) is the exact rule below.
-    """
-    if config.relaxation_temperature is not None:
-        return _update_relaxed(propagated, size, inputs, predicted, config, gains)
-    # Gains follow the estimate's precision (a float64 gain must not promote a float32 carry).
-    gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
-    measured_present = jnp.isfinite(inputs.measured)
-    predicted_present = jnp.isfinite(predicted)
-    measured = jnp.where(measured_present, inputs.measured, 0.0)
-    prediction = jnp.where(predicted_present, predicted, 0.0)
-    measured_points = inputs.origins + inputs.directions * measured[:, None]
-    predicted_points = inputs.origins + inputs.directions * prediction[:, None]
-    n_measured = jnp.sum(measured_present)
-    n_predicted = jnp.sum(predicted_present)
-    dtype = propagated.S.dtype
-
-    # Orientation, eq. 4.25-4.28.
-    normal_predicted = _plane_normal(predicted_points, predicted_present)
-    normal_measured = _plane_normal(measured_points, measured_present)
-    cosine = jnp.dot(normal_predicted, normal_measured)
-    # Normals are unsigned: fold psi into [0, pi/2].
-    normal_measured = jnp.where(cosine < 0, -normal_measured, normal_measured)
-    axis = jnp.cross(normal_predicted, normal_measured)
-    psi = jnp.arctan2(_safe_norm(axis), jnp.abs(cosine))
-    if config.quarter_pi_rule:
-        axis = jnp.where(psi <= jnp.pi / 4, 1.0, -1.0).astype(dtype) * axis
-    orientation_ok = (n_measured >= 3) & (n_predicted >= 3)
-    r_update = jnp.where(orientation_ok, axis, 0.0)
-
-    # Position, eq. 4.32-4.33.
-    mean_measured_point = _safe_mean(measured_points, measured_present)
-    mean_predicted_point = _safe_mean(predicted_points, predicted_present)
-    all_ranges = jnp.concatenate([measured, prediction])
-    all_present = jnp.concatenate([measured_present, predicted_present])
-    mean_range = _safe_mean(all_ranges, all_present)
-    sensor = inputs.origins[0]
-    p0 = sensor
-    p1 = sensor + mean_range * inputs.directions[0]
-    p2 = sensor + mean_range * inputs.directions[1]
-    p3 = sensor + mean_range * inputs.directions[3]
-    spacing = jnp.stack([_safe_norm(p1 - p0), _safe_norm(p2 - p1), _safe_norm(p3 - p2)])
-    # A zero spacing (pan turnaround) scales that axis by 0 instead of dividing by zero.
-    nonzero = spacing > 1e-9
-    scale = jnp.where(nonzero, 1.0 / jnp.where(nonzero, spacing, 1.0), 0.0)
-    position_ok = (
-        (n_measured >= 1)
-        & (n_predicted >= 1)
-        & inputs.in_view[0]
-        & inputs.in_view[1]
-        & inputs.in_view[3]
-    )
-    p_update = jnp.where(position_ok, scale * (mean_measured_point - mean_predicted_point), 0.0)
-
-    # Size, eq. 4.37-4.39.
-    same_pattern = jnp.all(measured_present == predicted_present)
-    mean_measured_range = _safe_mean(measured, measured_present)
-    mean_predicted_range = _safe_mean(prediction, predicted_present)
-    sign_37, sign_38 = config.size_signs
-    size_update = jnp.where(
-        same_pattern,
-        sign_38 * (mean_measured_range - mean_predicted_range),
-        sign_37 * jnp.dot(p_update, inputs.directions[0]),
-    )
-    size_ok = (n_measured >= 1) & (n_predicted >= 1)
-    size_update = jnp.where(size_ok, size_update, 0.0)
-    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
-
-
-def _correct(propagated, size, r_update, p_update, size_update, config, gains):
-    """Apply the update vectors of `update` with the gains (eq. 4.29-4.31, 4.34-4.36, 4.39)."""
-    rotation = propagated.S[:3, :3]
-    position = propagated.S[:3, 3]
-    new_rotation = so3_exp(gains.R * r_update) @ rotation
-    new_position = position + gains.p * p_update
-    pose = propagated.S.at[:3, :3].set(new_rotation).at[:3, 3].set(new_position)
-    r_body = rotation.T @ r_update
-    p_body = rotation.T @ p_update
-    twist = propagated.T + jnp.concatenate([gains.omega * r_body, gains.v * p_body])
-    wrench = propagated.W + jnp.concatenate([gains.alpha * r_body, gains.a * p_body])
-    new_size = size + gains.s * size_update
-    if config.min_size is not None:
-        new_size = jnp.maximum(new_size, config.min_size)
-    return RigidState(S=pose, T=twist, W=wrench), new_size
-
-
-# The 16 presence patterns of the four predicted rays of u(ii) (row b: ray i present where
-# bit 3 - i of b is set), and which of the four triples (0,1,2), (0,1,3), (0,2,3), (1,2,3)
-# gives each pattern's plane (the first three present), -1 for fewer than three.
-_PATTERNS = tuple(tuple(bool((b >> (3 - i)) & 1) for i in range(4)) for b in range(16))
-_TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
-_PATTERN_TRIPLE = tuple(
-    _TRIPLES.index(tuple(i for i in range(4) if pattern[i])[:3]) if sum(pattern) >= 3 else -1
-    for pattern in _PATTERNS
-)
-
-
-def _update_relaxed(
-    propagated: RigidState,
-    size: Float[Array, ""],
-    inputs: UpdateInputs,
-    predicted: Float[Array, "4"],
-    config: ObserverConfig,
-    gains: Gains,
-) -> tuple[RigidState, Float[Array, ""]]:
-    """The smooth relaxation of `update` at temperature T = `config.relaxation_temperature`.
-
-    The exact rule has zero or undefined gradients wherever a discrete choice depends on the
-    estimate (hence on the gains). The relaxation replaces each by a smooth stand-in that
-    tends to it as T -> 0:
-
-    - Hit/miss of the four predicted rays: each ray's soft presence w_i in [0, 1]
-      (`predict_soft_hits`: a smooth step of the ray's signed distance to the estimate's
-      silhouette, from the triangles' barycentric margins, over a band of T * size metres
-      on either side; exactly 0 or 1 outside the band). A missed ray's predicted range is
-      the smooth `near_range` past the silhouette; a hit keeps its exact range `predicted`.
-    - Everything that depends on which predicted rays are present (the first three giving
-      the plane, the counts gating each rule, the means, the size rule's same-pattern
-      switch between eq. 4.38 and 4.37) is averaged over the 16 presence patterns, each
-      ray present independently with probability w_i: r_update, p_update and s_update are
-      the expectations of the exact rule's under that distribution. Measured presence is
-      data and stays exact.
-    - The fold of the unsigned normals, sign(cos psi), becomes tanh(cos psi / T), and the
-      pi/4 switch of eq. 4.27, sign(pi/4 - psi), becomes tanh((pi/4 - psi) / T) (T rad).
-
-    Left exact: the nearest-triangle choice of a hit (the range is continuous across it),
-    and object separation (Algorithm 3 reads measured ranges only, which the gains do not
-    change). With T = None (the default) `update` runs the exact rule, bit for bit.
-
-    `step_with_estimate` predicts against X[ii] and passes X[ii+1] = X[ii] propagated one
-    step; the soft presence is computed against X[ii], recovered (to rounding) by undoing
-    that step, S_ii = S exp(-dt (T - dt W)). The body is wrapped in `jax.checkpoint`: its
-    (16-pattern) intermediates are recomputed in the backward pass instead of being stored
-    for every update of the scan.
-    """
-    gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
-    temperature = config.relaxation_temperature
-
-    @jax.checkpoint
-    def vectors(propagated, size, inputs, predicted):
-        dtype = propagated.S.dtype
-        dt = config.dt
-        pose = propagated.S @ se3_exp(-dt * (propagated.T - dt * propagated.W))
-        soft = predict_soft_hits(
-            pose, size, inputs.origins, inputs.directions, config.target, temperature
-        )
-        hit = jnp.isfinite(predicted)
-        ranges = jnp.where(hit, jnp.where(hit, predicted, 0.0), soft.near_range)
-        presence = soft.presence
-        patterns = jnp.asarray(_PATTERNS)
-        pattern_float = patterns.astype(dtype)
-        probability = jnp.prod(jnp.where(patterns, presence, 1 - presence), axis=1)
-        count = jnp.sum(pattern_float, axis=1)
-        safe_count = jnp.maximum(count, 1.0)
-
-        measured_present = jnp.isfinite(inputs.measured)
-        measured = jnp.where(measured_present, inputs.measured, 0.0)
-        measured_points = inputs.origins + inputs.directions * measured[:, None]
-        predicted_points = inputs.origins + inputs.directions * ranges[:, None]
-        n_measured = jnp.sum(measured_present)
-
-        # Orientation: the predicted plane of each triple against the measured plane.
-        corners = predicted_points[jnp.asarray(_TRIPLES)]
-        normals = _safe_normalize(
-            jnp.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        )
-        normal_measured = _plane_normal(measured_points, measured_present)
-        cosine = normals @ normal_measured
-        cross = jnp.cross(normals, normal_measured)
-        sine = _safe_norm(cross)
-        # Double where: a missing plane (zero normal) gives atan2(0, 0), whose gradient is NaN.
-        degenerate = (sine == 0) & (cosine == 0)
-        psi = jnp.arctan2(sine, jnp.where(degenerate, 1.0, jnp.abs(cosine)))
-        axis = jnp.tanh(cosine / temperature)[:, None] * cross
-        if config.quarter_pi_rule:
-            axis = jnp.tanh((jnp.pi / 4 - psi) / temperature)[:, None] * axis
-        triple = jnp.asarray(_PATTERN_TRIPLE)
-        triple_probability = jnp.stack(
-            [jnp.sum(jnp.where(triple == t, probability, 0.0)) for t in range(len(_TRIPLES))]
-        )
-        r_update = jnp.where(n_measured >= 3, triple_probability @ axis, 0.0)
-
-        # Position, per pattern b.
-        mean_measured_point = _safe_mean(measured_points, measured_present)
-        mean_predicted_point = (pattern_float @ predicted_points) / safe_count[:, None]
-        mean_range = (jnp.sum(measured) + pattern_float @ ranges) / jnp.maximum(
-            n_measured + count, 1.0
-        )
-        sensor = inputs.origins[0]
-        p1 = sensor + mean_range[:, None] * inputs.directions[0]
-        p2 = sensor + mean_range[:, None] * inputs.directions[1]
-        p3 = sensor + mean_range[:, None] * inputs.directions[3]
-        spacing = jnp.stack([_safe_norm(p1 - sensor), _safe_norm(p2 - p1), _safe_norm(p3 - p2)], 1)
-        nonzero = spacing > 1e-9
-        scale = jnp.where(nonzero, 1.0 / jnp.where(nonzero, spacing, 1.0), 0.0)
-        view = inputs.in_view[0] & inputs.in_view[1] & inputs.in_view[3]
-        position_ok = (n_measured >= 1) & (count >= 1) & view
-        p_updates = jnp.where(
-            position_ok[:, None], scale * (mean_measured_point - mean_predicted_point), 0.0
-        )
-
-        # Size, per pattern b.
-        same_pattern = jnp.all(patterns == measured_present[None, :], axis=1)
-        mean_measured_range = _safe_mean(measured, measured_present)
-        mean_predicted_range = (pattern_float @ ranges) / safe_count
-        sign_37, sign_38 = config.size_signs
-        size_updates = jnp.where(
-            same_pattern,
-            sign_38 * (mean_measured_range - mean_predicted_range),
-            sign_37 * (p_updates @ inputs.directions[0]),
-        )
-        size_updates = jnp.where((n_measured >= 1) & (count >= 1), size_updates, 0.0)
-        return r_update, probability @ p_updates, probability @ size_updates
-
-    r_update, p_update, size_update = vectors(propagated, size, inputs, predicted)
-    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
-
-
 def compensate_bias(
     measured: Float[Array, "*rays"], incidence: Float[Array, "*rays"], model: NoiseModel
 ) -> Float[Array, "*rays"]:
@@ -965,27 +651,15 @@ def compensate_bias(
     return jnp.where(known, measured - bias, measured)
 
 
-def _estimates_at(state: ObserverState, steps: Int[Array, "4"], config: ObserverConfig):
-    """Pose and size of the estimate that was current at each of `steps` ("stored" mode)."""
-    known = (state.history_step >= 0)[None, :] & (state.history_step[None, :] <= steps[:, None])
-    # Newest entry not after the step; the oldest entry if the history is too short.
-    newest = jnp.argmax(known, axis=1)
-    oldest = jnp.sum(state.history_step >= 0) - 1
-    slot = jnp.where(jnp.any(known, axis=1), newest, oldest)
-    entry = RigidState(
-        S=state.history_pose[slot], T=state.history_twist[slot], W=state.history_wrench[slot]
-    )
-    gap = jnp.maximum(steps - state.history_step[slot], 0)
-    return propagate(entry, gap, config.dt).S, state.history_size[slot]
-
-
 def step(
     state: ObserverState, inputs: UpdateInputs, config: ObserverConfig, gains: Gains
 ) -> ObserverState:
     """One update step ii of Algorithm 1 (lines 13-18): X[ii+1] from X[state.step].
 
-    Propagates the estimate to ii, predicts the four ranges of u(ii), and applies `update` to
-    the estimate propagated one more step. An inactive (padding) input returns `state`.
+    Propagates the estimate to ii and applies the variant's `update` (`variant_module`; the
+    thesis's, `thesis.update`, predicts the four ranges of u(ii) and applies
+    `thesis.update_state` to the estimate propagated one more step). An inactive (padding)
+    input returns `state`.
     """
     return step_with_estimate(state, inputs, config, gains)[0]
 
@@ -996,53 +670,6 @@ def step_with_estimate(
     """`step`, also returning the estimate X[ii] it predicted with (before the update)."""
     step, active = block_step(inputs)
     at_step = estimate(state, step, config)
-    if config.variant != "thesis":
-        new_state = _variant_module(config.variant).update(state, at_step, inputs, config, gains)
-        new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
-        return new_state, at_step
-    if config.predictions == "current":
-        predicted, incidence = predict_hits(
-            at_step.estimate.S, at_step.size, inputs.origins, inputs.directions, config.target
-        )
-    else:
-        u_steps = inputs.step - jnp.array([0, 1, config.n_scans, config.n_scans + 1])
-        poses, sizes = _estimates_at(at_step, u_steps, config)
-        predicted, incidence = predict_hits(
-            poses, sizes, inputs.origins, inputs.directions, config.target
-        )
-    if config.bias_model is not None:
-        inputs = eqx.tree_at(
-            lambda i: i.measured,
-            inputs,
-            compensate_bias(inputs.measured, incidence, config.bias_model),
-        )
-    propagated = propagate(at_step.estimate, 1, config.dt)
-    corrected, new_size = update(propagated, at_step.size, inputs, predicted, config, gains)
-    new_step = inputs.step + 1
-    new_state = eqx.tree_at(
-        lambda s: (s.estimate, s.size, s.step), at_step, (corrected, new_size, new_step)
-    )
-    if config.predictions == "stored":
-        new_state = eqx.tree_at(
-            lambda s: (
-                s.history_pose,
-                s.history_twist,
-                s.history_wrench,
-                s.history_size,
-                s.history_step,
-            ),
-            new_state,
-            (
-                _push(state.history_pose, corrected.S),
-                _push(state.history_twist, corrected.T),
-                _push(state.history_wrench, corrected.W),
-                _push(state.history_size, new_size),
-                _push(state.history_step, new_step),
-            ),
-        )
-    new_state = jax.tree.map(lambda new, old: jnp.where(inputs.active, new, old), new_state, state)
+    new_state = _variant_module(config.variant).update(state, at_step, inputs, config, gains)
+    new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
     return new_state, at_step
-
-
-def _push(history: Array, newest: Array) -> Array:
-    return jnp.concatenate([newest[None].astype(history.dtype), history[:-1]], axis=0)

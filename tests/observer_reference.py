@@ -3,8 +3,8 @@ over every time step, with scipy's matrix exponential and a NumPy Möller-Trumbo
 
 It implements section 4.1.5 with the decisions of THESIS-NOTES literally, step by step (one
 closed-form exp(dt T) per step, predictions for every in-view step, Algorithm 3
-sequentially), and shares no code with `jaxscan.observer`. The tests compare the two; the
-simulation benchmark uses it as the thesis-style baseline.
+sequentially), and shares no code with `jaxscan.observer` or `jaxscan.thesis`. The tests
+compare the two; the simulation benchmark uses it as the thesis-style baseline.
 """
 
 from __future__ import annotations

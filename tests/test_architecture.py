@@ -11,8 +11,6 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxscan"
 MAX_LINES = 900
 # Modules allowed past MAX_LINES, each until the work named here is done.
 OVER_MAX = {
-    # Split when the observer variants become one family (issue 20, item 3).
-    "observer",
     # The recording reader, not yet split.
     "rosbag",
 }

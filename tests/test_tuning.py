@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from jaxscan import config as config_lib
 from jaxscan import observer as obs
-from jaxscan import recursive
+from jaxscan import recursive, thesis
 from jaxscan import simulate as sim
 from jaxscan.lie import make_pose, so3_exp
 from jaxscan.mesh import Mesh, cube
@@ -171,7 +171,7 @@ def test_relaxed_update_tends_to_exact_update(seed):
                 measured=measured_ranges,
                 in_view=jnp.ones(4, bool),
             )
-            new, new_size = obs.update(
+            new, new_size = thesis.update_state(
                 obs.propagate(state, 1, dt), size, inputs, predicted, config, gains
             )
             return jnp.concatenate([new.S.reshape(-1), new.T, new.W, new_size[None]])
