@@ -293,7 +293,7 @@ def roll_pitch_yaw(R: np.ndarray) -> np.ndarray:
 def pose_entry(pose: np.ndarray, frame_id: str | None) -> dict:
     """A pose (4, 4) as a ROS user reads it: position (m), quaternion (x, y, z, w), roll,
     pitch, yaw (deg, `roll_pitch_yaw`), and the frame it is in."""
-    from jaxscan.rosbag import matrix_to_quaternion
+    from jaxscan.rosbag_messages import matrix_to_quaternion
 
     pose = np.asarray(pose, dtype=np.float64)
     w, x, y, z = matrix_to_quaternion(pose[None, :3, :3])[0]

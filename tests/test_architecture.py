@@ -9,11 +9,9 @@ import pathlib
 
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxscan"
 MAX_LINES = 900
-# Modules allowed past MAX_LINES, each until the work named here is done.
-OVER_MAX = {
-    # The recording reader, not yet split.
-    "rosbag",
-}
+# Modules allowed past MAX_LINES, each with a comment naming the work that will split it.
+# None now: the last two, observer and rosbag, were split (issue 20).
+OVER_MAX: set[str] = set()
 
 
 def _modules() -> dict[str, ast.Module]:

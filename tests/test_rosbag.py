@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxscan import io, lie, rosbag, scanner
+from jaxscan import io, lie, rosbag, rosbag_messages, rosbag_write, scanner
 
 FORMATS = rosbag.FORMATS
 NS = 1_000_000_000
@@ -142,18 +142,18 @@ def write_raw(path, fmt, *, scans=(), poses=None):
     """
     poses = poses or {}
     scans = scans if isinstance(scans, dict) else {"/scan": scans}
-    with rosbag._atomic_bag(path, fmt) as writer:
+    with rosbag_write._atomic_bag(path, fmt) as writer:
         clock = 1
         for topic, items in scans.items():
             for fields in items:
-                msg = rosbag._laser_scan_msg(
+                msg = rosbag_write._laser_scan_msg(
                     writer.typestore, writer.ros1, frame_id="laser", seq=clock, **fields
                 )
                 writer.write(topic, clock, msg)
                 clock += 1
         for topic, items in poses.items():
             for stamp_ns, position, quaternion, *frame in items:
-                msg = rosbag._pose_msg(
+                msg = rosbag_write._pose_msg(
                     writer.typestore,
                     writer.ros1,
                     stamp_ns=stamp_ns,
@@ -263,11 +263,11 @@ def test_numpy_slerp_and_matrix_helpers_match_lie(rng):
     q0 /= np.linalg.norm(q0, axis=-1, keepdims=True)
     q1 /= np.linalg.norm(q1, axis=-1, keepdims=True)
     t = rng.uniform(size=200)
-    np.testing.assert_allclose(rosbag._slerp(q0, q1, t), lie.slerp(q0, q1, t), atol=1e-12)
+    np.testing.assert_allclose(rosbag_messages.slerp(q0, q1, t), lie.slerp(q0, q1, t), atol=1e-12)
     R = np.asarray(lie.quat_to_matrix(q0))
-    np.testing.assert_allclose(rosbag._quat_to_matrix(q0), R, atol=1e-12)
-    same_rotation(rosbag.matrix_to_quaternion(R), q0, atol=1e-12)
-    assert np.all(rosbag.matrix_to_quaternion(R)[:, 0] >= 0)
+    np.testing.assert_allclose(rosbag_messages.quaternion_to_matrix(q0), R, atol=1e-12)
+    same_rotation(rosbag_messages.matrix_to_quaternion(R), q0, atol=1e-12)
+    assert np.all(rosbag_messages.matrix_to_quaternion(R)[:, 0] >= 0)
 
 
 def test_single_pose_is_fixed_and_time_increment_zero(tmp_path):
@@ -513,7 +513,7 @@ def test_write_errors_leave_nothing(tmp_path, monkeypatch):
         rosbag.write_bag(tmp_path / "x.bag", io.Recording(**{**vars(recording), "scan_angle": psi}))
     # A failure in the middle of writing leaves neither a bag nor the scratch folder.
     calls = {"n": 0}
-    original = rosbag._pose_msg
+    original = rosbag_write._pose_msg
 
     def failing(*args, **kwargs):
         calls["n"] += 1
@@ -521,7 +521,7 @@ def test_write_errors_leave_nothing(tmp_path, monkeypatch):
             raise RuntimeError("disk full")
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(rosbag, "_pose_msg", failing)
+    monkeypatch.setattr(rosbag_write, "_pose_msg", failing)
     for fmt in FORMATS:
         calls["n"] = 0
         with pytest.raises(RuntimeError, match="disk full"):
