@@ -1,9 +1,10 @@
 """One member's run: the observer as one `lax.scan` over its update steps (Algorithm 1).
 
 `run_member` is the engine of `simulate.simulate` and `simulate.observe`, and `vmap`ped, of
-`simulate.simulate_batch`'s vmap path and `simulate.simulate_many`. The scan visits only
-the steps whose measurement is identified as the target, so its length is the static bound
-`max_updates`; a run whose updates exceed it reports `update_overflow`. The summary is
+`simulate.simulate_batch`'s vmap path and `simulate.simulate_many`; `run_gathered`, its
+scan on update inputs gathered elsewhere, of `simulate_batch`'s gated vmap path. The scan
+visits only the steps whose measurement is identified as the target, so its length is the
+static bound `max_updates`; a run whose updates exceed it reports `update_overflow`. The summary is
 accumulated in the scan's carry (`jaxscan.summary`), so with `save="summary"` the memory
 does not grow with the number of steps; otherwise the states after each update are kept
 and the `History` is rebuilt from them.
@@ -31,7 +32,14 @@ from jaxscan.summary import (
     summarize,
 )
 
-__all__ = ["gather_updates", "history", "progress_bar", "run_member"]
+__all__ = [
+    "gather_updates",
+    "history",
+    "progress_bar",
+    "run_gathered",
+    "run_member",
+    "update_slots",
+]
 
 
 def run_member(
@@ -53,14 +61,83 @@ def run_member(
     each update in `jax.checkpoint` (for reverse-mode gradients: memory O(carry) an
     update)."""
     config = scenario.observer
+    slots = update_slots(config, max_updates)
+    update_steps, active, count, inputs = gather_updates(
+        truth, measured, is_target, slots, config.n_scans
+    )
+    padded = None
+    if config.window_size > 0:
+        padded = obs.window_source(
+            update_steps.astype(jnp.int32),
+            active,
+            truth.origins,
+            truth.directions,
+            measured,
+            is_target,
+            truth.in_view,
+            config.window_size,
+        )
+    result = run_gathered(
+        scenario,
+        gains,
+        truth,
+        inputs,
+        count,
+        is_target,
+        max_updates,
+        save,
+        save_every,
+        progress=progress,
+        checkpoint=checkpoint,
+        window=padded,
+    )
+    if save != "full":
+        return result
+    return dataclasses.replace(
+        result,
+        measured=measured,
+        is_target=is_target,
+        update_steps=jnp.where(active, update_steps, -1),
+    )
+
+
+def update_slots(config: obs.ObserverConfig, max_updates: int) -> int:
+    """The number of update slots a run of `max_updates` updates gathers: `max_updates`
+    rounded up to whole blocks for the variants that take their rays in blocks
+    (`observer.update_block`)."""
+    block = obs.update_block(config)
+    return max_updates if block is None else -(-max_updates // block) * block
+
+
+def run_gathered(
+    scenario: Scenario,
+    gains: obs.Gains,
+    truth: GroundTruth,
+    inputs: obs.UpdateInputs,
+    count: Array,
+    is_target: Bool[Array, " n"],
+    max_updates: int,
+    save: SaveMode,
+    save_every: int,
+    progress: bool = False,
+    checkpoint: bool = False,
+    window: obs.Window | None = None,
+) -> SimResult:
+    """`run_member` from the update inputs already gathered: `inputs` (leading axis
+    `update_slots(config, max_updates)`, `UpdateInputs.active` marking the real ones, as
+    `gather_updates` or `gated.update_inputs` return them), their number `count`, the
+    target flags (n,) of every step (read only at the update rays' neighbours, for the
+    silhouettes' edge rays) and, for the windowed variants, `obs.window_source`'s window.
+    The result's `measured`, `is_target` and `update_steps` are None (`run_member` fills
+    them in for save="full")."""
+    config = scenario.observer
     dt = scenario.scanner.dt
     n = scenario.n_steps
     # Variants that take their update rays in blocks get (slots / block, block) of them.
     block = obs.update_block(config)
-    slots = max_updates if block is None else -(-max_updates // block) * block
-    update_steps, active, count, inputs = gather_updates(
-        truth, measured, is_target, slots, config.n_scans
-    )
+    slots = update_slots(config, max_updates)
+    active = inputs.active
+    update_steps = inputs.step
     if obs.uses_edges(config):
         edges = obs.edge_rays(
             update_steps.astype(jnp.int32),
@@ -84,18 +161,9 @@ def run_member(
     acc0 = start_accumulator(errors0, jnp.zeros((), dtype))
     keep_states = save != "summary"
     window_size = config.window_size
-    padded = None
-    if window_size > 0:
-        padded = obs.window_source(
-            update_steps.astype(jnp.int32),
-            active,
-            truth.origins,
-            truth.directions,
-            measured,
-            is_target,
-            truth.in_view,
-            window_size,
-        )
+    padded = window
+    if window_size > 0 and padded is None:
+        raise ValueError("run_gathered: a windowed variant needs its window (obs.window_source)")
 
     def body(carry, xs):
         update_inputs, index = xs
@@ -144,15 +212,7 @@ def run_member(
     saved = history(
         scenario, truth, state0, outputs, iteration_active, save_every if save != "full" else 1
     )
-    full = save == "full"
-    return SimResult(
-        summary=summary,
-        final=final,
-        history=saved,
-        measured=measured if full else None,
-        is_target=is_target if full else None,
-        update_steps=jnp.where(active, update_steps, -1) if full else None,
-    )
+    return SimResult(summary, final, saved, None, None, None)
 
 
 def gather_updates(

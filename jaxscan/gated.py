@@ -120,6 +120,7 @@ __all__ = [
     "GatedSteps",
     "bits_to_normal",
     "bits_to_uniform",
+    "dense_flags",
     "gate_steps",
     "identify_gated",
     "identify_gated_from",
@@ -651,6 +652,13 @@ def update_inputs(scenario, truth, gated, measured, is_target, max_updates: int)
     positions, count = update_positions(is_target, max_updates)
     active = jnp.arange(max_updates) < count
     return update_inputs_at(scenario, truth, gated, measured, is_target, positions, active), count
+
+
+def dense_flags(gated: GatedSteps, is_target: Bool[Array, " K"]) -> Bool[Array, " n"]:
+    """One member's target flags (n,) at every step from its gated flags (K,)
+    (`identify_gated`): false off the gated set, where a step is never the target."""
+    flags = jnp.zeros((gated.n_steps + 1,), bool)  # padding entries hold step n
+    return flags.at[gated.steps].set(is_target)[: gated.n_steps]
 
 
 def update_positions(is_update, max_updates: int):

@@ -7,7 +7,8 @@ alone on given rays and ranges (a recording).
 Each call casts the ground truth (`jaxscan.scenario`), measures and separates
 (`jaxscan.measure`, or `jaxscan.gated` at only the steps that can reach the observer), and
 hands the result to a run engine: `jaxscan.engine.run_member` (one member, `vmap`ped for a
-batch), the batch-last observer `jaxscan.lanes` (batch summaries of the thesis observer,
+batch; `engine.run_gathered` on gated inputs for batch summaries of the other observers
+without a window), the batch-last observer `jaxscan.lanes` (batch summaries of the thesis observer,
 outside any trace, split into per-core chunks, `jaxscan.chunks`) or its time segments
 (`jaxscan.segmented`, long runs). All return a `SimResult` (`jaxscan.summary`).
 docs/architecture.md draws the layers.
@@ -280,7 +281,12 @@ def simulate_batch(
     """Run a batch of noise keys, initial errors and/or gains against one ground truth.
 
     The ground-truth cast is done once and shared; noise, separation and the observer are
-    `vmap`ped over the batch. Every batched argument has the same leading axis B.
+    `vmap`ped over the batch. Every batched argument has the same leading axis B. Summaries
+    outside any trace draw the noise and run the separation only at the steps that can
+    reach the observer (`jaxscan.gated`) and run the batch in chunks, one a CPU core: the
+    thesis observer batch-last (`jaxscan.lanes`), the other observers without a window
+    (recursive, ekf) `vmap`ped (`_simulate_batch_gated`); the same runs as the dense
+    `vmap` path to rounding (tests/test_simulate.py).
 
     Arguments:
         scenario: the common Scenario (its `key`/`initial_error` are used where not batched).
@@ -326,6 +332,10 @@ def simulate_batch(
         return _simulate_batch_lanes(
             scenario, gains, keys, initial_errors, batched_gains, max_updates
         )
+    if _gated_apply(scenario, save, gains, keys, initial_errors):
+        return _simulate_batch_gated(
+            scenario, gains, keys, initial_errors, batched_gains, max_updates
+        )
     return _simulate_batch_vmap(
         scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
     )
@@ -352,6 +362,89 @@ def _simulate_batch_vmap(
         save,
         save_every,
     )
+
+
+def _gated_apply(scenario: Scenario, save: str, *trees) -> bool:
+    """Whether `simulate_batch` takes the gated `vmap` path (`_simulate_batch_gated`):
+    summaries of an observer without a window (every variant but robust and gauss_newton),
+    outside any trace."""
+    windowed = scenario.observer.window_size > 0
+    return save == "summary" and not windowed and not _is_traced(scenario, *trees)
+
+
+def _simulate_batch_gated(
+    scenario, gains, keys, initial_errors, batched_gains, max_updates
+) -> SimResult:
+    """`simulate_batch` with summaries only, noise and separation at the gated steps only
+    (`jaxscan.gated`: bit-identical there to `measure` and `identify`, and a step off the
+    gated set is never the target), the observer `vmap`ped over the members
+    (`engine.run_gathered` of `gated.update_inputs`). The same runs as
+    `_simulate_batch_vmap` without its (B, n) noise draw and separation, which at batch
+    1024 of the default scene cost as much as the recursive observer itself. Chunked
+    over the CPU cores and run from threads as `_simulate_batch_lanes` is (XLA:CPU runs
+    the observer's scan one kernel after another, on one core)."""
+    truth = _ground_truth_jit(scenario, _eager_rays(scenario))
+    gated = gated_lib.gate_steps(scenario, truth)
+    batch = keys.shape[0]
+    chunks = lane_chunks(batch)
+    parts = split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
+
+    def measure_chunk(_, part):
+        return _measure_gated_batch(scenario, truth, gated, part[0])
+
+    measured_chunks = run_chunks(measure_chunk, chunks, parts)
+    is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
+    max_updates = _static_length(
+        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
+    )
+
+    def observe_chunk(_, part, measured_flags):
+        member_keys, member_errors, member_gains = part
+        measured, flags = measured_flags
+        return _observe_gated_batch(
+            scenario,
+            gains if member_gains is None else member_gains,
+            truth,
+            gated,
+            measured,
+            flags,
+            member_keys,
+            member_errors,
+            batched_gains,
+            max_updates,
+        )
+
+    results = run_chunks(observe_chunk, chunks, parts, measured_chunks)
+    return join_chunks(results, batch)
+
+
+@_executables.filter_jit
+def _observe_gated_batch(
+    scenario,
+    gains,
+    truth,
+    gated,
+    measured,
+    is_target,
+    keys,
+    initial_errors,
+    batched_gains: bool,
+    max_updates,
+):
+    slots = engine.update_slots(scenario.observer, max_updates)
+
+    def one(member_measured, member_is_target, key, initial_error, gain):
+        member = eqx.tree_at(lambda s: (s.key, s.initial_error), scenario, (key, initial_error))
+        inputs, count = gated_lib.update_inputs(
+            member, truth, gated, member_measured, member_is_target, slots
+        )
+        flags = gated_lib.dense_flags(gated, member_is_target)
+        return engine.run_gathered(
+            member, gain, truth, inputs, count, flags, max_updates, "summary", 1
+        )
+
+    in_axes = (0, 0, 0, 0, 0 if batched_gains else None)
+    return jax.vmap(one, in_axes=in_axes)(measured, is_target, keys, initial_errors, gains)
 
 
 def _lanes_apply(scenario: Scenario, save: str, *trees) -> bool:

@@ -309,6 +309,36 @@ def test_batch_last_path_split_into_chunks(monkeypatch):
     _assert_trees_close(split, fast, rtol=1e-12, atol=1e-15)
 
 
+def test_gated_path_equals_vmap_path(monkeypatch):
+    """Observers without a window that the batch-last path does not implement (the default
+    recursive one, ekf, ...) take the gated path: noise and separation at the gated steps
+    only, the observer `vmap`ped, chunked over the cores. It runs what the dense `vmap`
+    path runs (noise and walk on, float64; split into a chunk of 2 and a padded one here):
+    the gated noise is the unbatched dense draw bit for bit, while the dense draw under
+    `vmap` moves by an ulp at a few steps, so the runs agree to rounding, not bitwise."""
+    scenario = sim.default_scenario(duration=0.3)
+    assert scenario.observer.variant == "recursive"
+    errors = _error(rotation=(0.3, -0.1, 0.2), size=0.2, batch=3)
+    errors = dataclasses.replace(errors, size=jnp.array([0.2, -0.1, 0.0]))
+    keys = _keys()[:3]
+    assert sim._gated_apply(scenario, "summary", keys, errors)
+    assert not sim._gated_apply(scenario, "decimated", keys, errors)
+    windowed = sim.default_scenario(duration=0.3, variant="robust")
+    assert not sim._gated_apply(windowed, "summary", keys, errors)
+    monkeypatch.setattr(chunks, "_MIN_CHUNK", 1)
+    monkeypatch.setattr(chunks, "_cpu_count", lambda: 2)
+    assert [list(c) for c in chunks.lane_chunks(3)] == [[0, 1], [2, 2]]
+    gated = sim.simulate_batch(scenario, keys=keys, initial_errors=errors)
+    gains = obs.default_gains("recursive")
+    reference = sim._simulate_batch_vmap(
+        sim.resolve_observer(scenario, gains), gains, keys, errors, False, "summary", 64, None
+    )
+    assert int(np.min(gated.summary.n_updates)) > 100
+    np.testing.assert_array_equal(gated.summary.n_updates, reference.summary.n_updates)
+    _assert_trees_close(gated.summary, reference.summary, rtol=1e-9, atol=1e-12)
+    _assert_trees_close(gated.final, reference.final, rtol=1e-9, atol=1e-12)
+
+
 def _float32_case():
     scenario, gains = _base("float32")
     errors = sim.InitialError(
