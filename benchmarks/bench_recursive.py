@@ -12,9 +12,15 @@ Measures, float64, batch 1, `simulate.simulate(..., save="summary")`:
 - moving targets (issue 9's comparison cases: 1-3 faces, noise, from 20 deg, 2 cm, +30 %,
   rotating 10 deg/s or translating 5 mm/s, the observer not told the motion), 3 s, default
   options and gains, with the twist paths off (the default) and at `recursive.TWIST_GAIN`
-  (what a case that turns them on runs), 4 noise keys each (`simulate_batch`).
+  (what a case that turns them on runs), 4 noise keys each (`simulate_batch`);
+- against the Cramer-Rao bound (issue 17's "close to what the data permit"): the default
+  scene without the walk, from 20 deg and +30 %, two sets of 8 noise keys, 5 s and 20 s:
+  rms of the final orientation and size errors over each set, next to the bound
+  (`BOUND_5S`, range rows only, orientation and size jointly, position known; falling as
+  1 / sqrt(T)). The goal: rms at 5 s <= 1.5x the bound, and lower at 20 s.
 
-Writes benchmarks/results/recursive.json.
+Writes benchmarks/results/recursive.json (`--only PART` re-measures that part and keeps
+the others from the committed file).
 """
 
 from __future__ import annotations
@@ -134,18 +140,67 @@ def moving(duration: float = 3.0, faces_list=(1, 2, 3), seeds: int = 4) -> list[
     return rows
 
 
+# The Cramer-Rao bound of the default scene at 5 s (issue 17): orientation (deg), size (%).
+BOUND_5S = {"orientation_deg": 0.081, "size_pct": 0.039}
+
+
+def bound(durations=(5.0, 20.0), key_sets=(11, 23), seeds: int = 8) -> list[dict]:
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxscan import simulate as sim
+
+    rows = []
+    for duration in durations:
+        scenario = sim.default_scenario(duration=duration, variant="recursive")
+        no_walk = eqx.tree_at(
+            lambda model: model.walk_step,
+            scenario.noise,
+            jnp.zeros_like(scenario.noise.walk_step),
+        )
+        scenario = dataclasses.replace(scenario, noise=no_walk)
+        factor = np.sqrt(5.0 / duration)
+        for key_set in key_sets:
+            keys = jax.random.split(jax.random.key(key_set), seeds)
+            summary = sim.simulate_batch(scenario, keys=keys).summary
+            orientation = np.rad2deg(np.asarray(summary.final_orientation_error))
+            size = 100 * np.asarray(summary.final_size_error)
+            rows.append(
+                {
+                    "duration_s": duration,
+                    "key_set": key_set,
+                    "rms_orientation_deg": float(np.sqrt(np.mean(orientation**2))),
+                    "rms_size_pct": float(np.sqrt(np.mean(size**2))),
+                    "bound_orientation_deg": float(BOUND_5S["orientation_deg"] * factor),
+                    "bound_size_pct": float(BOUND_5S["size_pct"] * factor),
+                    "final_orientation_deg": orientation.tolist(),
+                    "final_size_pct": size.tolist(),
+                }
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="2 seeds, 3 faces only")
-    parser.add_argument("--only", choices=("speed", "default", "moving"), action="append")
+    parser.add_argument("--only", choices=("speed", "default", "moving", "bound"), action="append")
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    import json
+
     from jaxscan import _files
 
-    parts = args.only or ["speed", "default", "moving"]
-    results = {"machine": "2-core shared CPU, float64, batch 1"}
+    parts = args.only or ["speed", "default", "moving", "bound"]
+    path = HERE / "results" / "recursive.json"
+    results = json.loads(path.read_text()) if args.only and path.exists() else {}
+    results["machine"] = "2-core shared CPU, float64, batch 1 (bound, moving: batches)"
     if "speed" in parts:
         results["speed"] = speed()
         print(results["speed"], flush=True)
@@ -153,7 +208,9 @@ def main(argv=None) -> None:
         results["default_scene_walk"] = default_scene(seeds=2 if args.quick else 8)
     if "moving" in parts:
         results["moving"] = moving(faces_list=(3,) if args.quick else (1, 2, 3))
-    _files.write_json(HERE / "results" / "recursive.json", results)
+    if "bound" in parts:
+        results["bound_no_walk"] = bound(key_sets=(11,) if args.quick else (11, 23))
+    _files.write_json(path, results)
 
 
 if __name__ == "__main__":
