@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
+import equinox as eqx
 import numpy as np
 
 from jaxscan.faces import mesh_faces
@@ -197,14 +198,20 @@ class _Face:
     rectangular: bool  # the polygon fills its rectangle (its edges meet at right angles)
 
 
+# One compiled program: op by op, `mesh_faces` cost ~0.4 s of lowering in every new process.
+_mesh_faces_jit = eqx.filter_jit(mesh_faces)
+
+
 def _mesh_faces(mesh: Mesh) -> list[_Face]:
-    faces = mesh_faces(mesh)
+    faces = _mesh_faces_jit(mesh)
     labels = np.asarray(faces.label)
+    normals = np.asarray(faces.normal, dtype=np.float64)
+    offsets = np.asarray(faces.offset, dtype=np.float64)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     triangles = np.asarray(mesh.triangles)
     out = []
     for label in np.unique(labels):
-        normal = np.asarray(faces.normal[label], dtype=np.float64)
+        normal = normals[label]
         corners = vertices[triangles[labels == label]].reshape(-1, 3)
         basis = _tangent_basis(normal)
         flat = corners @ basis.T
@@ -226,7 +233,7 @@ def _mesh_faces(mesh: Mesh) -> list[_Face]:
         out.append(
             _Face(
                 normal=normal,
-                offset=float(faces.offset[label]),
+                offset=float(offsets[label]),
                 axes=axes,
                 extent=extent,
                 middle=0.5 * (along.max(axis=0) + along.min(axis=0)),

@@ -7,6 +7,22 @@ from pathlib import Path
 
 import numpy as np
 
+MAX_PLOTTED = 4000
+"""The most samples of a history a figure draws: longer histories are drawn at evenly
+spaced samples (and the last). A `save="full"` history of a 4-s run has ~146,000 steps:
+drawn whole, its replay figures took 12.8 s of a 20-s replay (matplotlib's line paths and
+the `legend(loc="best")` search over them); a figure is ~700 pixels wide."""
+
+
+def plotted(n: int) -> np.ndarray:
+    """The indices (<= `MAX_PLOTTED`) of a history of `n` samples that figures draw: every
+    k-th, k = ceil(n / MAX_PLOTTED), and the last."""
+    stride = max(1, -(-n // MAX_PLOTTED))
+    index = np.arange(0, n, stride)
+    if n and index[-1] != n - 1:
+        index = np.append(index, n - 1)
+    return index
+
 
 def plot_errors(history, *, title: str | None = None, axes=None):
     """Orientation (deg), position (mm) and size (%) error of the estimate against time.
@@ -14,13 +30,13 @@ def plot_errors(history, *, title: str | None = None, axes=None):
     Arguments:
         history: a `simulate.History` (or a mapping with the same keys, e.g. a loaded
             result.npz) with `times`, `orientation_error` (rad), `position_error` (m) and
-            `size_error` (relative).
+            `size_error` (relative); drawn at `MAX_PLOTTED` samples at most (`plotted`).
         axes: three matplotlib Axes to draw on; new ones (a pyplot figure, shown in
             notebooks) when None.
     Returns:
         The matplotlib Figure.
     """
-    get = history.__getitem__ if isinstance(history, dict) else lambda k: getattr(history, k)
+    get = _sampled_getter(history)
     times = np.asarray(get("times"))
     series = [
         ("orientation error (deg)", np.rad2deg(np.asarray(get("orientation_error")))),
@@ -42,6 +58,13 @@ def plot_errors(history, *, title: str | None = None, axes=None):
     if title:
         axes[0].set_title(title)
     return figure
+
+
+def _sampled_getter(history):
+    """get(key) -> the history's array at the samples a figure draws (`plotted`)."""
+    get = history.__getitem__ if isinstance(history, dict) else lambda k: getattr(history, k)
+    index = plotted(len(np.asarray(get("times"))))
+    return lambda key: np.asarray(get(key))[index]
 
 
 def error_axes():
@@ -67,14 +90,14 @@ def plot_estimate(history, *, frame_id: str | None = None, title: str | None = N
 
     Arguments:
         history: a `simulate.History` (or a mapping with its keys: `times`, `pose`, `size`,
-            `true_pose`).
+            `true_pose`); drawn at `MAX_PLOTTED` samples at most (`plotted`).
         axes: three matplotlib Axes to draw on (`estimate_axes`); new pyplot ones when None.
     Returns:
         The matplotlib Figure.
     """
     from jaxscan.replay import roll_pitch_yaw
 
-    get = history.__getitem__ if isinstance(history, dict) else lambda k: getattr(history, k)
+    get = _sampled_getter(history)
     times = np.asarray(get("times"))
     pose = np.asarray(get("pose"), dtype=np.float64)
     true_pose = np.asarray(get("true_pose"), dtype=np.float64)
@@ -88,7 +111,7 @@ def plot_estimate(history, *, frame_id: str | None = None, title: str | None = N
     frame = f" in {frame_id}" if frame_id else ""
 
     def angles(poses):
-        return np.rad2deg(np.unwrap(np.stack([roll_pitch_yaw(R) for R in poses[:, :3, :3]]), 0))
+        return np.rad2deg(np.unwrap(roll_pitch_yaw(poses[:, :3, :3]), axis=0))
 
     colors = ("tab:red", "tab:green", "tab:blue")
     rows = [

@@ -16,6 +16,7 @@ perturbed by an `InitialError`, as in a simulation.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Literal
 
@@ -53,16 +54,7 @@ def auto_initial_estimate(
     the first revolution's target points pushed back along their mean ray by half the nominal
     size, axis-aligned, at the nominal size ("centroid")."""
     origins, directions, in_view = (np.asarray(a) for a in recording_rays(recording))
-    measured = jnp.asarray(recording.ranges)
-    flags = np.asarray(
-        obs.identify(
-            measured,
-            difference_assumption=observer.difference_assumption,
-            range_assumption=observer.range_assumption,
-            delta_max=observer.delta_max,
-            r_max=observer.r_max,
-        )
-    )
+    flags = np.asarray(_identify(jnp.asarray(recording.ranges), observer))
     if not flags.any():
         raise ValueError(
             "replay: no measurement of the recording is identified as the target; give the "
@@ -92,6 +84,34 @@ def auto_initial_estimate(
     return np.asarray(make_pose(np.eye(3), centre)), float(nominal_size), "centroid"
 
 
+def _identify(measured, observer: obs.ObserverConfig):
+    """`observer.identify` of a recording's ranges with the observer's thresholds, as one
+    compiled program (op by op, its few dozen small programs cost ~1 s of lowering in
+    every new process, which JAX's persistent compilation cache does not save)."""
+    return _identify_jit(
+        measured,
+        observer.difference_assumption,
+        observer.range_assumption,
+        observer.delta_max,
+        observer.r_max,
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _identify_jit(measured, difference_assumption, range_assumption, delta_max, r_max):
+    return obs.identify(
+        measured,
+        difference_assumption=difference_assumption,
+        range_assumption=range_assumption,
+        delta_max=delta_max,
+        r_max=r_max,
+    )
+
+
+# `observer.compensate_bias` as one compiled program (see `_identify`).
+_compensate_bias = jax.jit(obs.compensate_bias)
+
+
 def _fit_first_sweep(origins, directions, ranges, lines, observer, nominal_size):
     """`first_estimate.fit` of the rays' points; with the observer's `bias_model`, fitted again
     on ranges less the model's mean bias at each point's incidence on its fitted face (the
@@ -107,7 +127,7 @@ def _fit_first_sweep(origins, directions, ranges, lines, observer, nominal_size)
     for normal, members in zip(fitted.normals, fitted.members, strict=True):
         incidence[members] = np.arccos(np.clip(np.abs(directions[members] @ normal), 0.0, 1.0))
     corrected = np.asarray(
-        obs.compensate_bias(jnp.asarray(ranges), jnp.asarray(incidence), observer.bias_model)
+        _compensate_bias(jnp.asarray(ranges), jnp.asarray(incidence), observer.bias_model)
     )
     return first_estimate.fit(
         origins + directions * corrected[:, None],
@@ -278,15 +298,16 @@ def no_return_counts(recording: Recording) -> dict[str, int]:
 
 
 def roll_pitch_yaw(R: np.ndarray) -> np.ndarray:
-    """(roll, pitch, yaw) in rad of a rotation matrix, R = Rz(yaw) Ry(pitch) Rx(roll) (fixed
-    axes x, y, z: tf2's `Matrix3x3::getRPY`, `tf_echo`'s RPY)."""
+    """(roll, pitch, yaw) in rad (..., 3) of rotation matrices (..., 3, 3), R = Rz(yaw)
+    Ry(pitch) Rx(roll) (fixed axes x, y, z: tf2's `Matrix3x3::getRPY`, `tf_echo`'s RPY)."""
     R = np.asarray(R, dtype=np.float64)
-    return np.array(
+    return np.stack(
         [
-            np.arctan2(R[2, 1], R[2, 2]),
-            np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2])),
-            np.arctan2(R[1, 0], R[0, 0]),
-        ]
+            np.arctan2(R[..., 2, 1], R[..., 2, 2]),
+            np.arctan2(-R[..., 2, 0], np.hypot(R[..., 2, 1], R[..., 2, 2])),
+            np.arctan2(R[..., 1, 0], R[..., 0, 0]),
+        ],
+        axis=-1,
     )
 
 
@@ -376,15 +397,7 @@ def last_sweep_points(
         flags = np.asarray(result.is_target)
     else:
         observer = default_observer() if observer is None else observer
-        flags = np.asarray(
-            obs.identify(
-                jnp.asarray(ranges),
-                difference_assumption=observer.difference_assumption,
-                range_assumption=observer.range_assumption,
-                delta_max=observer.delta_max,
-                r_max=observer.r_max,
-            )
-        )
+        flags = np.asarray(_identify(jnp.asarray(ranges), observer))
     flags = flags & np.isfinite(ranges)
     n = recording.n_steps
     backwards = first_estimate.sweep_window(np.asarray(recording.sensor_quaternion)[::-1], 0)

@@ -50,3 +50,21 @@ def test_estimate_figure_without_truth(tmp_path):
     assert axes[0].get_ylabel() == "position in map (m)"
     plotting.save_figure(figure, tmp_path / "estimate.png")
     assert (tmp_path / "estimate.png").stat().st_size > 0
+
+
+def test_long_histories_are_drawn_at_evenly_spaced_samples_and_the_last():
+    assert list(plotting.plotted(5)) == [0, 1, 2, 3, 4]
+    n = 146_432  # a save="full" history of a 4-s replay
+    index = plotting.plotted(n)
+    assert len(index) <= plotting.MAX_PLOTTED + 1 and index[0] == 0 and index[-1] == n - 1
+    assert len(set(np.diff(index[:-1]))) == 1
+    history = {
+        "times": np.linspace(0.0, 4.0, n),
+        "orientation_error": np.zeros(n),
+        "position_error": np.zeros(n),
+        "size_error": np.linspace(0.3, 0.0, n),
+    }
+    figure = plotting.plot_errors(history, axes=plotting.error_axes())
+    line = figure.axes[2].get_lines()[0]
+    assert len(line.get_xdata()) == len(index)
+    np.testing.assert_allclose(line.get_ydata()[[0, -1]], [30.0, 0.0])

@@ -288,8 +288,12 @@ def _rpy_matrix(roll, pitch, yaw):
 
 
 def test_roll_pitch_yaw_inverts_the_fixed_axes_rotation():
-    for angles in ([0.1, -0.4, 2.5], [-3.0, 1.2, -0.2], [0.0, 0.0, 0.0]):
+    table = [[0.1, -0.4, 2.5], [-3.0, 1.2, -0.2], [0.0, 0.0, 0.0]]
+    for angles in table:
         np.testing.assert_allclose(replay.roll_pitch_yaw(_rpy_matrix(*angles)), angles, atol=1e-12)
+    # A stack of matrices at once (the figures' history), the same angles.
+    stacked = np.stack([_rpy_matrix(*angles) for angles in table])
+    np.testing.assert_allclose(replay.roll_pitch_yaw(stacked), table, atol=1e-12)
 
 
 # The bad bags of `jaxscan replay`: (bag content, extra arguments, what the message names).
