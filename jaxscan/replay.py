@@ -266,9 +266,30 @@ def replay(
     )
     if info is not None:
         info.update(initial_method=method, initial_pose=np.asarray(start), initial_size=size)
+    count = int(np.sum(np.asarray(_identify(measured, observer))))
     return sim.observe(
-        scenario, gains, truth, measured, save=save, save_every=save_every, progress=progress
+        scenario,
+        gains,
+        truth,
+        measured,
+        save=save,
+        save_every=save_every,
+        max_updates=update_slots(count),
+        progress=progress,
     )
+
+
+def update_slots(count: int) -> int:
+    """The observer scan's length for a recording with `count` target steps: `count` rounded
+    up to the next of 2^k x (1, 1.25, 1.5, 1.75) (at least 64), so that recordings of about
+    the same length share one compiled program (with `simulate`'s rounding to 64, nearly
+    every new bag compiled the observer anew, ~10 s; the padding slots cost at most a
+    quarter more of the observer's run, ~0.2 s for 4 s of data)."""
+    if count <= 64:
+        return 64
+    octave = 2 ** int(np.floor(np.log2(count)))
+    step = octave // 4
+    return int(-(-count // step) * step)
 
 
 # --------------------------------------------------------------------------- what a user sees

@@ -349,3 +349,14 @@ def test_replay_command_refuses_a_bad_bag_and_writes_nothing(tmp_path, case, cap
     assert not out.exists()
     assert [p.name for p in kept.iterdir()] == ["summary.json"]
     assert (kept / "summary.json").read_text() == "{}"
+
+
+def test_update_slots_share_programs_between_recordings_of_about_one_length():
+    counts = np.arange(1, 40_000, 7)
+    slots = np.array([replay.update_slots(int(c)) for c in counts])
+    assert np.all(slots >= counts) and np.all(slots >= 64)
+    assert np.all(slots <= np.maximum(64, 1.25 * counts + 1))
+    # A handful of lengths cover every count of a 4-s Hokuyo bag (the target on 1-5 % of
+    # its 146,432 steps): few compilations across bags.
+    bag = [replay.update_slots(c) for c in range(1_464, 7_322)]
+    assert len(set(bag)) == 11  # 1536, 1792, 2048, 2560, ..., 7168, 8192
