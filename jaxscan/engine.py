@@ -90,6 +90,7 @@ def run_member(
         progress=progress,
         checkpoint=checkpoint,
         window=padded,
+        returned=jnp.isfinite(measured),
     )
     if save != "full":
         return result
@@ -122,12 +123,14 @@ def run_gathered(
     progress: bool = False,
     checkpoint: bool = False,
     window: obs.Window | None = None,
+    returned: Bool[Array, " n"] | None = None,
 ) -> SimResult:
     """`run_member` from the update inputs already gathered: `inputs` (leading axis
     `update_slots(config, max_updates)`, `UpdateInputs.active` marking the real ones, as
     `gather_updates` or `gated.update_inputs` return them), their number `count`, the
-    target flags (n,) of every step (read only at the update rays' neighbours, for the
-    silhouettes' edge rays) and, for the windowed variants, `obs.window_source`'s window.
+    target flags (n,) and which steps returned a range (n,) (read only at the update rays'
+    neighbours, for the silhouettes' edge rays, `obs.edge_rays`) and, for the windowed
+    variants, `obs.window_source`'s window.
     The result's `measured`, `is_target` and `update_steps` are None (`run_member` fills
     them in for save="full")."""
     config = scenario.observer
@@ -146,6 +149,7 @@ def run_gathered(
             truth.directions,
             is_target,
             truth.in_view,
+            returned,
         )
         inputs = dataclasses.replace(inputs, edges=edges)
     n_iterations = slots

@@ -121,6 +121,7 @@ __all__ = [
     "bits_to_normal",
     "bits_to_uniform",
     "dense_flags",
+    "dense_returned",
     "gate_steps",
     "identify_gated",
     "identify_gated_from",
@@ -301,6 +302,9 @@ class GatedSteps(eqx.Module):
         far_after: () bool, a certainly-far step lies after the last entry (or anywhere,
             with no entry): a run cut into time segments resets Algorithm 3's state at the
             end of this one (`jaxscan.segmented`).
+        far: (n,) bool, the steps off the set that certainly return a range (certainly
+            far); the others off the set certainly return none (`dense_returned`). None
+            where not computed.
     """
 
     steps: Int[Array, " K"]
@@ -310,6 +314,7 @@ class GatedSteps(eqx.Module):
     count: Int[Array, ""]
     n_steps: int = eqx.field(static=True)
     far_after: Bool[Array, ""] = eqx.field(default=False, converter=jnp.asarray)
+    far: Bool[Array, " n"] | None = None
 
     @property
     def n_relevant(self) -> int:
@@ -480,6 +485,7 @@ def gate_steps(
         n_steps=n,
         count=jnp.asarray(count, jnp.int32),
         far_after=jnp.asarray(far_after),
+        far=jnp.asarray(far & ~relevant),
     )
 
 
@@ -659,6 +665,16 @@ def dense_flags(gated: GatedSteps, is_target: Bool[Array, " K"]) -> Bool[Array, 
     (`identify_gated`): false off the gated set, where a step is never the target."""
     flags = jnp.zeros((gated.n_steps + 1,), bool)  # padding entries hold step n
     return flags.at[gated.steps].set(is_target)[: gated.n_steps]
+
+
+def dense_returned(gated: GatedSteps, measured: Float[Array, " K"]) -> Bool[Array, " n"]:
+    """Which of the n steps returned a range, from one member's gated measured ranges (K,):
+    at the gated steps a finite measurement, off them the certainly-far steps
+    (`GatedSteps.far`; the others off the set are certainly missing)."""
+    if gated.far is None:
+        raise ValueError("dense_returned: these GatedSteps have no `far` mask (gate_steps's)")
+    returned = jnp.concatenate([gated.far, jnp.zeros((1,), bool)])  # padding holds step n
+    return returned.at[gated.steps].set(jnp.isfinite(measured))[: gated.n_steps]
 
 
 def update_positions(is_update, max_updates: int):

@@ -521,11 +521,21 @@ def edge_rays(
     directions: Float[Array, "n 3"],
     is_target: Bool[Array, " n"],
     in_view: Bool[Array, " n"],
+    returned: Bool[Array, " n"] | None = None,
 ) -> EdgeRays:
     """The *edge rays* of each update ray ii (axis K): the mid-rays between ii and its
-    neighbours ii-1 and ii+1 where that neighbour is in view and not the target (the scan
-    line crosses the target's silhouette between them). The edge after ii becomes known at
-    step ii+1 (`EdgeRays.known_at`)."""
+    neighbours ii-1 and ii+1 where that neighbour is in view, returned a range (`returned`,
+    (n,): a finite measurement; None: every step counts as returned) and is not the target
+    (the scan line crosses the target's silhouette between them). The edge after ii becomes
+    known at step ii+1 (`EdgeRays.known_at`).
+
+    A neighbour without a return is no evidence of a silhouette: a face seen near edge-on
+    returns nothing (drop-outs at grazing incidence), so the target may go on past it.
+    Counted as a crossing, such neighbours put the silhouette on the visible face's edge and
+    shrank the cube: measured on independently written bags (benchmarks/bench_replay.py),
+    one face seen, the side faces grazing, noise-free: size -5.6 %, 4.1 mm with them,
+    -0.002 %, 0.07 mm without (the cost: no silhouettes against a background out of
+    range)."""
     n = origins.shape[0]
     index = jnp.clip(update_steps, 0, n - 1)
 
@@ -534,6 +544,8 @@ def edge_rays(
         exists = (neighbour >= 0) & (neighbour < n)
         safe = jnp.clip(neighbour, 0, n - 1)
         present = active & exists & in_view[safe] & ~is_target[safe]
+        if returned is not None:
+            present = present & returned[safe]
         mid_direction = directions[index] + directions[safe]
         mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
         return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
@@ -566,7 +578,9 @@ def window_source(
     n = origins.shape[0]
     dtype = origins.dtype
     index = jnp.clip(update_steps, 0, n - 1)
-    edges = edge_rays(update_steps, active, origins, directions, is_target, in_view)
+    edges = edge_rays(
+        update_steps, active, origins, directions, is_target, in_view, jnp.isfinite(measured)
+    )
     pad = window_size
 
     def padded(values, fill):

@@ -439,8 +439,9 @@ def _observe_gated_batch(
             member, truth, gated, member_measured, member_is_target, slots
         )
         flags = gated_lib.dense_flags(gated, member_is_target)
+        returned = gated_lib.dense_returned(gated, member_measured)
         return engine.run_gathered(
-            member, gain, truth, inputs, count, flags, max_updates, "summary", 1
+            member, gain, truth, inputs, count, flags, max_updates, "summary", 1, returned=returned
         )
 
     in_axes = (0, 0, 0, 0, 0 if batched_gains else None)

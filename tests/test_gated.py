@@ -226,6 +226,10 @@ def _check_exact(scenario, truth, steps, seed=0, dense_flags=True):
     assert not flags[:, k:].any()
     off = position < 0
     assert not reference[:, off].any()
+    # Which steps returned a range (the silhouettes' edge rays read it): the dense draw's.
+    for member in range(len(keys)):
+        returned = gated.dense_returned(steps, jnp.asarray(measured[member]))
+        np.testing.assert_array_equal(np.asarray(returned), np.isfinite(dense_measured[member]))
     if scenario.observer.range_assumption:
         # The margin's premise: a skipped measurement is missing or above r_max + delta_max.
         skipped = dense_measured[:, off]

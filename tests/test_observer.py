@@ -212,3 +212,25 @@ def test_min_size_floors_the_size_under_any_gains():
         assert float(np.min(np.asarray(result.history.size))) >= floor
     with pytest.raises(ValueError, match="min_size"):
         dataclasses.replace(scenario.observer, min_size=-1.0)
+
+
+def test_edge_rays_need_a_neighbour_that_returned_a_range():
+    """A silhouette crossing between an update ray and a neighbour that is in view, not the
+    target, and returned a range; a neighbour without a return (a face near edge-on
+    returns nothing) gives no edge ray."""
+    n = 6
+    origins = jnp.zeros((n, 3))
+    angles = jnp.linspace(-0.1, 0.1, n)
+    directions = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros(n)], axis=-1)
+    is_target = jnp.array([False, False, True, True, False, False])
+    in_view = jnp.ones(n, bool)
+    returned = jnp.array([True, False, True, True, True, True])  # step 1: no return
+    steps, active = jnp.array([2, 3], jnp.int32), jnp.array([True, True])
+    every = obs.edge_rays(steps, active, origins, directions, is_target, in_view)
+    np.testing.assert_array_equal(every.present, [[True, False], [False, True]])
+    edges = obs.edge_rays(steps, active, origins, directions, is_target, in_view, returned)
+    np.testing.assert_array_equal(edges.present, [[False, False], [False, True]])
+    # The mid-ray between steps 3 and 4, known at step 4.
+    expected = (directions[3] + directions[4]) / jnp.linalg.norm(directions[3] + directions[4])
+    np.testing.assert_allclose(edges.directions[1, 1], expected, atol=1e-15)
+    assert int(edges.known_at[1, 1]) == 4
