@@ -383,27 +383,11 @@ def _simulate_batch_gated(
     1024 of the default scene cost as much as the recursive observer itself. Chunked
     over the CPU cores and run from threads as `_simulate_batch_lanes` is (XLA:CPU runs
     the observer's scan one kernel after another, on one core)."""
-    truth = _ground_truth_jit(scenario, _eager_rays(scenario))
-    gated = gated_lib.gate_steps(scenario, truth)
-    batch = keys.shape[0]
-    chunks = lane_chunks(batch)
-    parts = split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
 
-    def measure_chunk(_, part):
-        return _measure_gated_batch(scenario, truth, gated, part[0])
-
-    measured_chunks = run_chunks(measure_chunk, chunks, parts)
-    is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
-    max_updates = _static_length(
-        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
-    )
-
-    def observe_chunk(_, part, measured_flags):
-        member_keys, member_errors, member_gains = part
-        measured, flags = measured_flags
+    def observe(truth, gated, measured, flags, member_keys, member_errors, member_gains, slots):
         return _observe_gated_batch(
             scenario,
-            gains if member_gains is None else member_gains,
+            member_gains,
             truth,
             gated,
             measured,
@@ -411,10 +395,12 @@ def _simulate_batch_gated(
             member_keys,
             member_errors,
             batched_gains,
-            max_updates,
+            slots,
         )
 
-    results = run_chunks(observe_chunk, chunks, parts, measured_chunks)
+    results, batch = _gated_chunks(
+        scenario, gains, keys, initial_errors, batched_gains, max_updates, observe
+    )
     return join_chunks(results, batch)
 
 
@@ -473,6 +459,32 @@ def _simulate_batch_lanes(
     measurement). The members are independent lanes, so a member's result does not
     depend on the chunking (`jaxscan.chunks`, tests/test_simulate.py).
     """
+
+    def observe(truth, gated, measured, flags, member_keys, member_errors, member_gains, slots):
+        return _observe_lanes(
+            scenario,
+            member_gains,
+            truth,
+            gated,
+            measured,
+            flags,
+            member_errors,
+            batched_gains,
+            slots,
+        )
+
+    results, batch = _gated_chunks(
+        scenario, gains, keys, initial_errors, batched_gains, max_updates, observe
+    )
+    summary, final = join_chunks(results, batch)
+    return SimResult(summary, final, None, None, None, None)
+
+
+def _gated_chunks(scenario, gains, keys, initial_errors, batched_gains, max_updates, observe):
+    """What the gated batch paths share: the ground truth once, the gated steps, the batch
+    split into per-core chunks (`chunks.lane_chunks`), each chunk's gated noise and flags,
+    the scan length, then observe(truth, gated, measured, flags, keys, initial_errors,
+    gains, max_updates) of each chunk from threads. Returns (the chunks' results, B)."""
     truth = _ground_truth_jit(scenario, _eager_rays(scenario))
     gated = gated_lib.gate_steps(scenario, truth)
     batch = keys.shape[0]
@@ -489,23 +501,14 @@ def _simulate_batch_lanes(
     )
 
     def observe_chunk(_, part, measured_flags):
-        _, member_errors, member_gains = part
+        member_keys, member_errors, member_gains = part
         measured, flags = measured_flags
-        return _observe_lanes(
-            scenario,
-            gains if member_gains is None else member_gains,
-            truth,
-            gated,
-            measured,
-            flags,
-            member_errors,
-            batched_gains,
-            max_updates,
+        member_gains = gains if member_gains is None else member_gains
+        return observe(
+            truth, gated, measured, flags, member_keys, member_errors, member_gains, max_updates
         )
 
-    results = run_chunks(observe_chunk, chunks, parts, measured_chunks)
-    summary, final = join_chunks(results, batch)
-    return SimResult(summary, final, None, None, None, None)
+    return run_chunks(observe_chunk, chunks, parts, measured_chunks), batch
 
 
 _ground_truth_jit = _executables.filter_jit(ground_truth)
