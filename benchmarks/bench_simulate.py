@@ -111,6 +111,7 @@ def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
+    from jaxscan import batch_paths
     from jaxscan import simulate as sim
 
     scenario, gains = _scenario(duration, dtype)
@@ -118,7 +119,7 @@ def measure_jax(batch: int, dtype: str, duration: float, repeats: int, path: str
 
     def run():
         if path == "vmap":
-            result = sim._simulate_batch_vmap(
+            result = batch_paths.vmap_path(
                 scenario, gains, keys, errors, False, "summary", 64, None
             )
         else:

@@ -6,11 +6,11 @@ alone on given rays and ranges (a recording).
 
 Each call casts the ground truth (`jaxscan.scenario`), measures and separates
 (`jaxscan.measure`, or `jaxscan.gated` at only the steps that can reach the observer), and
-hands the result to a run engine: `jaxscan.engine.run_member` (one member, `vmap`ped for a
-batch; `engine.run_gathered` on gated inputs for batch summaries of the other observers
-without a window), the batch-last observer `jaxscan.lanes` (batch summaries of the thesis observer,
-outside any trace, split into per-core chunks, `jaxscan.chunks`) or its time segments
-(`jaxscan.segmented`, long runs). All return a `SimResult` (`jaxscan.summary`).
+hands the result to a run engine: `jaxscan.engine.run_member` (one member), or for a batch
+one of `jaxscan.batch_paths` (`run_member` vmapped; the batch-last thesis observer
+`jaxscan.lanes`; `engine.run_gathered` vmapped on gated inputs for the other observers
+without a window; both in per-core chunks, `jaxscan.chunks`) or the thesis observer's time
+segments (`jaxscan.segmented`, long runs). All return a `SimResult` (`jaxscan.summary`).
 docs/architecture.md draws the layers.
 
 The observer's scan visits only the steps whose measurement is identified as the target
@@ -20,7 +20,7 @@ so a few lengths are compiled; inside a user's `jit`/`grad` it must be given. A 
 updates exceed it reports `update_overflow` rather than dropping them silently.
 
 The rays of a scenario depend only on its scanner, number of steps and dtype, and are
-computed once (`_cached_rays`).
+computed once (`run_setup.cached_rays`).
 
 The names of the modules below (`Scenario`, `GroundTruth`, `measure`, `Summary`,
 `SimResult`, ...) are importable from here too, as before the split.
@@ -28,19 +28,15 @@ The names of the modules below (`Scenario`, `GroundTruth`, `measure`, `Summary`,
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
-from jaxscan import _executables, engine, lanes, segmented
-from jaxscan import gated as gated_lib
+from jaxscan import _executables, batch_paths, engine, segmented
 from jaxscan import observer as obs
-from jaxscan import scanner as scanner_lib
-from jaxscan.chunks import join_chunks, lane_chunks, run_chunks, split_chunks
 from jaxscan.measure import identify, measure
+from jaxscan.run_setup import check_save, eager_rays, static_length
 from jaxscan.scenario import (
     GroundTruth,
     InitialError,
@@ -82,23 +78,6 @@ __all__ = [
 ]
 
 
-def _count_updates(is_target: Bool[Array, "... n"]) -> int:
-    count = int(jnp.max(jnp.sum(is_target, axis=-1)))
-    return max(64, 64 * (-(-count // 64)))
-
-
-def _check_save(save: str, save_every: int) -> None:
-    if save not in ("full", "decimated", "summary"):
-        raise ValueError(f"save = {save!r}: allowed 'full', 'decimated', 'summary'")
-    if not (isinstance(save_every, int) and save_every >= 1):
-        raise ValueError(f"save_every = {save_every!r}: must be an int >= 1")
-
-
-def _is_traced(*trees) -> bool:
-    leaves = jax.tree.leaves(trees)
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
-
-
 def _prepare_impl(scenario: Scenario, rays=None):
     truth = ground_truth(scenario, rays)
     measured = measure(scenario, truth, scenario.key)
@@ -111,46 +90,7 @@ _prepare = _executables.filter_jit(_prepare_impl)
 def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[Array, " n"]]:
     """The scenario's ground truth, measured ranges (n,) (m, NaN: no measurement) and the
     target flags c of Algorithm 3 (n,), as `simulate` computes them (jitted)."""
-    return _prepare(scenario, _eager_rays(scenario))
-
-
-def _eager_rays(scenario: Scenario):
-    """The rays computed outside any jit (None while tracing: computed inside then).
-
-    They depend only on the (static, hashable) scanner, the number of steps and the dtype, so
-    they are computed once and cached (`_cached_rays`): op by op they cost about as much as
-    the whole observer of a 1 s run at batch 1. The cached arrays are immutable and the same
-    bits `scenario_rays` gives.
-    """
-    if _is_traced(scenario):
-        return None
-    return _cached_rays(scenario.scanner, scenario.n_steps, jnp.dtype(scenario.motion.S.dtype))
-
-
-@functools.lru_cache(maxsize=8)
-def _cached_rays(scanner: scanner_lib.ScannerConfig, n_steps: int, dtype):
-    """`scenario_rays` of any scenario with this scanner, n_steps and dtype (memoised).
-
-    Evaluated now whatever transformation is being traced around the call (a `grad` or `jit`
-    of a function that closes over the scenario): the memo must hold arrays, never tracers.
-    """
-    with jax.ensure_compile_time_eval():
-        steps = jnp.arange(n_steps, dtype=jnp.int32)
-        return scanner_lib.rays(scanner, steps, dtype=dtype)
-
-
-def _static_length(max_updates, is_target, name: str, *trees) -> int:
-    """The observer scan's length: given, or counted from the flags (outside any trace)."""
-    if max_updates is not None:
-        if not (isinstance(max_updates, int) and max_updates >= 1):
-            raise ValueError(f"{name}: max_updates = {max_updates!r}: must be an int >= 1")
-        return max_updates
-    if _is_traced(*trees):
-        raise ValueError(
-            f"{name}: max_updates must be given when called under jit/grad/vmap "
-            "(it is the static length of the observer's scan)"
-        )
-    return _count_updates(is_target)
+    return _prepare(scenario, eager_rays(scenario))
 
 
 def resolve_observer(scenario: Scenario, gains: obs.Gains) -> Scenario:
@@ -189,8 +129,8 @@ def simulate(
     Returns:
         SimResult.
     """
-    _check_save(save, save_every)
-    truth, measured, is_target = _prepare(scenario, _eager_rays(scenario))
+    check_save(save, save_every)
+    truth, measured, is_target = _prepare(scenario, eager_rays(scenario))
     return _run(
         scenario,
         gains,
@@ -219,7 +159,7 @@ def observe(
 ) -> SimResult:
     """The observer alone on given rays and measured ranges (e.g. a recording, see
     `jaxscan.replay`): separation, then the update scan; arguments as in `simulate`."""
-    _check_save(save, save_every)
+    check_save(save, save_every)
     is_target = _identify_jit(scenario, measured)
     return _run(
         scenario,
@@ -252,7 +192,7 @@ def _run(
 ):
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     scenario = resolve_observer(scenario, gains)
-    max_updates = _static_length(max_updates, is_target, "simulate", scenario, gains)
+    max_updates = static_length(max_updates, is_target, "simulate", scenario, gains)
     arguments = (scenario, gains, truth, measured, is_target, max_updates, save, save_every)
     if not progress:
         return _observe_jit(*arguments, False, checkpoint)
@@ -285,7 +225,7 @@ def simulate_batch(
     outside any trace draw the noise and run the separation only at the steps that can
     reach the observer (`jaxscan.gated`) and run the batch in chunks, one a CPU core: the
     thesis observer batch-last (`jaxscan.lanes`), the other observers without a window
-    (recursive, ekf) `vmap`ped (`_simulate_batch_gated`); the same runs as the dense
+    (recursive, ekf) `vmap`ped (`jaxscan.batch_paths`); the same runs as the dense
     `vmap` path to rounding (tests/test_simulate.py).
 
     Arguments:
@@ -302,7 +242,7 @@ def simulate_batch(
     Returns:
         SimResult with a leading axis B.
     """
-    _check_save(save, save_every)
+    check_save(save, save_every)
     segment_steps = segmented.check_segment_steps(scenario, segment_steps)
     gains = obs.default_gains(scenario.observer.variant) if gains is None else gains
     scenario = resolve_observer(scenario, gains)
@@ -324,281 +264,21 @@ def simulate_batch(
         initial_errors = jax.tree.map(
             lambda x: jnp.broadcast_to(x, (batch,) + x.shape), scenario.initial_error
         )
-    if _lanes_apply(scenario, save, gains, keys, initial_errors):
+    if batch_paths.lanes_applies(scenario, save, gains, keys, initial_errors):
         if scenario.n_steps > segment_steps:
             return segmented.simulate_batch_segmented(
                 scenario, gains, keys, initial_errors, batched_gains, segment_steps
             )
-        return _simulate_batch_lanes(
+        return batch_paths.lanes_path(
             scenario, gains, keys, initial_errors, batched_gains, max_updates
         )
-    if _gated_apply(scenario, save, gains, keys, initial_errors):
-        return _simulate_batch_gated(
+    if batch_paths.gated_applies(scenario, save, gains, keys, initial_errors):
+        return batch_paths.gated_vmap_path(
             scenario, gains, keys, initial_errors, batched_gains, max_updates
         )
-    return _simulate_batch_vmap(
+    return batch_paths.vmap_path(
         scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
     )
-
-
-def _simulate_batch_vmap(
-    scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
-) -> SimResult:
-    """`simulate_batch` as `vmap` of the one-scenario functions (every case)."""
-    truth, measured, is_target = _prepare_batch(scenario, keys, _eager_rays(scenario))
-    max_updates = _static_length(
-        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
-    )
-    return _observe_batch(
-        scenario,
-        gains,
-        truth,
-        measured,
-        is_target,
-        keys,
-        initial_errors,
-        batched_gains,
-        max_updates,
-        save,
-        save_every,
-    )
-
-
-def _gated_apply(scenario: Scenario, save: str, *trees) -> bool:
-    """Whether `simulate_batch` takes the gated `vmap` path (`_simulate_batch_gated`):
-    summaries of an observer without a window (every variant but robust and gauss_newton),
-    outside any trace."""
-    windowed = scenario.observer.window_size > 0
-    return save == "summary" and not windowed and not _is_traced(scenario, *trees)
-
-
-def _simulate_batch_gated(
-    scenario, gains, keys, initial_errors, batched_gains, max_updates
-) -> SimResult:
-    """`simulate_batch` with summaries only, noise and separation at the gated steps only
-    (`jaxscan.gated`: bit-identical there to `measure` and `identify`, and a step off the
-    gated set is never the target), the observer `vmap`ped over the members
-    (`engine.run_gathered` of `gated.update_inputs`). The same runs as
-    `_simulate_batch_vmap` without its (B, n) noise draw and separation, which at batch
-    1024 of the default scene cost as much as the recursive observer itself. Chunked
-    over the CPU cores and run from threads as `_simulate_batch_lanes` is (XLA:CPU runs
-    the observer's scan one kernel after another, on one core)."""
-
-    def observe(truth, gated, measured, flags, member_keys, member_errors, member_gains, slots):
-        return _observe_gated_batch(
-            scenario,
-            member_gains,
-            truth,
-            gated,
-            measured,
-            flags,
-            member_keys,
-            member_errors,
-            batched_gains,
-            slots,
-        )
-
-    results, batch = _gated_chunks(
-        scenario, gains, keys, initial_errors, batched_gains, max_updates, observe
-    )
-    return join_chunks(results, batch)
-
-
-@_executables.filter_jit
-def _observe_gated_batch(
-    scenario,
-    gains,
-    truth,
-    gated,
-    measured,
-    is_target,
-    keys,
-    initial_errors,
-    batched_gains: bool,
-    max_updates,
-):
-    slots = engine.update_slots(scenario.observer, max_updates)
-
-    def one(member_measured, member_is_target, key, initial_error, gain):
-        member = eqx.tree_at(lambda s: (s.key, s.initial_error), scenario, (key, initial_error))
-        inputs, count = gated_lib.update_inputs(
-            member, truth, gated, member_measured, member_is_target, slots
-        )
-        flags = gated_lib.dense_flags(gated, member_is_target)
-        returned = gated_lib.dense_returned(gated, member_measured)
-        return engine.run_gathered(
-            member, gain, truth, inputs, count, flags, max_updates, "summary", 1, returned=returned
-        )
-
-    in_axes = (0, 0, 0, 0, 0 if batched_gains else None)
-    return jax.vmap(one, in_axes=in_axes)(measured, is_target, keys, initial_errors, gains)
-
-
-def _lanes_apply(scenario: Scenario, save: str, *trees) -> bool:
-    """Whether `simulate_batch` takes the batch-last path (`jaxscan.lanes`, `jaxscan.gated`):
-    summaries of an observer configuration `lanes` implements, outside any trace (the gated
-    steps are chosen on the host from the concrete ground truth)."""
-    return (
-        save == "summary" and lanes.supports(scenario.observer) and not _is_traced(scenario, *trees)
-    )
-
-
-def _simulate_batch_lanes(
-    scenario, gains, keys, initial_errors, batched_gains, max_updates
-) -> SimResult:
-    """`simulate_batch` with summaries only, batch-last: the ground truth once; noise and
-    separation only at the steps that can reach the observer (`gated`), bit-identical there
-    to `measure` and `identify`; the observer with the batch axis last (`lanes`). The same
-    observer as `_simulate_batch_vmap` (tests/test_simulate.py compares them).
-
-    A large batch is split into equal chunks, one a CPU core, run from threads: XLA:CPU
-    runs the observer's scan body (about 200 small kernels an update) one kernel after
-    another. On the 2-core machine, the observer alone at batch 1024, two chunks of 512
-    from two threads took 0.38 s (median of 6) against 0.40 s for one call of 1024 and
-    0.41 s for one call holding both chunks' scans (1.47x in an earlier, loaded
-    measurement). The members are independent lanes, so a member's result does not
-    depend on the chunking (`jaxscan.chunks`, tests/test_simulate.py).
-    """
-
-    def observe(truth, gated, measured, flags, member_keys, member_errors, member_gains, slots):
-        return _observe_lanes(
-            scenario,
-            member_gains,
-            truth,
-            gated,
-            measured,
-            flags,
-            member_errors,
-            batched_gains,
-            slots,
-        )
-
-    results, batch = _gated_chunks(
-        scenario, gains, keys, initial_errors, batched_gains, max_updates, observe
-    )
-    summary, final = join_chunks(results, batch)
-    return SimResult(summary, final, None, None, None, None)
-
-
-def _gated_chunks(scenario, gains, keys, initial_errors, batched_gains, max_updates, observe):
-    """What the gated batch paths share: the ground truth once, the gated steps, the batch
-    split into per-core chunks (`chunks.lane_chunks`), each chunk's gated noise and flags,
-    the scan length, then observe(truth, gated, measured, flags, keys, initial_errors,
-    gains, max_updates) of each chunk from threads. Returns (the chunks' results, B)."""
-    truth = _ground_truth_jit(scenario, _eager_rays(scenario))
-    gated = gated_lib.gate_steps(scenario, truth)
-    batch = keys.shape[0]
-    chunks = lane_chunks(batch)
-    parts = split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
-
-    def measure_chunk(_, part):
-        return _measure_gated_batch(scenario, truth, gated, part[0])
-
-    measured_chunks = run_chunks(measure_chunk, chunks, parts)
-    is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
-    max_updates = _static_length(
-        max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
-    )
-
-    def observe_chunk(_, part, measured_flags):
-        member_keys, member_errors, member_gains = part
-        measured, flags = measured_flags
-        member_gains = gains if member_gains is None else member_gains
-        return observe(
-            truth, gated, measured, flags, member_keys, member_errors, member_gains, max_updates
-        )
-
-    return run_chunks(observe_chunk, chunks, parts, measured_chunks), batch
-
-
-_ground_truth_jit = _executables.filter_jit(ground_truth)
-
-
-@_executables.filter_jit
-def _measure_gated_batch(scenario, truth, gated, keys):
-    def one(key):
-        measured = gated_lib.measure_gated(scenario, truth, gated, key)
-        return measured, gated_lib.identify_gated(scenario, gated, measured)
-
-    return jax.vmap(one)(keys)
-
-
-def _observe_lanes(
-    scenario, gains, truth, gated, measured, is_target, initial_errors, batched_gains, max_updates
-):
-    """`lanes.observe` of the gathered inputs, with the observer's target mesh and the
-    symmetry group as compile-time constants (the observer alone on the benchmark batch
-    of 1024 ran 1.3x faster than with them traced, A/B in one process on a loaded machine).
-    A scenario with other values compiles anew; equal values hit the cache."""
-    return _observe_lanes_jit(
-        scenario,
-        lanes.constants(scenario),
-        gains,
-        truth,
-        gated,
-        measured,
-        is_target,
-        initial_errors,
-        batched_gains,
-        max_updates,
-    )
-
-
-@_executables.filter_jit
-def _observe_lanes_jit(
-    scenario,
-    constants,
-    gains,
-    truth,
-    gated,
-    measured,
-    is_target,
-    initial_errors,
-    batched_gains,
-    max_updates,
-):
-    scenario = lanes.with_constants(scenario, constants)
-    inputs, count = jax.vmap(
-        lambda m, t: gated_lib.update_inputs(scenario, truth, gated, m, t, max_updates)
-    )(measured, is_target)
-    return lanes.observe(
-        scenario, gains, truth, inputs, count, initial_errors, batched_gains=batched_gains
-    )
-
-
-@_executables.filter_jit
-def _prepare_batch(scenario, keys, rays=None):
-    truth = ground_truth(scenario, rays)
-
-    def one(key):
-        measured = measure(scenario, truth, key)
-        return measured, identify(scenario, measured)
-
-    return (truth, *jax.vmap(one)(keys))
-
-
-@_executables.filter_jit
-def _observe_batch(
-    scenario,
-    gains,
-    truth,
-    measured,
-    is_target,
-    keys,
-    initial_errors,
-    batched_gains: bool,
-    max_updates,
-    save,
-    save_every,
-):
-    def one(member_measured, member_is_target, key, initial_error, gain):
-        member = eqx.tree_at(lambda s: (s.key, s.initial_error), scenario, (key, initial_error))
-        return engine.run_member(
-            member, gain, truth, member_measured, member_is_target, max_updates, save, save_every
-        )
-
-    in_axes = (0, 0, 0, 0, 0 if batched_gains else None)
-    return jax.vmap(one, in_axes=in_axes)(measured, is_target, keys, initial_errors, gains)
 
 
 def simulate_many(
@@ -611,14 +291,14 @@ def simulate_many(
 ) -> SimResult:
     """Run different scenarios (motions, sizes, keys, ...) with the same static structure
     (scanner, n_steps, meshes' shapes, observer settings) as one `vmap`; leading axis = len."""
-    _check_save(save, save_every)
+    check_save(save, save_every)
     if not scenarios:
         raise ValueError("simulate_many: scenarios is empty")
     gains = obs.default_gains(scenarios[0].observer.variant) if gains is None else gains
     scenarios = [resolve_observer(scenario, gains) for scenario in scenarios]
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
     prepared = _prepare_many(stacked)
-    max_updates = _static_length(max_updates, prepared[2], "simulate_many", stacked, gains)
+    max_updates = static_length(max_updates, prepared[2], "simulate_many", stacked, gains)
     return _observe_many(stacked, gains, prepared, max_updates, save, save_every)
 
 

@@ -1,4 +1,4 @@
-"""`lanes.observe_summary` (batch-last) against the vmap path, `simulate._observe_batch`.
+"""`lanes.observe_summary` (batch-last) against the vmap path, `batch_paths._observe_batch`.
 
 Both observers run on the same gathered inputs, built as `simulate.simulate_batch` builds
 them. Compiling is most of the cost (5-20 s a program on the 2-core machine), so the cases
@@ -8,7 +8,7 @@ configuration, where `lanes` runs under `eqx.filter_jit` with the scenario trace
 traced-mesh path); the float32 case and the observer-options case close over their
 scenario (the mesh baked in as constants, the path `observe_summary` takes when jitted
 with a concrete scenario). The gradient with respect to the gains is tested through
-`simulate._observe_lanes`, on a tetrahedron target, in tests/test_simulate.py.
+`batch_paths._observe_lanes`, on a tetrahedron target, in tests/test_simulate.py.
 """
 
 import dataclasses
@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxscan import batch_paths, lanes, mesh, run_setup
 from jaxscan import config as config_lib
-from jaxscan import lanes, mesh
 from jaxscan import observer as obs
 from jaxscan import simulate as sim
 
@@ -89,7 +89,9 @@ def _prepared(motion: str):
         )
         scenario = dataclasses.replace(scenario, noise=model)
     keys = jax.random.split(jax.random.key(11), BATCH)
-    truth, measured, is_target = sim._prepare_batch(scenario, keys, sim._eager_rays(scenario))
+    truth, measured, is_target = batch_paths._prepare_batch(
+        scenario, keys, run_setup.eager_rays(scenario)
+    )
     if motion != "noisy":
         np.testing.assert_array_equal(measured, jnp.broadcast_to(truth.ranges, measured.shape))
     assert int(jnp.max(jnp.sum(is_target, axis=1))) <= MAX_UPDATES
@@ -126,7 +128,7 @@ def _reference(scenario, gains, prepared, errors, batched_gains):
     truth, measured, is_target, keys = prepared
     # The observers do not read the noise model: dropped, so that all cases share a program.
     scenario = dataclasses.replace(scenario, noise=None)
-    return sim._observe_batch(
+    return batch_paths._observe_batch(
         scenario,
         gains,
         truth,

@@ -10,7 +10,7 @@ import pytest
 
 from jaxscan import config as config_lib
 from jaxscan import observer as obs
-from jaxscan import recursive, robust
+from jaxscan import recursive, robust, run_setup
 from jaxscan import simulate as sim
 
 
@@ -147,7 +147,7 @@ def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     scenario = _scenario(duration=0.15, rotation=jnp.deg2rad(5.0) * jnp.eye(3)[2], size=0.1)
     # The scan length a plain `simulate` would pick, from the cheap first pass only: the loss's
     # forward program is then compiled once (for the six differences), the gradient once.
-    max_updates = sim._count_updates(sim.prepare(scenario)[2])
+    max_updates = run_setup.count_updates(sim.prepare(scenario)[2])
 
     def loss(gains, time_constant=5.0):
         # The forgetting time constant as an array: traced, as the tuner passes it.

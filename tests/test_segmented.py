@@ -1,5 +1,5 @@
 """`segmented.simulate_batch_segmented` (summaries in time segments) against the one-piece
-batch-last run, `simulate._simulate_batch_lanes`, in float64."""
+batch-last run, `batch_paths.lanes_path`, in float64."""
 
 import dataclasses
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxscan import chunks, mesh
+from jaxscan import batch_paths, chunks, mesh, run_setup
 from jaxscan import config as config_lib
 from jaxscan import observer as obs
 from jaxscan import simulate as sim
@@ -96,7 +96,7 @@ def _assert_trees_close(a, b, rtol, atol):
 def test_ground_truth_sees_the_cube_and_the_room():
     scenario = _scenario()
     # `simulate_batch`'s jitted `ground_truth` (the program the batch tests use).
-    truth = sim._ground_truth_jit(scenario, sim._eager_rays(scenario))
+    truth = batch_paths._ground_truth_jit(scenario, run_setup.eager_rays(scenario))
     mesh_index = np.asarray(truth.mesh)
     ranges = np.asarray(truth.ranges)
     in_view = np.asarray(truth.in_view)
@@ -247,8 +247,8 @@ def test_batch_last_path_equals_vmap_path(monkeypatch):
     scenario = _scenario(rotation=(0.2, 0.0, 0.1), size=0.2)
     keys = _keys()
     gains = _batched(obs.Gains(R=0.005, s=0.003), (0.5, 1.0, 2.0, 4.0))
-    assert sim._lanes_apply(scenario, "summary", gains, keys)
-    assert not sim._lanes_apply(scenario, "decimated", gains, keys)
+    assert batch_paths.lanes_applies(scenario, "summary", gains, keys)
+    assert not batch_paths.lanes_applies(scenario, "decimated", gains, keys)
     fast = sim.simulate_batch(
         scenario,
         gains,
@@ -258,7 +258,7 @@ def test_batch_last_path_equals_vmap_path(monkeypatch):
         segment_steps=ONE_PIECE,
     )
     calls = []
-    monkeypatch.setattr(sim, "_simulate_batch_lanes", lambda *a: calls.append(a))
+    monkeypatch.setattr(batch_paths, "lanes_path", lambda *a: calls.append(a))
 
     @jax.jit
     def traced(g):
@@ -321,16 +321,16 @@ def test_gated_path_equals_vmap_path(monkeypatch):
     errors = _error(rotation=(0.3, -0.1, 0.2), size=0.2, batch=3)
     errors = dataclasses.replace(errors, size=jnp.array([0.2, -0.1, 0.0]))
     keys = _keys()[:3]
-    assert sim._gated_apply(scenario, "summary", keys, errors)
-    assert not sim._gated_apply(scenario, "decimated", keys, errors)
+    assert batch_paths.gated_applies(scenario, "summary", keys, errors)
+    assert not batch_paths.gated_applies(scenario, "decimated", keys, errors)
     windowed = sim.default_scenario(duration=0.3, variant="robust")
-    assert not sim._gated_apply(windowed, "summary", keys, errors)
+    assert not batch_paths.gated_applies(windowed, "summary", keys, errors)
     monkeypatch.setattr(chunks, "_MIN_CHUNK", 1)
     monkeypatch.setattr(chunks, "_cpu_count", lambda: 2)
     assert [list(c) for c in chunks.lane_chunks(3)] == [[0, 1], [2, 2]]
     gated = sim.simulate_batch(scenario, keys=keys, initial_errors=errors)
     gains = obs.default_gains("recursive")
-    reference = sim._simulate_batch_vmap(
+    reference = batch_paths.vmap_path(
         sim.resolve_observer(scenario, gains), gains, keys, errors, False, "summary", 64, None
     )
     assert int(np.min(gated.summary.n_updates)) > 100
@@ -401,7 +401,7 @@ def test_batch_last_path_float32():
         max_updates=MAX_UPDATES,
         segment_steps=ONE_PIECE,
     ).summary
-    reference = sim._simulate_batch_vmap(
+    reference = batch_paths.vmap_path(
         scenario, gains, keys, errors, True, "summary", 64, MAX_UPDATES
     ).summary
     assert fast.final_orientation_error.dtype == jnp.float32
@@ -427,10 +427,10 @@ def test_batch_last_path_gradient_float32():
     from jaxscan import gated as gated_lib
 
     scenario, errors, keys, _ = _float32_case()
-    truth = sim._ground_truth_jit(scenario, sim._eager_rays(scenario))
+    truth = batch_paths._ground_truth_jit(scenario, run_setup.eager_rays(scenario))
     gated = gated_lib.gate_steps(scenario, truth)
-    measured, flags = sim._measure_gated_batch(scenario, truth, gated, keys)
-    max_updates = sim._count_updates(flags)
+    measured, flags = batch_paths._measure_gated_batch(scenario, truth, gated, keys)
+    max_updates = run_setup.count_updates(flags)
     target = mesh.tetrahedron(1.0, dtype=jnp.float32)
     observer = dataclasses.replace(scenario.observer, target=target)
     scenario = dataclasses.replace(
@@ -438,7 +438,7 @@ def test_batch_last_path_gradient_float32():
     )
 
     def loss(g):
-        summary, _ = sim._observe_lanes(
+        summary, _ = batch_paths._observe_lanes(
             scenario, g, truth, gated, measured, flags, errors, False, max_updates
         )
         return jnp.sum(summary.mean_size_error + summary.mean_orientation_error)
@@ -461,7 +461,7 @@ def test_checkpointed_updates_give_the_same_gradient():
     )
     scenario, _ = config_lib.build(config)
     truth, measured, is_target = sim.prepare(scenario)
-    max_updates = sim._count_updates(is_target)
+    max_updates = run_setup.count_updates(is_target)
 
     def loss(gains, checkpoint):
         summary = sim.observe(
@@ -491,17 +491,17 @@ def test_the_rays_memo_holds_arrays_after_a_traced_call():
     # the trace; what the memo keeps must be arrays all the same (a tracer kept there leaks
     # into the next simulation of the same scanner).
     scenario = _scenario(noise=False)
-    sim._cached_rays.cache_clear()
+    run_setup.cached_rays.cache_clear()
     try:
         dtype = jnp.dtype(scenario.motion.S.dtype)
-        traced = jax.jit(lambda x: sim._cached_rays(scenario.scanner, 100, dtype)[1] * x)
+        traced = jax.jit(lambda x: run_setup.cached_rays(scenario.scanner, 100, dtype)[1] * x)
         traced(2.0)
-        jax.grad(lambda x: jnp.sum(sim._cached_rays(scenario.scanner, 101, dtype)[1] * x))(2.0)
+        jax.grad(lambda x: jnp.sum(run_setup.cached_rays(scenario.scanner, 101, dtype)[1] * x))(2.0)
         for n in (100, 101):
-            leaves = jax.tree.leaves(sim._cached_rays(scenario.scanner, n, dtype))
+            leaves = jax.tree.leaves(run_setup.cached_rays(scenario.scanner, n, dtype))
             assert not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
             want = sim.scenario_rays(dataclasses.replace(scenario, n_steps=n))
             for got, expected in zip(leaves, want, strict=True):
                 np.testing.assert_array_equal(got, expected)
     finally:
-        sim._cached_rays.cache_clear()
+        run_setup.cached_rays.cache_clear()
