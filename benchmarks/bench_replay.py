@@ -905,10 +905,10 @@ def write_results(results: dict, out: Path) -> None:
     lines += [
         f"First runs that compiled (summary wall > 2x the second run's): {len(compiled)} of "
         f"{len(good)} ({', '.join(compiled)}); the others found their programs in the cache. "
-        "The observer's scan length is the bag's update count rounded up to a multiple of 64 "
-        "(`jaxscan.simulate._count_updates`), so a bag whose count falls in a new multiple "
-        "compiles it; programs shaped by other per-bag counts (e.g. the first estimate's bias "
-        "compensation on the first sweep's points) may compile too.",
+        "The observer's scan length is the bag's update count rounded up to 2^k x (1, 1.25, "
+        "1.5, 1.75) (`jaxscan.replay.update_slots`), so a bag whose count falls in a new "
+        "length compiles it; programs shaped by other per-bag counts (e.g. the first "
+        "estimate's bias compensation on the first sweep's points) may compile too.",
         "",
         f"First replay of the benchmark: process {results['first_replay_process_s']:.1f} s "
         f"(JAX cache folder at the start: {results['first_replay_note']}).",
