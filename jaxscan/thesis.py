@@ -26,8 +26,8 @@ the estimate propagated one more step. `update_state`'s rules:
   implementation found to converge (THESIS-NOTES).
 
 With `ObserverConfig.relaxation_temperature` set, `update_state` runs the smooth relaxation of
-these rules for gradient-based tuning (`_update_relaxed`). `jaxscan.lanes` is the same exact
-update with the batch axis last.
+these rules for gradient-based tuning; the exact and relaxed rules share one body
+(`_rule_vectors`). `jaxscan.lanes` is the same exact update with the batch axis last.
 
 Gradients: every division and normalisation of a possibly missing quantity uses the
 double-`where` pattern, so `jax.grad` of a loss with respect to `Gains` is finite.
@@ -139,22 +139,73 @@ def update_state(
     Returns:
         The corrected (RigidState, size).
 
-    With `config.relaxation_temperature` set, the smooth relaxation `_update_relaxed` runs
-    instead (for gradient-based tuning); None (the default) is the exact rule below.
+    The exact rule (`config.relaxation_temperature` None, the default) and its smooth
+    relaxation for gradient-based tuning (a temperature T set) run one body,
+    `_rule_vectors`, the rules for one presence pattern of the predicted rays:
+
+    - Exact: the pattern is which predicted rays hit; the fold of the unsigned normals and
+      the pi/4 switch are exact signs.
+    - Relaxed: the exact rule has zero or undefined gradients wherever a discrete choice
+      depends on the estimate (hence on the gains), and each gets a smooth stand-in that
+      tends to it as T -> 0. Hit/miss of the four predicted rays becomes each ray's soft
+      presence w_i in [0, 1] (`predict_soft_hits`: a smooth step of the ray's signed
+      distance to the estimate's silhouette, from the triangles' barycentric margins, over
+      a band of T * size metres on either side; exactly 0 or 1 outside the band); a missed
+      ray's predicted range is the smooth `near_range` past the silhouette, a hit keeps its
+      exact range. Everything that depends on which predicted rays are present (the first
+      three giving the plane, the counts gating each rule, the means, the size rule's
+      same-pattern switch between eq. 4.38 and 4.37) is averaged over the 16 presence
+      patterns, each ray present independently with probability w_i: the update vectors
+      are the expectations of `_rule_vectors` under that distribution. The fold of the
+      unsigned normals, sign(cos psi), and the pi/4 switch of eq. 4.27, sign(pi/4 - psi),
+      become tanh(x / T) (T rad). Measured presence is data and stays exact, and so do the
+      nearest-triangle choice of a hit (the range is continuous across it) and object
+      separation (Algorithm 3 reads measured ranges only, which the gains do not change).
+
+    `update` predicts against X[ii] and passes X[ii+1] = X[ii] propagated one step; the
+    relaxation's soft presence is computed against X[ii], recovered (to rounding) by undoing
+    that step, S_ii = S exp(-dt (T - dt W)). Its body is wrapped in `jax.checkpoint`: its
+    (16-pattern) intermediates are recomputed in the backward pass instead of being stored
+    for every update of the scan.
     """
-    if config.relaxation_temperature is not None:
-        return _update_relaxed(propagated, size, inputs, predicted, config, gains)
     # Gains follow the estimate's precision (a float64 gain must not promote a float32 carry).
     gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
+    if config.relaxation_temperature is None:
+        present = jnp.isfinite(predicted)
+        vectors = _rule_vectors(inputs, predicted, present, config, None)
+    else:
+        vectors = _relaxed_vectors(propagated, size, inputs, predicted, config)
+    return _correct(propagated, size, *vectors, config, gains)
+
+
+def _sign(x: Array, temperature: float | None) -> Array:
+    """The rules' sign switch: exactly +1 where x >= 0 and -1 below (temperature None), or
+    its relaxation tanh(x / temperature)."""
+    if temperature is None:
+        return jnp.where(x >= 0, 1.0, -1.0).astype(x.dtype)
+    return jnp.tanh(x / temperature)
+
+
+def _rule_vectors(
+    inputs: UpdateInputs,
+    predicted: Float[Array, "4"],
+    predicted_present: Bool[Array, "4"],
+    config: ObserverConfig,
+    temperature: float | None,
+) -> tuple[Float[Array, "3"], Float[Array, "3"], Float[Array, ""]]:
+    """The update vectors (r_update (3), p_update (3), s_update ()) of the thesis's rules
+    (module docstring) for one presence pattern of the four predicted rays: `predicted`
+    (4,) their ranges (read only where `predicted_present`). The measured ranges are
+    `inputs.measured`, NaN where not the target. `temperature` None is the exact rule; a
+    temperature T relaxes its two sign switches, the fold of the unsigned normals,
+    sign(cos psi), and eq. 4.27's sign(pi/4 - psi), to tanh(x / T) (`update_state`)."""
     measured_present = jnp.isfinite(inputs.measured)
-    predicted_present = jnp.isfinite(predicted)
     measured = jnp.where(measured_present, inputs.measured, 0.0)
     prediction = jnp.where(predicted_present, predicted, 0.0)
     measured_points = inputs.origins + inputs.directions * measured[:, None]
     predicted_points = inputs.origins + inputs.directions * prediction[:, None]
     n_measured = jnp.sum(measured_present)
     n_predicted = jnp.sum(predicted_present)
-    dtype = propagated.S.dtype
 
     # Orientation, eq. 4.25-4.28.
     normal_predicted = _plane_normal(predicted_points, predicted_present)
@@ -163,9 +214,16 @@ def update_state(
     # Normals are unsigned: fold psi into [0, pi/2].
     normal_measured = jnp.where(cosine < 0, -normal_measured, normal_measured)
     axis = jnp.cross(normal_predicted, normal_measured)
-    psi = jnp.arctan2(_safe_norm(axis), jnp.abs(cosine))
+    sine = _safe_norm(axis)
+    # Double where: a missing plane (zero normal) gives atan2(0, 0), whose gradient is NaN.
+    degenerate = (sine == 0) & (cosine == 0)
+    psi = jnp.arctan2(sine, jnp.where(degenerate, 1.0, jnp.abs(cosine)))
+    if temperature is not None:
+        # The fold's sign(cos psi) as tanh(cos psi / T): the folded axis is already
+        # sign(cos psi) (n_pred x n_meas), so its magnitude is what remains.
+        axis = jnp.abs(jnp.tanh(cosine / temperature)) * axis
     if config.quarter_pi_rule:
-        axis = jnp.where(psi <= jnp.pi / 4, 1.0, -1.0).astype(dtype) * axis
+        axis = _sign(jnp.pi / 4 - psi, temperature) * axis
     orientation_ok = (n_measured >= 3) & (n_predicted >= 3)
     r_update = jnp.where(orientation_ok, axis, 0.0)
 
@@ -205,7 +263,7 @@ def update_state(
     )
     size_ok = (n_measured >= 1) & (n_predicted >= 1)
     size_update = jnp.where(size_ok, size_update, 0.0)
-    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
+    return r_update, p_update, size_update
 
 
 def _correct(propagated, size, r_update, p_update, size_update, config, gains):
@@ -227,60 +285,24 @@ def _correct(propagated, size, r_update, p_update, size_update, config, gains):
 
 
 # The 16 presence patterns of the four predicted rays of u(ii) (row b: ray i present where
-# bit 3 - i of b is set), and which of the four triples (0,1,2), (0,1,3), (0,2,3), (1,2,3)
-# gives each pattern's plane (the first three present), -1 for fewer than three.
+# bit 3 - i of b is set).
 _PATTERNS = tuple(tuple(bool((b >> (3 - i)) & 1) for i in range(4)) for b in range(16))
-_TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
-_PATTERN_TRIPLE = tuple(
-    _TRIPLES.index(tuple(i for i in range(4) if pattern[i])[:3]) if sum(pattern) >= 3 else -1
-    for pattern in _PATTERNS
-)
 
 
-def _update_relaxed(
+def _relaxed_vectors(
     propagated: RigidState,
     size: Float[Array, ""],
     inputs: UpdateInputs,
     predicted: Float[Array, "4"],
     config: ObserverConfig,
-    gains: Gains,
-) -> tuple[RigidState, Float[Array, ""]]:
-    """The smooth relaxation of `update_state` at temperature T = `config.relaxation_temperature`.
-
-    The exact rule has zero or undefined gradients wherever a discrete choice depends on the
-    estimate (hence on the gains). The relaxation replaces each by a smooth stand-in that
-    tends to it as T -> 0:
-
-    - Hit/miss of the four predicted rays: each ray's soft presence w_i in [0, 1]
-      (`predict_soft_hits`: a smooth step of the ray's signed distance to the estimate's
-      silhouette, from the triangles' barycentric margins, over a band of T * size metres
-      on either side; exactly 0 or 1 outside the band). A missed ray's predicted range is
-      the smooth `near_range` past the silhouette; a hit keeps its exact range `predicted`.
-    - Everything that depends on which predicted rays are present (the first three giving
-      the plane, the counts gating each rule, the means, the size rule's same-pattern
-      switch between eq. 4.38 and 4.37) is averaged over the 16 presence patterns, each
-      ray present independently with probability w_i: r_update, p_update and s_update are
-      the expectations of the exact rule's under that distribution. Measured presence is
-      data and stays exact.
-    - The fold of the unsigned normals, sign(cos psi), becomes tanh(cos psi / T), and the
-      pi/4 switch of eq. 4.27, sign(pi/4 - psi), becomes tanh((pi/4 - psi) / T) (T rad).
-
-    Left exact: the nearest-triangle choice of a hit (the range is continuous across it),
-    and object separation (Algorithm 3 reads measured ranges only, which the gains do not
-    change). With T = None (the default) `update_state` runs the exact rule, bit for bit.
-
-    `update` predicts against X[ii] and passes X[ii+1] = X[ii] propagated one
-    step; the soft presence is computed against X[ii], recovered (to rounding) by undoing
-    that step, S_ii = S exp(-dt (T - dt W)). The body is wrapped in `jax.checkpoint`: its
-    (16-pattern) intermediates are recomputed in the backward pass instead of being stored
-    for every update of the scan.
-    """
-    gains = jax.tree.map(lambda gain: jnp.asarray(gain, propagated.S.dtype), gains)
+) -> tuple[Float[Array, "3"], Float[Array, "3"], Float[Array, ""]]:
+    """The relaxed rule's update vectors at temperature T = `config.relaxation_temperature`
+    (`update_state`): `_rule_vectors` of each of the 16 presence patterns, weighted by the
+    pattern's probability under the soft presence."""
     temperature = config.relaxation_temperature
 
     @jax.checkpoint
     def vectors(propagated, size, inputs, predicted):
-        dtype = propagated.S.dtype
         dt = config.dt
         pose = propagated.S @ se3_exp(-dt * (propagated.T - dt * propagated.W))
         soft = predict_soft_hits(
@@ -288,74 +310,14 @@ def _update_relaxed(
         )
         hit = jnp.isfinite(predicted)
         ranges = jnp.where(hit, jnp.where(hit, predicted, 0.0), soft.near_range)
-        presence = soft.presence
         patterns = jnp.asarray(_PATTERNS)
-        pattern_float = patterns.astype(dtype)
-        probability = jnp.prod(jnp.where(patterns, presence, 1 - presence), axis=1)
-        count = jnp.sum(pattern_float, axis=1)
-        safe_count = jnp.maximum(count, 1.0)
+        probability = jnp.prod(jnp.where(patterns, soft.presence, 1 - soft.presence), axis=1)
+        per_pattern = jax.vmap(
+            lambda pattern: _rule_vectors(inputs, ranges, pattern, config, temperature)
+        )(patterns)
+        return tuple(jnp.tensordot(probability, vector, axes=1) for vector in per_pattern)
 
-        measured_present = jnp.isfinite(inputs.measured)
-        measured = jnp.where(measured_present, inputs.measured, 0.0)
-        measured_points = inputs.origins + inputs.directions * measured[:, None]
-        predicted_points = inputs.origins + inputs.directions * ranges[:, None]
-        n_measured = jnp.sum(measured_present)
-
-        # Orientation: the predicted plane of each triple against the measured plane.
-        corners = predicted_points[jnp.asarray(_TRIPLES)]
-        normals = _safe_normalize(
-            jnp.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        )
-        normal_measured = _plane_normal(measured_points, measured_present)
-        cosine = normals @ normal_measured
-        cross = jnp.cross(normals, normal_measured)
-        sine = _safe_norm(cross)
-        # Double where: a missing plane (zero normal) gives atan2(0, 0), whose gradient is NaN.
-        degenerate = (sine == 0) & (cosine == 0)
-        psi = jnp.arctan2(sine, jnp.where(degenerate, 1.0, jnp.abs(cosine)))
-        axis = jnp.tanh(cosine / temperature)[:, None] * cross
-        if config.quarter_pi_rule:
-            axis = jnp.tanh((jnp.pi / 4 - psi) / temperature)[:, None] * axis
-        triple = jnp.asarray(_PATTERN_TRIPLE)
-        triple_probability = jnp.stack(
-            [jnp.sum(jnp.where(triple == t, probability, 0.0)) for t in range(len(_TRIPLES))]
-        )
-        r_update = jnp.where(n_measured >= 3, triple_probability @ axis, 0.0)
-
-        # Position, per pattern b.
-        mean_measured_point = _safe_mean(measured_points, measured_present)
-        mean_predicted_point = (pattern_float @ predicted_points) / safe_count[:, None]
-        mean_range = (jnp.sum(measured) + pattern_float @ ranges) / jnp.maximum(
-            n_measured + count, 1.0
-        )
-        sensor = inputs.origins[0]
-        p1 = sensor + mean_range[:, None] * inputs.directions[0]
-        p2 = sensor + mean_range[:, None] * inputs.directions[1]
-        p3 = sensor + mean_range[:, None] * inputs.directions[3]
-        spacing = jnp.stack([_safe_norm(p1 - sensor), _safe_norm(p2 - p1), _safe_norm(p3 - p2)], 1)
-        nonzero = spacing > 1e-9
-        scale = jnp.where(nonzero, 1.0 / jnp.where(nonzero, spacing, 1.0), 0.0)
-        view = inputs.in_view[0] & inputs.in_view[1] & inputs.in_view[3]
-        position_ok = (n_measured >= 1) & (count >= 1) & view
-        p_updates = jnp.where(
-            position_ok[:, None], scale * (mean_measured_point - mean_predicted_point), 0.0
-        )
-
-        # Size, per pattern b.
-        same_pattern = jnp.all(patterns == measured_present[None, :], axis=1)
-        mean_measured_range = _safe_mean(measured, measured_present)
-        mean_predicted_range = (pattern_float @ ranges) / safe_count
-        sign_37, sign_38 = config.size_signs
-        size_updates = jnp.where(
-            same_pattern,
-            sign_38 * (mean_measured_range - mean_predicted_range),
-            sign_37 * (p_updates @ inputs.directions[0]),
-        )
-        size_updates = jnp.where((n_measured >= 1) & (count >= 1), size_updates, 0.0)
-        return r_update, probability @ p_updates, probability @ size_updates
-
-    r_update, p_update, size_update = vectors(propagated, size, inputs, predicted)
-    return _correct(propagated, size, r_update, p_update, size_update, config, gains)
+    return vectors(propagated, size, inputs, predicted)
 
 
 def _estimates_at(state: ObserverState, steps: Int[Array, "4"], config: ObserverConfig):
