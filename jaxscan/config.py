@@ -597,9 +597,9 @@ def build(config: SimulationConfig):
     if c.orientation_rotvec_deg is not None:
         rotation = so3_exp(jnp.deg2rad(jnp.asarray(c.orientation_rotvec_deg)))
     else:
-        rotation = {1: jnp.eye(3), 2: two_faces_rotation(), 3: three_faces_rotation()}[
-            c.faces_visible
-        ]
+        # Only the rotation asked for: each eager op costs ~10 ms in a new process.
+        faces_rotation = {1: lambda: jnp.eye(3), 2: two_faces_rotation, 3: three_faces_rotation}
+        rotation = faces_rotation[c.faces_visible]()
     m = config.motion
     twist = jnp.asarray(m.twist) if m.kind in ("twist", "wrench") else jnp.zeros(6)
     wrench = jnp.asarray(m.wrench) if m.kind == "wrench" else jnp.zeros(6)

@@ -260,8 +260,9 @@ def replay(
         directions=directions,
         in_view=in_view,
         ranges=measured,
-        incidence=jnp.full((n,), jnp.nan, dtype),
-        mesh=jnp.full((n,), -1, jnp.int32),
+        # Host constants: an eager `jnp.full` compiles a program in every new process.
+        incidence=jnp.asarray(np.full((n,), np.nan, dtype)),
+        mesh=jnp.asarray(np.full((n,), -1, np.int32)),
         target_pose=true_pose,
     )
     if info is not None:

@@ -144,10 +144,13 @@ def _read_topics(
 
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such ROS bag")
-    _bag_kind(path)
+    kind = _bag_kind(path)
     extract = {LASER_SCAN: _scan_fields, POSE_STAMPED: _pose_fields}
+    # The default type store serves only a bag without message definitions, which a ROS 1
+    # bag always has (in its connection records); importing ROS 2's costs ~0.1 s.
+    default_types = get_typestore(Stores.ROS2_HUMBLE) if kind == "ros2" else None
     try:
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with AnyReader([path], default_typestore=default_types) as reader:
             present: dict[str, str] = {}
             for connection in reader.connections:
                 present.setdefault(connection.topic, connection.msgtype)
