@@ -73,26 +73,10 @@ def test_chord_of_the_unit_cube():
 
 
 @eqx.filter_jit
-def _jacobians(state, window, config, faces, options, present, step):
-    """jacfwd of the residuals at x = 0 (columns) and their central differences (columns)."""
-
-    def values(x):
-        return gn.residuals(x, state, window, config, faces, options, present).values
-
-    jacobian = jax.jacfwd(values)(jnp.zeros(13))
-    deltas = step * jnp.eye(13)
-    numeric = (jax.vmap(values)(deltas) - jax.vmap(values)(-deltas)) / (2 * step)
-    return jacobian, numeric.T
-
-
-def test_jacobian_of_the_residuals_matches_finite_differences():
-    # The simulation's scenario (its ground truth is compiled once); the window of the last
-    # update in the first 0.5 s.
-    scenario, gains = _build(faces=2, rotation_deg=3.0, position=[0.004, 0.0, 0.002])
-    truth, measured, is_target = sim.prepare(scenario)
-    count = int(jnp.sum(is_target[: round(0.5 / scenario.scanner.dt)]))
+def _last_window(scenario, truth, measured, is_target, count, window_size):
+    """The observer state and the (flipped) window of the last of the first `count` updates
+    (one program: run op by op, these and the residuals below took 10 s of this test)."""
     (update_steps,) = jnp.nonzero(is_target, size=count)
-    window_size = 128
     source = obs.window_source(
         update_steps.astype(jnp.int32),
         jnp.ones(count, bool),
@@ -110,13 +94,37 @@ def test_jacobian_of_the_residuals_matches_finite_differences():
     estimate, size = sim.initial_estimate(scenario)
     state = obs.init_state(estimate, size, scenario.observer)
     state = obs.estimate(state, update_steps[index], scenario.observer)
-    faces = mesh_faces(scenario.observer.target)
+    return state, window
+
+
+@eqx.filter_jit
+def _jacobians(state, window, config, options, step):
+    """The residuals' presence at x = 0, then jacfwd of the residuals with that presence at
+    x = 0 (columns) and their central differences (columns)."""
+    faces = mesh_faces(config.target)
+    present = gn.residuals(jnp.zeros(13), state, window, config, faces, options).present
+
+    def values(x):
+        return gn.residuals(x, state, window, config, faces, options, present).values
+
+    jacobian = jax.jacfwd(values)(jnp.zeros(13))
+    # The 2 x 13 displaced points in one batch (one batched copy of the residuals to compile).
+    deltas = step * jnp.eye(13)
+    plus, minus = jnp.split(jax.vmap(values)(jnp.concatenate([deltas, -deltas])), 2)
+    numeric = (plus - minus) / (2 * step)
+    return present, jacobian, numeric.T
+
+
+def test_jacobian_of_the_residuals_matches_finite_differences():
+    # The simulation's scenario (its ground truth is compiled once); the window of the last
+    # update in the first 0.5 s.
+    scenario, gains = _build(faces=2, rotation_deg=3.0, position=[0.004, 0.0, 0.002])
+    truth, measured, is_target = sim.prepare(scenario)
+    count = int(jnp.sum(is_target[: round(0.5 / scenario.scanner.dt)]))
+    state, window = _last_window(scenario, truth, measured, is_target, count, 128)
     options = gn.GaussNewtonOptions()
-    base = gn.residuals(jnp.zeros(13), state, window, scenario.observer, faces, options)
-    assert int(jnp.sum(base.present)) > 100
-    jacobian, numeric = _jacobians(
-        state, window, scenario.observer, faces, options, base.present, 1e-7
-    )
+    present, jacobian, numeric = _jacobians(state, window, scenario.observer, options, 1e-7)
+    assert int(jnp.sum(present)) > 100
     for column in range(13):
         np.testing.assert_allclose(jacobian[:, column], numeric[:, column], rtol=1e-4, atol=1e-3)
 
