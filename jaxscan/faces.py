@@ -98,3 +98,56 @@ def chord(
     outside = parallel & (height < 0)
     distance = jnp.min(jnp.where(outside, height, 0.0), axis=-1)
     return jnp.where(jnp.any(outside, axis=-1), distance, exit_ - entry)
+
+
+def silhouette_distance(
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    target: Mesh,
+    size: Float[Array, ""],
+) -> Float[Array, "*rays"]:
+    """Signed distance of each ray's line from the outline of the convex `target` (in {B},
+    at unit size) scaled by `size` > 0, as seen along the ray, m: positive where the ray
+    passes outside (by how far), negative inside (how deep).
+
+    In the plane normal to the ray the outline is the target's projection Q, and the signed
+    distance of a point o from a convex Q is max over unit u (normal to the ray) of
+    u . o - h(u), h the support function (size x max over vertices of u . v). The maximiser
+    is the outward normal of Q's nearest edge, the projection of one of the mesh's edges, so
+    u runs over the unit e x d of each triangle's edges e, both signs (exact inside Q and
+    where the nearest feature of Q is an edge), and over the unit vectors from each
+    vertex's projection to o (exact where the nearest feature is a corner).
+
+    Unlike `chord`, this is a distance whatever the faces' angles: near a face seen almost
+    edge-on the chord jumps from about the target's depth inside to a few millimetres
+    outside within a fraction of a millimetre.
+    """
+    corners = target.vertices[target.triangles]  # (T, 3, 3)
+    edges = (jnp.roll(corners, -1, axis=1) - corners).reshape(-1, 3)  # (3T, 3)
+    unit = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
+    normals = jnp.cross(edges, unit[..., None, :])  # (*rays, 3T, 3)
+    # An edge along the ray has no outline normal (double where: its gradient stays finite).
+    squared = jnp.sum(normals * normals, axis=-1)
+    usable = squared > (1e-9 * jnp.max(jnp.linalg.norm(edges, axis=-1))) ** 2
+    normals = normals / jnp.sqrt(jnp.where(usable, squared, 1.0))[..., None]
+    reach = jnp.einsum("...ek,vk->...ev", normals, target.vertices)  # (*rays, 3T, V)
+    along = jnp.einsum("...ek,...k->...e", normals, origins)
+    outward = along - size * jnp.max(reach, axis=-1)
+    inward = -along + size * jnp.min(reach, axis=-1)
+    edge_candidates = jnp.where(usable, jnp.maximum(outward, inward), -jnp.inf)
+    # Outside, beyond a corner of Q, the maximiser points from that corner (a vertex's
+    # projection) to o: one more candidate per vertex makes the distance exact there too.
+    offsets = origins[..., None, :] - size * target.vertices  # (*rays, V, 3)
+    lateral = (
+        offsets
+        - jnp.sum(offsets * unit[..., None, :], axis=-1, keepdims=True) * (unit[..., None, :])
+    )
+    spread = jnp.sum(lateral * lateral, axis=-1)
+    apart = spread > 1e-24
+    towards = lateral / jnp.sqrt(jnp.where(apart, spread, 1.0))[..., None]
+    corner_reach = jnp.einsum("...wk,vk->...wv", towards, target.vertices)
+    corner_along = jnp.einsum("...wk,...k->...w", towards, origins)
+    corner_candidates = jnp.where(
+        apart, corner_along - size * jnp.max(corner_reach, axis=-1), -jnp.inf
+    )
+    return jnp.maximum(jnp.max(edge_candidates, axis=-1), jnp.max(corner_candidates, axis=-1))

@@ -501,7 +501,14 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     # The exact derivative of the run (the weight is computed once, on arrival): with the
     # weight's gradient stopped, d/ds and d/dp of a run were 15-23 % off central differences.
     jacobian, error, weight = robust.silhouette_chords(
-        body_origins, body_directions, present, faces, at_step.size, options, weight_gradient=True
+        body_origins,
+        body_directions,
+        present,
+        faces,
+        at_step.size,
+        options,
+        weight_gradient=True,
+        target=config.target,
     )
     if not options.silhouette_orientation:
         jacobian = jacobian.at[:, :3].set(0.0)

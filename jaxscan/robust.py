@@ -86,9 +86,10 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import _options
 from jaxscan import observer as obs
-from jaxscan.faces import Faces, chord, mesh_faces, tangent_basis
+from jaxscan.faces import Faces, chord, mesh_faces, silhouette_distance, tangent_basis
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import hat, so3_exp
+from jaxscan.mesh import Mesh
 from jaxscan.raycast import Hits, raycast
 
 
@@ -113,6 +114,9 @@ class RobustOptions(eqx.Module):
             rates measure faces still sliding into place, not the target's motion.
         silhouette_orientation: let the silhouette rows correct the orientation too (they
             see the rotation about a lone face's normal, which planes cannot).
+        silhouette_distance: measure a silhouette mid-ray by its signed distance from the
+            estimate's outline (`faces.silhouette_distance`) instead of its chord through
+            the estimate (`faces.chord`).
     """
 
     min_face_points: int = eqx.field(default=6, static=True)
@@ -127,6 +131,7 @@ class RobustOptions(eqx.Module):
     twist_gate_angle: float = eqx.field(default=0.02, static=True)
     twist_gate_length: float = eqx.field(default=0.002, static=True)
     silhouette_orientation: bool = eqx.field(default=True, static=True)
+    silhouette_distance: bool = eqx.field(default=False, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.min_face_points, int) and self.min_face_points >= 3):
@@ -172,7 +177,7 @@ OPTION_TYPES = {"min_face_points": int, "flat_length": float, "outlier_scale": f
 OPTION_TYPES |= {"damping": float, "min_size": float, "edges": bool}
 OPTION_TYPES |= {"range_sigma": float, "edge_sigma": float, "rate_time": float}
 OPTION_TYPES |= {"twist_gate_angle": float, "twist_gate_length": float}
-OPTION_TYPES |= {"silhouette_orientation": bool}
+OPTION_TYPES |= {"silhouette_orientation": bool, "silhouette_distance": bool}
 """The `[observer_options]` keys of RobustOptions and their types."""
 
 
@@ -432,6 +437,7 @@ def _silhouette_rows(
     faces: Faces,
     options: RobustOptions,
     dt: float,
+    target: Mesh | None = None,
 ):
     """Rows of the pose/size least squares from the window's silhouette mid-rays: the chord
     of each through the estimate should be 0 (`faces.chord`). Jacobian (E,7) with respect to
@@ -448,7 +454,7 @@ def _silhouette_rows(
     directions = directions.reshape(-1, 3)
     times = jnp.repeat(window.steps - at_step.step, 2).astype(origins.dtype) * dt
     jacobian, error, weight = silhouette_chords(
-        origins, directions, present, faces, at_step.size, options
+        origins, directions, present, faces, at_step.size, options, target=target
     )
     return jacobian, error, weight, times
 
@@ -461,13 +467,18 @@ def silhouette_chords(
     size: Float[Array, ""],
     options: RobustOptions,
     weight_gradient: bool = False,
+    target: Mesh | None = None,
 ) -> tuple[Float[Array, "E 7"], Float[Array, " E"], Float[Array, " E"]]:
     """Silhouette rows of mid-rays in {B} (m, unit): Jacobian (E,7) of their chords through
     the estimate of `size` with respect to (theta, dp, ds), residual -chord (m), and weight
     (Cauchy of scale 3 edge sigmas over edge_sigma^2, 1/m^2); all 0 where not `present`.
     `weight_gradient`: differentiate through the Cauchy weight too (False: the weight is a
     constant of the reweighted fit, as in this variant's window fit; the recursive variant
-    weighs each row once and wants the exact derivative of its run)."""
+    weighs each row once and wants the exact derivative of its run). With
+    `options.silhouette_distance` the rows measure the mid-ray's signed distance from the
+    outline of `target` (the unit mesh, required then) instead of its chord."""
+    if options.silhouette_distance and target is None:
+        raise ValueError("silhouette_chords: silhouette_distance needs the target mesh")
 
     def chords(x):
         # Rotating the target by theta and moving it by dp is turning and moving the rays the
@@ -475,6 +486,8 @@ def silhouette_chords(
         moved = origins - x[3:6]
         turned = moved - jnp.cross(x[:3], moved)
         turned_directions = directions - jnp.cross(x[:3], directions)
+        if options.silhouette_distance:
+            return -silhouette_distance(turned, turned_directions, target, size + x[6])
         return chord(turned, turned_directions, faces, size + x[6])
 
     zero = jnp.zeros(7, origins.dtype)
@@ -634,7 +647,7 @@ def update(
     edges = None
     if options.edges:
         edge_jacobian, edge_error, edge_weight, edge_times = _silhouette_rows(
-            at_step, inputs.window, seen, faces, options, config.dt
+            at_step, inputs.window, seen, faces, options, config.dt, config.target
         )
         if not options.silhouette_orientation:
             edge_jacobian = edge_jacobian.at[:, :3].set(0.0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jaxscan import mesh
-from jaxscan.faces import mesh_faces, tangent_basis
+from jaxscan.faces import mesh_faces, silhouette_distance, tangent_basis
 
 
 def test_cube_has_six_outward_faces_of_two_triangles():
@@ -44,3 +44,54 @@ def test_tangent_basis_is_orthonormal(normal):
     n = jnp.asarray(normal) / jnp.linalg.norm(jnp.asarray(normal))
     frame = np.concatenate([np.asarray(tangent_basis(n)), np.asarray(n)[None]], axis=0)
     np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-6)
+
+
+def _outline_distance(points, corners):
+    """Signed distance (outside +) of 2D points from the convex hull of 2D corners, by its
+    edges (scipy's hull, segment distances): the reference for `silhouette_distance`."""
+    from matplotlib.path import Path
+    from scipy.spatial import ConvexHull
+
+    polygon = corners[ConvexHull(corners).vertices]
+    ends = np.roll(polygon, -1, axis=0)
+    along = np.clip(
+        np.einsum("pek,ek->pe", points[:, None] - polygon, ends - polygon)
+        / np.sum((ends - polygon) ** 2, axis=1),
+        0.0,
+        1.0,
+    )
+    nearest = polygon + along[..., None] * (ends - polygon)
+    distance = np.min(np.linalg.norm(points[:, None] - nearest, axis=-1), axis=1)
+    return np.where(Path(polygon).contains_points(points), -distance, distance)
+
+
+@pytest.mark.parametrize("target", ["cube", "tetrahedron"])
+def test_silhouette_distance_is_the_distance_from_the_projected_outline(target):
+    unit = mesh.cube(1.0) if target == "cube" else mesh.tetrahedron(1.0)
+    size = 0.1
+    rng = np.random.default_rng(4)
+    distance = jax.jit(silhouette_distance)
+    for _ in range(4):
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        first = np.cross(direction, rng.normal(size=3))
+        first /= np.linalg.norm(first)
+        second = np.cross(direction, first)
+        lateral = rng.uniform(-0.12, 0.12, size=(300, 2))
+        # Rays from 1 m before the target, unnormalised directions: the distance is lateral.
+        origins = lateral[:, :1] * first + lateral[:, 1:] * second - direction
+        directions = np.tile(3.0 * direction, (300, 1))
+        vertices = np.asarray(unit.vertices) * size
+        corners = np.stack([vertices @ first, vertices @ second], axis=1)
+        expected = _outline_distance(lateral, corners)
+        got = distance(jnp.asarray(origins), jnp.asarray(directions), unit, jnp.asarray(size))
+        np.testing.assert_allclose(np.asarray(got), expected, atol=1e-12)
+    # A ray along one of the cube's edges (no outline normal from that edge) stays finite,
+    # and so does the gradient.
+    if target == "cube":
+        edge_on = (jnp.asarray([[0.05, 0.05, -1.0]]), jnp.asarray([[0.0, 0.0, 1.0]]))
+        np.testing.assert_allclose(distance(*edge_on, unit, jnp.asarray(size)), [0.0], atol=1e-15)
+        gradient = jax.grad(lambda o, s: jnp.sum(silhouette_distance(o, edge_on[1], unit, s)))(
+            edge_on[0], jnp.asarray(size)
+        )
+        assert np.all(np.isfinite(np.asarray(gradient)))
