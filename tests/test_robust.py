@@ -130,8 +130,12 @@ def test_exact_initial_estimate_stays_exact_without_noise():
     # (for the size and, through the rotation columns, the orientation).
     assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.1
     assert abs(float(result.summary.final_size_error)) < 1e-3
-    # Without them (planes only), the exact estimate is a fixed point to rounding.
-    result = _simulate(scenario, options=robust.RobustOptions(edges=False))
+
+
+def test_exact_initial_estimate_is_a_fixed_point_without_silhouettes():
+    # The test above without the silhouette rows (planes only: a program of its own, so a
+    # test of its own): the exact estimate is a fixed point to rounding.
+    result = _simulate(_scenario(), options=robust.RobustOptions(edges=False))
     assert float(result.summary.final_orientation_error) < 1e-6
     assert abs(float(result.summary.final_size_error)) < 1e-9
 
@@ -275,6 +279,13 @@ def test_silhouettes_observe_the_rotation_about_a_lone_faces_normal():
     gains = obs.Gains(R=0.02, omega=0.0, alpha=0.0, p=0.0, v=0.0, a=0.0, s=0.0)
     result = _simulate(scenario, gains)
     assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.5
+
+
+def test_planes_alone_do_not_observe_the_rotation_about_a_lone_faces_normal():
+    # The test above with the silhouette rows left out of the orientation (a program of its
+    # own, so a test of its own): the estimate stays about 8 deg off.
+    scenario = _scenario(one_face=True, rotation=jnp.deg2rad(8.0) * jnp.eye(3)[0])
+    gains = obs.Gains(R=0.02, omega=0.0, alpha=0.0, p=0.0, v=0.0, a=0.0, s=0.0)
     planes_only = robust.RobustOptions(silhouette_orientation=False)
     result = _simulate(scenario, gains, options=planes_only)
     assert float(jnp.rad2deg(result.summary.final_orientation_error)) > 7.0
