@@ -550,7 +550,11 @@ def test_groups_run_stacked_as_one_program_like_one_program_each():
     looped = Batch(groups=batch.groups, max_updates=batch.max_updates, stacked=None)
     gains = obs.Gains(R=0.005, s=0.003)
     stacked_summary = eqx.filter_jit(summaries)(gains, batch)
-    looped_summary = eqx.filter_jit(summaries)(gains, looped)
+    # The loop over groups run eagerly: each group's `vmap` of `simulate.observe` runs its own
+    # jitted observer program, the groups' programs the same one (they differ in traced values
+    # only), compiled once. (Under one `jit` the loop inlined the four groups' observers into
+    # one program that compiled 4x longer: 17 s of this test's 34 s alone.)
+    looped_summary = summaries(gains, looped)
     for a, b in zip(jax.tree.leaves(stacked_summary), jax.tree.leaves(looped_summary), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
     weights = np.asarray([1.0, 0.0, 1.0]) / 2
