@@ -145,15 +145,21 @@ def test_zero_gains_is_pure_prediction():
 
 def test_gradient_with_respect_to_gains_is_finite_and_matches_differences():
     scenario = _scenario(duration=0.15, rotation=jnp.deg2rad(5.0) * jnp.eye(3)[2], size=0.1)
-    # The scan length a plain `simulate` would pick, from the cheap first pass only: the loss's
-    # forward program is then compiled once (for the six differences), the gradient once.
-    max_updates = run_setup.count_updates(sim.prepare(scenario)[2])
 
-    def loss(gains, time_constant=5.0):
+    def with_time_constant(time_constant):
         # The forgetting time constant as an array: traced, as the tuner passes it.
         options = recursive.RecursiveOptions(time_constant=jnp.asarray(time_constant))
         config = dataclasses.replace(scenario.observer, options=options)
-        run = dataclasses.replace(scenario, observer=config)
+        return dataclasses.replace(scenario, observer=config)
+
+    # The scan length a plain `simulate` would pick, from the cheap first pass only: the loss's
+    # forward program is then compiled once (for the six differences), the gradient once. The
+    # first pass of the loss's own scenario (its options set): the forward runs below reuse
+    # its compiled ground truth (that of the default options' pytree was a program more).
+    max_updates = run_setup.count_updates(sim.prepare(with_time_constant(5.0))[2])
+
+    def loss(gains, time_constant=5.0):
+        run = with_time_constant(time_constant)
         summary = sim.simulate(run, gains, save="summary", max_updates=max_updates).summary
         return summary.final_orientation_error + summary.final_size_error**2
 
