@@ -9,8 +9,9 @@ work on a mesh that is a `jit` argument.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan.mesh import Mesh
 
@@ -121,33 +122,90 @@ def silhouette_distance(
     Unlike `chord`, this is a distance whatever the faces' angles: near a face seen almost
     edge-on the chord jumps from about the target's depth inside to a few millimetres
     outside within a fraction of a millimetre.
+
+    It is `feature_distance` of the maximiser `outline_feature` picks: the same value, and
+    the same derivative where the maximiser does not change (a max's derivative is its
+    active term's), at a fraction of the cost of differentiating through every candidate.
     """
+    feature = outline_feature(origins, directions, target, size)
+    return feature_distance(origins, directions, *feature, size)
+
+
+def outline_feature(
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    target: Mesh,
+    size: Float[Array, ""],
+) -> tuple[
+    Float[Array, "*rays 3"], Float[Array, "*rays 3"], Float[Array, "*rays 3"], Bool[Array, "*rays"]
+]:
+    """The feature of the outline nearest each ray (`silhouette_distance`): the mesh edge
+    direction e (signed so that u = e x d points out of the outline there; zero for a
+    corner), the unit-size vertex w whose projection u points away from for a corner, the
+    unit-size vertex v that attains the support h(u), and whether the feature is a corner.
+    No gradient (indices)."""
+    origins, directions, size = jax.lax.stop_gradient((origins, directions, size))
     corners = target.vertices[target.triangles]  # (T, 3, 3)
     edges = (jnp.roll(corners, -1, axis=1) - corners).reshape(-1, 3)  # (3T, 3)
+    edges = jnp.concatenate([edges, -edges])  # both signs of u = e x d
     unit = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
-    normals = jnp.cross(edges, unit[..., None, :])  # (*rays, 3T, 3)
-    # An edge along the ray has no outline normal (double where: its gradient stays finite).
+    normals = jnp.cross(edges, unit[..., None, :])  # (*rays, 6T, 3)
     squared = jnp.sum(normals * normals, axis=-1)
     usable = squared > (1e-9 * jnp.max(jnp.linalg.norm(edges, axis=-1))) ** 2
     normals = normals / jnp.sqrt(jnp.where(usable, squared, 1.0))[..., None]
-    reach = jnp.einsum("...ek,vk->...ev", normals, target.vertices)  # (*rays, 3T, V)
+    reach = jnp.einsum("...ek,vk->...ev", normals, target.vertices)  # (*rays, 6T, V)
     along = jnp.einsum("...ek,...k->...e", normals, origins)
-    outward = along - size * jnp.max(reach, axis=-1)
-    inward = -along + size * jnp.min(reach, axis=-1)
-    edge_candidates = jnp.where(usable, jnp.maximum(outward, inward), -jnp.inf)
+    edge_values = jnp.where(usable, along - size * jnp.max(reach, axis=-1), -jnp.inf)
     # Outside, beyond a corner of Q, the maximiser points from that corner (a vertex's
-    # projection) to o: one more candidate per vertex makes the distance exact there too.
-    offsets = origins[..., None, :] - size * target.vertices  # (*rays, V, 3)
+    # projection) to o.
+    towards, apart = _towards_corners(origins, unit, target.vertices, size)
+    corner_reach = jnp.einsum("...wk,vk->...wv", towards, target.vertices)
+    corner_along = jnp.einsum("...wk,...k->...w", towards, origins)
+    corner_values = jnp.where(apart, corner_along - size * jnp.max(corner_reach, axis=-1), -jnp.inf)
+    best_edge = jnp.argmax(edge_values, axis=-1)
+    best_corner = jnp.argmax(corner_values, axis=-1)
+    corner = jnp.max(corner_values, axis=-1) > jnp.max(edge_values, axis=-1)
+    edge = jnp.where(corner[..., None], 0.0, edges[best_edge])
+    best_reach = jnp.take_along_axis(reach, best_edge[..., None, None], axis=-2)[..., 0, :]
+    best_corner_reach = jnp.take_along_axis(corner_reach, best_corner[..., None, None], axis=-2)[
+        ..., 0, :
+    ]
+    support = jnp.where(
+        corner, jnp.argmax(best_corner_reach, axis=-1), jnp.argmax(best_reach, axis=-1)
+    )
+    return edge, target.vertices[best_corner], target.vertices[support], corner
+
+
+def feature_distance(
+    origins: Float[Array, "*rays 3"],
+    directions: Float[Array, "*rays 3"],
+    edge: Float[Array, "*rays 3"],
+    source: Float[Array, "*rays 3"],
+    vertex: Float[Array, "*rays 3"],
+    corner: Bool[Array, "*rays"],
+    size: Float[Array, ""],
+) -> Float[Array, "*rays"]:
+    """u . o - size u . v for the outline feature of `outline_feature`: u the unit e x d of
+    an edge, or (`corner`) the unit vector from the projection of vertex `source` to o, m."""
+    unit = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
+    edge_normal = jnp.cross(edge, unit)
+    towards, _ = _towards_corners(origins, unit, source[..., None, :], size)
+    normal = jnp.where(corner[..., None], towards[..., 0, :], edge_normal)
+    # Double where: a degenerate normal (an edge along the ray) has a finite gradient.
+    squared = jnp.sum(normal * normal, axis=-1)
+    usable = squared > 1e-24
+    normal = normal / jnp.sqrt(jnp.where(usable, squared, 1.0))[..., None]
+    return jnp.sum(normal * (origins - size * vertex), axis=-1)
+
+
+def _towards_corners(origins, unit, vertices, size):
+    """Unit vectors, normal to each ray, from each vertex's projection to the ray, and
+    whether they are defined (the ray does not pass through the vertex)."""
+    offsets = origins[..., None, :] - size * vertices  # (*rays, V, 3)
     lateral = (
         offsets
         - jnp.sum(offsets * unit[..., None, :], axis=-1, keepdims=True) * (unit[..., None, :])
     )
     spread = jnp.sum(lateral * lateral, axis=-1)
     apart = spread > 1e-24
-    towards = lateral / jnp.sqrt(jnp.where(apart, spread, 1.0))[..., None]
-    corner_reach = jnp.einsum("...wk,vk->...wv", towards, target.vertices)
-    corner_along = jnp.einsum("...wk,...k->...w", towards, origins)
-    corner_candidates = jnp.where(
-        apart, corner_along - size * jnp.max(corner_reach, axis=-1), -jnp.inf
-    )
-    return jnp.maximum(jnp.max(edge_candidates, axis=-1), jnp.max(corner_candidates, axis=-1))
+    return lateral / jnp.sqrt(jnp.where(apart, spread, 1.0))[..., None], apart

@@ -104,7 +104,13 @@ once, so an update costs O(new rays):
   ones after each but its last active ray (known by the next one's step), and the one after
   the previous block's last ray (carried as pending), in {B} at their rays' steps
   (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by `robust.silhouette_chords`,
-  weight gated by a Cauchy weight of 3 edge sigmas on arrival.
+  weight gated by a Cauchy weight of 3 edge sigmas on arrival. By default a row measures
+  the mid-ray's signed distance from the estimate's outline (`faces.silhouette_distance`,
+  differentiated through the outline feature nearest the ray only), where robust measures
+  its chord through the estimate (`RecursiveOptions.silhouette_distance`, measured there).
+  The numbers above this list were measured with the chord rows (4 mm); on the default
+  scene the distance rows measured about the same (64 seeds), on recorded one-face views
+  much better.
 """
 
 from __future__ import annotations
@@ -158,6 +164,18 @@ class RecursiveOptions(robust.RobustOptions):
         mismatch_time: s, in [0, inf); the full corrections are averaged over it before the
             misfit gate reads them (0: each update's own). Noise averages out of the
             average, a persistent misfit does not.
+        silhouette_distance, edge_sigma: on, and 1.3 mm (robust: off, 4 mm): a silhouette
+            mid-ray's row is its signed distance from the estimate's outline
+            (`faces.silhouette_distance`), not its chord, with the sigma of the mid-ray's
+            place in the beam spacing (uniform over 5 mm at 0.86 m with the Hokuyo: 1.5 mm).
+            Measured with replay's defaults on benchmarks/bench_replay.py's 20 still bags:
+            all three final goals (1 deg, 2 mm, 1 %) 19 of 20 against 14 of 20 with the
+            chord rows at 4 mm (one face nearly edge-on to the rays: the chord jumps from
+            the target's depth inside to millimetres outside within one beam spacing, and
+            drifted a noise-free replay started at the truth to 1.5 deg / -2.4 %); the
+            default scene (64 seeds, 5 s) about the same (settling past 2 s 19 against 21
+            of 64, final orientation medians 0.265 / 0.272 against 0.258 / 0.287 deg);
+            about 30 % more time per update.
         twist_gate_angle, twist_gate_length: rad, m: the misfit gate's scales (robust's
             meaning; they gate the twist paths too). Wider than robust's 0.02 rad / 2 mm:
             under the default noise and walk the corrections fluctuate at about that size,
@@ -205,6 +223,8 @@ class RecursiveOptions(robust.RobustOptions):
     settle_time: float = eqx.field(default=0.05, static=True)
     mismatch_time: float = eqx.field(default=0.1, static=True)
     walk_step: float = eqx.field(default=0.0009, static=True)
+    edge_sigma: float = eqx.field(default=0.0013, static=True)
+    silhouette_distance: bool = eqx.field(default=True, static=True)
     twist_gate_angle: float = eqx.field(default=0.05, static=True)
     twist_gate_length: float = eqx.field(default=0.005, static=True)
     settled_angle: float = eqx.field(default=0.02, static=True)

@@ -86,7 +86,14 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxscan import _options
 from jaxscan import observer as obs
-from jaxscan.faces import Faces, chord, mesh_faces, silhouette_distance, tangent_basis
+from jaxscan.faces import (
+    Faces,
+    chord,
+    feature_distance,
+    mesh_faces,
+    outline_feature,
+    tangent_basis,
+)
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import hat, so3_exp
 from jaxscan.mesh import Mesh
@@ -480,6 +487,11 @@ def silhouette_chords(
     if options.silhouette_distance and target is None:
         raise ValueError("silhouette_chords: silhouette_distance needs the target mesh")
 
+    if options.silhouette_distance:
+        # The outline's feature nearest each mid-ray, picked once; the rows differentiate
+        # its distance only (the same derivative, `faces.silhouette_distance`).
+        feature = outline_feature(origins, directions, target, size)
+
     def chords(x):
         # Rotating the target by theta and moving it by dp is turning and moving the rays the
         # other way in its frame: exp(-theta^) (o - dp), to first order.
@@ -487,7 +499,7 @@ def silhouette_chords(
         turned = moved - jnp.cross(x[:3], moved)
         turned_directions = directions - jnp.cross(x[:3], directions)
         if options.silhouette_distance:
-            return -silhouette_distance(turned, turned_directions, target, size + x[6])
+            return -feature_distance(turned, turned_directions, *feature, size + x[6])
         return chord(turned, turned_directions, faces, size + x[6])
 
     zero = jnp.zeros(7, origins.dtype)

@@ -95,3 +95,34 @@ def test_silhouette_distance_is_the_distance_from_the_projected_outline(target):
             edge_on[0], jnp.asarray(size)
         )
         assert np.all(np.isfinite(np.asarray(gradient)))
+
+
+def test_silhouette_distance_derivative_is_its_nearest_features():
+    """The rows' Jacobian differentiates `feature_distance` of the feature `outline_feature`
+    picks: it matches central differences of `silhouette_distance` (off the switches)."""
+    from jaxscan.faces import feature_distance, outline_feature
+
+    unit = mesh.cube(1.0)
+    size = jnp.asarray(0.1)
+    rng = np.random.default_rng(7)
+    origins = jnp.asarray(rng.uniform(-0.08, 0.08, size=(64, 3)) - np.array([1.0, 0.0, 0.0]))
+    directions = jnp.asarray(np.array([1.0, 0.2, -0.1]) + rng.normal(scale=0.1, size=(64, 3)))
+    feature = outline_feature(origins, directions, unit, size)
+
+    def rows(x):
+        return feature_distance(origins + x[:3], directions, *feature, size + x[3])
+
+    jacobian = np.asarray(jax.jacfwd(rows)(jnp.zeros(4)))
+    step = 1e-7
+    for k in range(4):
+        shift = np.zeros(4)
+        shift[k] = step
+
+        def full(x):
+            return np.asarray(silhouette_distance(origins + x[:3], directions, unit, size + x[3]))
+
+        central = (full(shift) - full(-shift)) / (2 * step)
+        np.testing.assert_allclose(jacobian[:, k], central, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(
+        rows(jnp.zeros(4)), silhouette_distance(origins, directions, unit, size)
+    )

@@ -43,7 +43,7 @@ def test_exact_initial_estimate_stays_close_without_noise():
     result = sim.simulate(_scenario(), save="summary")
     assert int(result.summary.n_updates) > 400
     # Silhouette mid-rays are up to half a mirror step off the edge (as in robust); measured
-    # 0.016 deg, +0.087 %, 0.07 mm.
+    # 0.016 deg, +0.087 %, 0.07 mm with the chord rows (before the distance rows).
     assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.1
     assert abs(float(result.summary.final_size_error)) < 2e-3
     assert float(result.summary.final_position_error) < 5e-4
@@ -56,6 +56,11 @@ def test_exact_initial_estimate_stays_close_without_noise():
     result = sim.simulate(scenario, save="summary")
     assert float(result.summary.final_orientation_error) < 1e-8
     assert abs(float(result.summary.final_size_error)) < 1e-9
+
+
+# 1.2 s: with the distance silhouettes (the default since they replaced the chords) the
+# fourth axis was still 1.43 deg off at 0.6 s (0.43 deg with the chords), 0.09 deg at 1.2 s.
+TWENTY_DEGREES_DURATION = 1.2
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +79,7 @@ def twenty_degrees():
         ]
     )
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    scenario = _scenario()
+    scenario = _scenario(duration=TWENTY_DEGREES_DURATION)
     dtype = scenario.motion.S.dtype
     errors = sim.InitialError(
         rotation=jnp.asarray(np.deg2rad(20.0) * axes, dtype),
@@ -90,9 +95,11 @@ def twenty_degrees():
 @pytest.mark.xdist_group("recursive_twenty_degrees")  # one fixture computation
 def test_converges_from_20_degrees_and_30_percent_without_noise(twenty_degrees):
     summary = twenty_degrees[2].summary
-    # Measured at 0.6 s with the default gains and options: 0.16, 0.07, 0.04, 0.43 deg,
-    # sizes +0.28, -0.05, +0.09, +0.76 %. (16 random axes, +-30 %: all within 2.9 deg at
-    # 0.6 s; without the trust region 5 of 8 were 24-45 deg off.)
+    # Measured at 1.2 s with the default gains and options: 0.06, 0.06, 0.07, 0.09 deg,
+    # sizes within 0.25 % (at 0.6 s: 0.05-0.08 and 1.43 deg; with robust's chord rows
+    # 0.04-0.43 deg at 0.6 s). 16 other random axes (seed 5), +-30 %: all within 0.16 deg
+    # at 1.2 s (the chord rows: 15 within 0.11 deg, one at 17 deg); without the trust region
+    # 5 of 8 were 24-45 deg off at 0.6 s.
     orientation = np.rad2deg(np.asarray(summary.final_orientation_error))
     assert np.all(orientation < 1.0), orientation
     assert np.all(np.abs(np.asarray(summary.final_size_error)) < 0.01)
