@@ -147,15 +147,18 @@ def outline_feature(
     origins, directions, size = jax.lax.stop_gradient((origins, directions, size))
     corners = target.vertices[target.triangles]  # (T, 3, 3)
     edges = (jnp.roll(corners, -1, axis=1) - corners).reshape(-1, 3)  # (3T, 3)
-    edges = jnp.concatenate([edges, -edges])  # both signs of u = e x d
     unit = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
-    normals = jnp.cross(edges, unit[..., None, :])  # (*rays, 6T, 3)
+    normals = jnp.cross(edges, unit[..., None, :])  # (*rays, 3T, 3)
     squared = jnp.sum(normals * normals, axis=-1)
     usable = squared > (1e-9 * jnp.max(jnp.linalg.norm(edges, axis=-1))) ** 2
     normals = normals / jnp.sqrt(jnp.where(usable, squared, 1.0))[..., None]
-    reach = jnp.einsum("...ek,vk->...ev", normals, target.vertices)  # (*rays, 6T, V)
+    reach = jnp.einsum("...ek,vk->...ev", normals, target.vertices)  # (*rays, 3T, V)
     along = jnp.einsum("...ek,...k->...e", normals, origins)
-    edge_values = jnp.where(usable, along - size * jnp.max(reach, axis=-1), -jnp.inf)
+    # Both signs of u from one reach: u's support is its max, -u's minus its min.
+    outward = along - size * jnp.max(reach, axis=-1)
+    inward = size * jnp.min(reach, axis=-1) - along
+    flip = inward > outward
+    edge_values = jnp.where(usable, jnp.maximum(outward, inward), -jnp.inf)
     # Outside, beyond a corner of Q, the maximiser points from that corner (a vertex's
     # projection) to o.
     towards, apart = _towards_corners(origins, unit, target.vertices, size)
@@ -165,8 +168,12 @@ def outline_feature(
     best_edge = jnp.argmax(edge_values, axis=-1)
     best_corner = jnp.argmax(corner_values, axis=-1)
     corner = jnp.max(corner_values, axis=-1) > jnp.max(edge_values, axis=-1)
-    edge = jnp.where(corner[..., None], 0.0, edges[best_edge])
-    best_reach = jnp.take_along_axis(reach, best_edge[..., None, None], axis=-2)[..., 0, :]
+    best_flip = jnp.take_along_axis(flip, best_edge[..., None], axis=-1)[..., 0]
+    sign = jnp.where(best_flip, -1.0, 1.0)
+    edge = jnp.where(corner[..., None], 0.0, sign[..., None] * edges[best_edge])
+    best_reach = (
+        sign[..., None] * jnp.take_along_axis(reach, best_edge[..., None, None], axis=-2)[..., 0, :]
+    )
     best_corner_reach = jnp.take_along_axis(corner_reach, best_corner[..., None, None], axis=-2)[
         ..., 0, :
     ]
