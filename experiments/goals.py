@@ -3,10 +3,15 @@
     python -m experiments.goals [--out DIR] [--quick] [--only ID ...]
 
 Every row runs the same scenario with the thesis observer (its THESIS-NOTES gains), the
-robust observer and the Gauss-Newton observer (their default gains on the same update paths),
-and the EKF baseline where it is available, and checks the row's goal on the variant the goal
-is about. "Noise" is the Hokuyo model of tables 5.1/5.2 with b_01 = 0 (the noise the goals
-were measured with, without the surface walk); rows marked "walk" add the surface random walk.
+default observer ("recursive", its default gains and options on the row's paths), the
+robust observer and the Gauss-Newton observer (their default gains on the same update paths,
+with the row's per-variant windows and gain overrides), and the EKF baseline where it is
+available, and checks the row's goal on the variant the goal is about and on the default
+observer (`_with_default_observer`); GOALS.md also sets each default-observer value against
+the better of robust and Gauss-Newton (issue 17), and the comparison's moving cases against
+issue 17's 0.5 deg / 1 mm (`MOVING_GOAL`). "Noise" is the Hokuyo model of tables 5.1/5.2
+with b_01 = 0 (the noise the goals were measured with, without the surface walk); rows marked
+"walk" add the surface random walk.
 
 Outputs (atomically): `DIR/goals.json` (every value and verdict), `DIR/GOALS.md` (the table,
 linked figures) and `DIR/figures/<row>.png` (error against time for each variant).
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import math
 import sys
@@ -221,6 +227,26 @@ ROWS = (
 )
 
 
+def _with_default_observer(row: Row) -> Row:
+    """`row` with a twin of each of its checks on the default observer ("recursive"), at
+    its default options and gains (issue 17: every goal row with the defaults; the row
+    only picks the paths): one per distinct metric and limit."""
+    twins, seen = [], set()
+    for check in row.checks:
+        if check.variant == "recursive" or (check.metric, check.limit) in seen:
+            continue
+        seen.add((check.metric, check.limit))
+        twins.append(dataclasses.replace(check, variant="recursive"))
+    return dataclasses.replace(row, checks=row.checks + tuple(twins))
+
+
+ROWS = tuple(_with_default_observer(row) for row in ROWS)
+
+# The observers whose per-row settings (windows, gain overrides) the default observer is
+# compared with, row by row (issue 17: at least as good as the best of them).
+REFERENCE_VARIANTS = ("robust", "gauss_newton")
+
+
 # Issue 9's comparison: every observer and sweep-wise ICP, 1-3 faces, three motions, noise.
 TRANSLATION_5MM_S = [0.0, 0.0, 0.0, 0.0, 0.005, 0.0]
 COMPARISON_MOTIONS = {
@@ -389,6 +415,64 @@ def comparison_markdown(records: list[dict[str, Any]]) -> list[str]:
     return lines + [""]
 
 
+# Issue 17's goal for the default observer on the moving comparison cases (twist paths on at
+# `recursive.TWIST_GAIN`, every other gain and option its default).
+MOVING_GOAL = {"final_orientation_deg": 0.5, "final_position_mm": 1.0}
+
+
+def moving_goal_verdicts(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Issue 17's moving-target goal on the comparison's recursive records (rotating and
+    translating, 1-3 faces): orientation <= 0.5 deg and position <= 1 mm, final."""
+    verdicts = []
+    for r in records:
+        if r["method"] != "recursive" or r["motion"] == "stationary":
+            continue
+        met = all(r[metric] <= limit for metric, limit in MOVING_GOAL.items())
+        verdicts.append(
+            {
+                "faces": r["faces"],
+                "motion": r["motion"],
+                "orientation_deg": r["final_orientation_deg"],
+                "position_mm": r["final_position_mm"],
+                "met": bool(met),
+            }
+        )
+    return verdicts
+
+
+def default_observer_verdicts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each row's default-observer ("recursive") checks against the best value of
+    `REFERENCE_VARIANTS` (their per-row settings) on the same metric: as good or better?"""
+    out = []
+    for row in rows:
+        for verdict in row["verdicts"]:
+            if verdict["variant"] != "recursive":
+                continue
+            pick = max if verdict["at_least"] else min
+            references = {
+                variant: row["metrics"][variant][verdict["metric"]]
+                for variant in REFERENCE_VARIANTS
+                if variant in row["metrics"]
+            }
+            if not references:
+                continue
+            best_variant = pick(references, key=references.get)
+            best = references[best_variant]
+            value = verdict["value"]
+            as_good = value >= best if verdict["at_least"] else value <= best
+            out.append(
+                {
+                    "row": row["id"],
+                    "metric": verdict["metric"],
+                    "recursive": value,
+                    "best_reference": best,
+                    "best_variant": best_variant,
+                    "as_good": bool(as_good),
+                }
+            )
+    return out
+
+
 def _gains(row: Row, variant: str) -> dict[str, float]:
     base = VARIANT_GAINS[variant]
     gains = {name: (base[name] if name in row.paths else 0.0) for name in base}
@@ -479,7 +563,9 @@ def run_row(row: Row, variants: list[str], duration: float) -> dict[str, Any]:
 def _verdicts(row: Row, metrics: dict[str, dict[str, float]]) -> list[dict[str, Any]]:
     verdicts = []
     for check in row.checks:
-        value = metrics.get(check.variant, {}).get(check.metric, math.nan)
+        if check.variant not in metrics:
+            continue  # not run (`run(variants=...)`)
+        value = metrics[check.variant].get(check.metric, math.nan)
         ok = value >= check.limit if check.at_least else value <= check.limit
         verdicts.append(
             {
@@ -530,7 +616,7 @@ def _fmt(value: float) -> str:
 
 def markdown(results: dict[str, Any]) -> str:
     """GOALS.md: one table per issue, then the verdicts."""
-    lines = ["# Goals of the robust and Gauss-Newton observers, measured", ""]
+    lines = ["# Goals of the default (recursive), robust and Gauss-Newton observers, measured", ""]
     lines.append(
         f"Duration {results['duration_s']} s per run; noise = Hokuyo tables 5.1/5.2 (b_01 = 0) "
         "without the surface walk unless the row says walk. 'late' = mean over the last "
@@ -566,8 +652,48 @@ def markdown(results: dict[str, Any]) -> str:
                 f"| {verdict['variant']} | {_fmt(verdict['value'])} "
                 f"| {'yes' if verdict['met'] else '**no**'} |"
             )
+    against = default_observer_verdicts(results["rows"])
+    if against:
+        better = sum(a["as_good"] for a in against)
+        lines += [
+            "",
+            "## The default observer against the best of robust / Gauss-Newton",
+            "",
+            "Issue 17: the default observer (`recursive`, its default options and gains; the "
+            "row picks the paths only) on each goal metric, against the better of robust and "
+            "Gauss-Newton with their per-row settings (windows, gain overrides). "
+            f"**As good or better on {better} of {len(against)}.**",
+            "",
+            "| case | metric | recursive | best of robust / Gauss-Newton | as good |",
+            "|---|---|---|---|---|",
+        ]
+        for a in against:
+            lines.append(
+                f"| {a['row']} | {a['metric']} | {_fmt(a['recursive'])} "
+                f"| {_fmt(a['best_reference'])} ({a['best_variant']}) "
+                f"| {'yes' if a['as_good'] else '**no**'} |"
+            )
     if results.get("comparison"):
         lines += ["", *comparison_markdown(results["comparison"])]
+        moving = moving_goal_verdicts(results["comparison"])
+        if moving:
+            met_moving = sum(m["met"] for m in moving)
+            lines += [
+                "## Issue 17: moving targets, default observer",
+                "",
+                "The comparison's recursive runs (twist paths on at `recursive.TWIST_GAIN`, "
+                "everything else default), final errors; goal orientation <= 0.5 deg and "
+                f"position <= 1 mm. **Met on {met_moving} of {len(moving)}.**",
+                "",
+                "| faces | motion | orientation (deg) | position (mm) | met |",
+                "|---|---|---|---|---|",
+            ]
+            for m in moving:
+                lines.append(
+                    f"| {m['faces']} | {m['motion']} | {_fmt(m['orientation_deg'])} "
+                    f"| {_fmt(m['position_mm'])} | {'yes' if m['met'] else '**no**'} |"
+                )
+            lines.append("")
     lines += ["", "## Figures", ""]
     for row in results["rows"]:
         lines.append(f"![{row['id']}](figures/{row['id']}.png)")

@@ -81,3 +81,57 @@ def test_comparison_runs_for_its_duration_and_the_table_says_it():
     text = "\n".join(goals.comparison_markdown([{**record, "duration_s": 1.0}]))
     assert "Noise (no walk), 1 s," in text
     assert "| 3 | rotating | robust | 1 | 2 | 0.5 | 0.50/never/0.70 | 2 |" in text
+
+
+def test_every_goal_row_also_checks_the_default_observer():
+    for row in goals.ROWS:
+        twins = {(c.metric, c.limit) for c in row.checks if c.variant == "recursive"}
+        others = {(c.metric, c.limit) for c in row.checks if c.variant != "recursive"}
+        assert twins == others
+
+
+def test_default_observer_against_the_best_reference_and_the_moving_goal():
+    def verdict(variant, value):
+        return {
+            "variant": variant,
+            "metric": "late_orientation_deg",
+            "limit": 0.5,
+            "at_least": False,
+            "goal": "<= 0.5 deg",
+            "value": value,
+            "met": value <= 0.5,
+        }
+
+    metrics = {"robust": 0.2, "gauss_newton": 0.1, "recursive": 0.15, "thesis": 0.01}
+    row = {
+        "id": "r",
+        "verdicts": [verdict("robust", 0.2), verdict("recursive", 0.15)],
+        "metrics": {k: {"late_orientation_deg": v} for k, v in metrics.items()},
+    }
+    # The best of robust and Gauss-Newton (0.1), not the thesis's value.
+    (against,) = goals.default_observer_verdicts([row])
+    assert against["best_variant"] == "gauss_newton" and against["as_good"] is False
+    row["metrics"]["gauss_newton"]["late_orientation_deg"] = 0.3
+    (against,) = goals.default_observer_verdicts([row])
+    assert against["best_variant"] == "robust" and against["as_good"] is True
+
+    def record(faces, motion, orientation, position, method="recursive"):
+        return {
+            "faces": faces,
+            "motion": motion,
+            "method": method,
+            "final_orientation_deg": orientation,
+            "final_position_mm": position,
+        }
+
+    records = [
+        record(3, "rotating", 0.4, 0.9),
+        record(3, "stationary", 9.0, 9.0),  # not a moving case
+        record(2, "translating", 0.4, 1.1),
+        record(1, "rotating", 0.1, 0.1, method="robust"),  # not the default observer
+    ]
+    moving = goals.moving_goal_verdicts(records)
+    assert [(m["faces"], m["motion"], m["met"]) for m in moving] == [
+        (3, "rotating", True),
+        (2, "translating", False),
+    ]
