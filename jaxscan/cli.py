@@ -187,10 +187,14 @@ def _replay(args: argparse.Namespace) -> int:
         f"{'yes' if recording.has_truth else 'no'} ({time.perf_counter() - start:.1f} s)",
         file=sys.stderr,
     )
-    scenario, gains = config_lib.build(config)
+    read_s = time.perf_counter() - start
+    # The observer's parts only: the simulated scene of `build` is not needed.
+    parts = config_lib.build_observer(config)
+    gains = parts.gains
+    build_s = time.perf_counter() - start - read_s
     if args.moving:
         try:
-            gains = replay.moving_gains(gains, scenario.observer.variant)
+            gains = replay.moving_gains(gains, parts.observer.variant)
         except ValueError as error:
             print(f"jaxscan replay: {error}", file=sys.stderr)
             return 2
@@ -203,12 +207,12 @@ def _replay(args: argparse.Namespace) -> int:
             result = replay.replay(
                 recording,
                 gains,
-                observer=scenario.observer,
-                target=scenario.target,
-                symmetry=scenario.symmetry,
+                observer=parts.observer,
+                target=parts.target,
+                symmetry=parts.symmetry,
                 nominal_size=config.scene.true_size,
                 initial=config.replay.initial,
-                initial_error=scenario.initial_error,
+                initial_error=parts.initial_error,
                 save=config.run.save,
                 save_every=config.run.save_every,
                 progress=not (cached or args.no_progress),
@@ -224,7 +228,19 @@ def _replay(args: argparse.Namespace) -> int:
     summary["ground_truth"] = recording.has_truth
     report = replay.final_report(recording, result, info)
     summary.update(report)
-    figures = _replay_figures(recording, result, report, scenario, Path(args.input).name)
+    figures_started = time.perf_counter()
+    figures = _replay_figures(recording, result, report, parts, Path(args.input).name)
+    # Where the wall time went (wall_time_s is reading the bag, building the observer's
+    # configuration, the initial estimate and the observer; the figures come after it,
+    # before the files are written).
+    initial_s = info.get("initial_estimate_s", 0.0)
+    summary["wall_time_by_phase_s"] = {
+        "read": read_s,
+        "build": build_s,
+        "initial_estimate": initial_s,
+        "observer": summary["wall_time_s"] - read_s - build_s - initial_s,
+        "figures": time.perf_counter() - figures_started,
+    }
     # Everything is computed before anything is written; each file is renamed into place.
     _write_run(out, result, summary, f"jaxscan replay {Path(args.input).name}", figures)
     final = report["final_estimate"]
@@ -243,7 +259,7 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _replay_figures(recording, result, report: dict, scenario, name: str) -> dict:
+def _replay_figures(recording, result, report: dict, parts, name: str) -> dict:
     """replay's own figures {file name: Figure}: estimate.png (the estimate against time) and
     last_sweep.png (the last sweep's target points with the estimated target drawn in)."""
     import numpy as np
@@ -260,7 +276,7 @@ def _replay_figures(recording, result, report: dict, scenario, name: str) -> dic
             axes=plotting.estimate_axes(),
         )
     final, truth = report["final_estimate"], report["final_truth"]
-    points = replay.last_sweep_points(recording, result, scenario.observer)
+    points = replay.last_sweep_points(recording, result, parts.observer)
     pose = np.eye(4)
     pose[:3, :3] = _matrix_of_xyzw(final["orientation_xyzw"])
     pose[:3, 3] = final["position_m"]
@@ -271,7 +287,7 @@ def _replay_figures(recording, result, report: dict, scenario, name: str) -> dic
         points,
         pose,
         final["size_m"],
-        scenario.target,
+        parts.target,
         frame_id=frame,
         truth_pose=truth_pose,
         truth_size=None if truth is None else truth["size_m"],

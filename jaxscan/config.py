@@ -18,7 +18,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import tomli_w
 
@@ -556,21 +556,29 @@ def default_config_toml() -> str:
     return config_toml(SimulationConfig())
 
 
-def build(config: SimulationConfig):
-    """The (Scenario, Gains) a configuration describes."""
+class ObserverParts(NamedTuple):
+    """What a configuration says about the observer alone (`build_observer`): all a replay
+    of a recording needs (`jaxscan replay`), without the simulated scene."""
+
+    observer: Any  # observer.ObserverConfig
+    gains: Any  # observer.Gains
+    target: Any  # mesh.Mesh, unit size, the run's dtype
+    symmetry: Any  # (G, 3, 3) the target's rotation group, the run's dtype
+    initial_error: Any  # scenario.InitialError
+    scanner: Any  # scanner.ScannerConfig
+    noise: Any  # the range-noise model (None: none), also the observer's bias model source
+
+
+def build_observer(config: SimulationConfig) -> ObserverParts:
+    """The observer, gains, target, symmetry, initial error and scanner of `config`: the
+    parts of `build` that do not depend on the simulated scene, computed the same way (each
+    eager operation costs ~10 ms in a new process: replay skips the scene's)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
 
     from jaxscan import mesh, metrics, noise, observer, scanner
-    from jaxscan.kinematics import RigidState
-    from jaxscan.lie import make_pose, so3_exp
-    from jaxscan.scenario import (
-        InitialError,
-        Scenario,
-        three_faces_rotation,
-        two_faces_rotation,
-    )
+    from jaxscan.scenario import InitialError
 
     dtype = jnp.float64 if config.run.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
@@ -594,21 +602,6 @@ def build(config: SimulationConfig):
         target, symmetry = mesh.tetrahedron(1.0), metrics.tetrahedron_rotations()
     else:
         target, symmetry = mesh.load(c.target), jnp.eye(3)[None]
-    if c.orientation_rotvec_deg is not None:
-        rotation = so3_exp(jnp.deg2rad(jnp.asarray(c.orientation_rotvec_deg)))
-    else:
-        # Only the rotation asked for: each eager op costs ~10 ms in a new process.
-        faces_rotation = {1: lambda: jnp.eye(3), 2: two_faces_rotation, 3: three_faces_rotation}
-        rotation = faces_rotation[c.faces_visible]()
-    m = config.motion
-    twist = jnp.asarray(m.twist) if m.kind in ("twist", "wrench") else jnp.zeros(6)
-    wrench = jnp.asarray(m.wrench) if m.kind == "wrench" else jnp.zeros(6)
-    motion = RigidState(
-        S=make_pose(rotation, jnp.asarray(c.position)).astype(dtype),
-        T=twist.astype(dtype),
-        W=wrench.astype(dtype),
-    )
-    room = mesh.box(jnp.asarray(c.room_extents))
     model_name = _noise_model_name(config)
     if model_name == "none":
         noise_model = None
@@ -646,22 +639,61 @@ def build(config: SimulationConfig):
         window_size=o.window_size or observer.default_window_size(o.variant),
         options=None if o.variant == "thesis" else _variant_options(config),
     )
-    scenario = Scenario(
-        scanner=scan,
+    gains = resolved_gains(config)
+    gains = observer.Gains(**{name: jnp.asarray(value, dtype) for name, value in gains.items()})
+    return ObserverParts(
+        observer=observer_config,
+        gains=gains,
         target=_cast_mesh(target, dtype),
+        symmetry=symmetry.astype(dtype),
+        initial_error=initial_error,
+        scanner=scan,
+        noise=noise_model,
+    )
+
+
+def build(config: SimulationConfig):
+    """The (Scenario, Gains) a configuration describes."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxscan import mesh
+    from jaxscan.kinematics import RigidState
+    from jaxscan.lie import make_pose, so3_exp
+    from jaxscan.scenario import Scenario, three_faces_rotation, two_faces_rotation
+
+    parts = build_observer(config)
+    dtype = parts.target.vertices.dtype
+    c = config.scene
+    if c.orientation_rotvec_deg is not None:
+        rotation = so3_exp(jnp.deg2rad(jnp.asarray(c.orientation_rotvec_deg)))
+    else:
+        # Only the rotation asked for: each eager op costs ~10 ms in a new process.
+        faces_rotation = {1: lambda: jnp.eye(3), 2: two_faces_rotation, 3: three_faces_rotation}
+        rotation = faces_rotation[c.faces_visible]()
+    m = config.motion
+    twist = jnp.asarray(m.twist) if m.kind in ("twist", "wrench") else jnp.zeros(6)
+    wrench = jnp.asarray(m.wrench) if m.kind == "wrench" else jnp.zeros(6)
+    motion = RigidState(
+        S=make_pose(rotation, jnp.asarray(c.position)).astype(dtype),
+        T=twist.astype(dtype),
+        W=wrench.astype(dtype),
+    )
+    room = mesh.box(jnp.asarray(c.room_extents))
+    scenario = Scenario(
+        scanner=parts.scanner,
+        target=parts.target,
         background=(_cast_mesh(room, dtype),),
         motion=motion,
         true_size=jnp.asarray(c.true_size, dtype),
-        noise=noise_model,
-        initial_error=initial_error,
+        noise=parts.noise,
+        initial_error=parts.initial_error,
         key=jax.random.key(config.run.seed),
-        n_steps=max(1, int(round(config.run.duration / scan.dt))),
-        observer=observer_config,
-        symmetry=symmetry.astype(dtype),
+        n_steps=max(1, int(round(config.run.duration / parts.scanner.dt))),
+        observer=parts.observer,
+        symmetry=parts.symmetry,
     )
-    gains = resolved_gains(config)
-    gains = observer.Gains(**{name: jnp.asarray(value, dtype) for name, value in gains.items()})
-    return scenario, gains
+    return scenario, parts.gains
 
 
 def resolved_gains(config: SimulationConfig) -> dict[str, float]:

@@ -17,6 +17,7 @@ perturbed by an `InitialError`, as in a simulation.
 from __future__ import annotations
 
 import functools
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -153,7 +154,7 @@ def default_observer(target: Mesh | None = None) -> obs.ObserverConfig:
 
     from jaxscan import config as config_lib
 
-    observer = config_lib.build(config_lib.SimulationConfig())[0].observer
+    observer = config_lib.build_observer(config_lib.SimulationConfig()).observer
     return dataclasses.replace(observer, target=cube(1.0) if target is None else target)
 
 
@@ -210,7 +211,8 @@ def replay(
         progress: a tqdm bar over the steps while the observer runs (`simulate.observe`'s:
             a host callback in the program, which JAX's persistent cache does not keep).
         info: a dict to fill with the initial estimate: "initial_method" ("planes",
-            "centroid" or "truth"), "initial_pose" (4, 4) and "initial_size" (m).
+            "centroid" or "truth"), "initial_pose" (4, 4), "initial_size" (m) and, with
+            initial = "auto", "initial_estimate_s" (its wall time, s).
     """
     scanner = recording.scanner
     target = cube(1.0) if target is None else target
@@ -236,7 +238,10 @@ def replay(
         error = sim.InitialError() if initial_error is None else initial_error
         method, size = "truth", None
     elif initial == "auto":
+        started = time.perf_counter()
         start, size, method = auto_initial_estimate(recording, observer, nominal_size)
+        if info is not None:
+            info["initial_estimate_s"] = time.perf_counter() - started
         error = sim.InitialError(size=size / true_size - 1.0)
     else:
         raise ValueError(f"replay: initial = {initial!r}: allowed 'auto', 'truth'")

@@ -1,5 +1,7 @@
 import tomllib
 
+import jax
+import numpy as np
 import pytest
 
 from jaxscan import config as config_lib
@@ -80,6 +82,15 @@ def test_build_makes_a_consistent_scenario():
     assert scenario.observer.variant == "recursive"
     assert scenario.observer.window_size == 0
     assert scenario.observer.bias_model is not None
+    # The observer's parts alone (what replay builds) are the scenario's, to the bit.
+    parts = config_lib.build_observer(config)
+    same = jax.tree.map(
+        lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))),
+        (parts.observer, parts.gains, parts.target, parts.symmetry, parts.initial_error),
+        (scenario.observer, gains, scenario.target, scenario.symmetry, scenario.initial_error),
+    )
+    assert all(jax.tree.leaves(same))
+    assert parts.scanner == scenario.scanner and parts.noise == scenario.noise
 
 
 def test_gains_file(tmp_path):
