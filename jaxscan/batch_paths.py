@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxscan import _executables, engine, lanes
 from jaxscan import gated as gated_lib
 from jaxscan.chunks import join_chunks, lane_chunks, run_chunks, split_chunks
-from jaxscan.measure import identify, measure
+from jaxscan.measure import identify, measure, measurement_scenario
 from jaxscan.run_setup import eager_rays, is_traced, static_length
 from jaxscan.scenario import Scenario, ground_truth
 from jaxscan.summary import SimResult
@@ -34,7 +34,9 @@ def vmap_path(
     scenario, gains, keys, initial_errors, batched_gains, save, save_every, max_updates
 ) -> SimResult:
     """`simulate_batch` as `vmap` of the one-scenario functions (every case)."""
-    truth, measured, is_target = _prepare_batch(scenario, keys, eager_rays(scenario))
+    truth, measured, is_target = _prepare_batch(
+        measurement_scenario(scenario), keys, eager_rays(scenario)
+    )
     max_updates = static_length(
         max_updates, is_target, "simulate_batch", scenario, gains, keys, initial_errors
     )

@@ -7,6 +7,7 @@ ground truth, Algorithm 1 line 11) and the target flags c of Algorithm 3 (separa
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
@@ -14,7 +15,7 @@ from jaxscan import noise as noise_lib
 from jaxscan import observer as obs
 from jaxscan.scenario import GroundTruth, Scenario
 
-__all__ = ["identify", "measure"]
+__all__ = ["identify", "measure", "measurement_scenario"]
 
 
 def measure(scenario: Scenario, truth: GroundTruth, key: PRNGKeyArray) -> Float[Array, " n"]:
@@ -63,3 +64,22 @@ def identify(scenario: Scenario, measured: Float[Array, " n"]) -> Bool[Array, " 
         delta_max=config.delta_max,
         r_max=config.r_max,
     )
+
+
+def measurement_scenario(scenario: Scenario) -> Scenario:
+    """`scenario` with an observer configuration that holds only what `identify` reads (the
+    separation settings, with the target, dt and n_scans): the ground truth, the measured
+    ranges and the flags do not depend on the observer's variant, options, bias model or
+    gains, so that runs differing only in those share one compiled program of them (each is
+    a new XLA program otherwise: ~4-6 s of compiling on the 2-core machine). Same values."""
+    config = scenario.observer
+    separation = obs.ObserverConfig(
+        target=config.target,
+        dt=config.dt,
+        n_scans=config.n_scans,
+        difference_assumption=config.difference_assumption,
+        range_assumption=config.range_assumption,
+        delta_max=config.delta_max,
+        r_max=config.r_max,
+    )
+    return eqx.tree_at(lambda s: s.observer, scenario, separation)

@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from jaxscan import _executables, batch_paths, engine, segmented
 from jaxscan import observer as obs
-from jaxscan.measure import identify, measure
+from jaxscan.measure import identify, measure, measurement_scenario
 from jaxscan.run_setup import check_save, eager_rays, static_length
 from jaxscan.scenario import (
     GroundTruth,
@@ -71,6 +71,7 @@ __all__ = [
     "identify",
     "initial_estimate",
     "measure",
+    "measurement_scenario",
     "scenario_rays",
     "summary_to_dict",
     "three_faces_rotation",
@@ -90,7 +91,7 @@ _prepare = _executables.filter_jit(_prepare_impl)
 def prepare(scenario: Scenario) -> tuple[GroundTruth, Float[Array, " n"], Bool[Array, " n"]]:
     """The scenario's ground truth, measured ranges (n,) (m, NaN: no measurement) and the
     target flags c of Algorithm 3 (n,), as `simulate` computes them (jitted)."""
-    return _prepare(scenario, eager_rays(scenario))
+    return _prepare(measurement_scenario(scenario), eager_rays(scenario))
 
 
 def resolve_observer(scenario: Scenario, gains: obs.Gains) -> Scenario:
@@ -130,7 +131,7 @@ def simulate(
         SimResult.
     """
     check_save(save, save_every)
-    truth, measured, is_target = _prepare(scenario, eager_rays(scenario))
+    truth, measured, is_target = _prepare(measurement_scenario(scenario), eager_rays(scenario))
     return _run(
         scenario,
         gains,
@@ -160,7 +161,7 @@ def observe(
     """The observer alone on given rays and measured ranges (e.g. a recording, see
     `jaxscan.replay`): separation, then the update scan; arguments as in `simulate`."""
     check_save(save, save_every)
-    is_target = _identify_jit(scenario, measured)
+    is_target = _identify_jit(measurement_scenario(scenario), measured)
     return _run(
         scenario,
         gains,

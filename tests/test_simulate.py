@@ -111,6 +111,24 @@ def test_ground_truth_sees_the_cube_and_the_room():
     assert np.all(ranges[mesh_index == 1] > 1.4)
 
 
+def test_measurements_do_not_depend_on_the_observer():
+    # Ground truth, noise and separation read only the observer's separation settings:
+    # scenarios that differ in the variant, its options or the bias model map to one
+    # measurement scenario (one compiled `prepare`), and give the same values.
+    scenario = _scenario()
+    thesis = eqx.tree_at(
+        lambda s: s.observer,
+        scenario,
+        dataclasses.replace(scenario.observer, variant="thesis", options=None, bias_model=None),
+    )
+    canonical = [sim.measurement_scenario(s) for s in (scenario, thesis)]
+    assert jax.tree.structure(canonical[0]) == jax.tree.structure(canonical[1])
+    assert canonical[0].observer.delta_max == scenario.observer.delta_max
+    leaves = [jax.tree.leaves(sim.prepare(s)) for s in (scenario, thesis)]
+    for a, b in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_exact_initial_estimate_without_noise_stays_exact():
     scenario = _scenario(noise=False)
     truth, measured, _ = sim.prepare(scenario)
