@@ -172,14 +172,17 @@ def _gated_chunks(scenario, gains, keys, initial_errors, batched_gains, max_upda
     split into per-core chunks (`chunks.lane_chunks`), each chunk's gated noise and flags,
     the scan length, then observe(truth, gated, measured, flags, keys, initial_errors,
     gains, max_updates) of each chunk from threads. Returns (the chunks' results, B)."""
-    truth = _ground_truth_jit(scenario, eager_rays(scenario))
-    gated = gated_lib.gate_steps(scenario, truth)
+    # The measurements' programs see only the observer's separation settings: shared by
+    # every observer variant and option on the same scene.
+    measuring = measurement_scenario(scenario)
+    truth = _ground_truth_jit(measuring, eager_rays(scenario))
+    gated = gated_lib.gate_steps(measuring, truth)
     batch = keys.shape[0]
     chunks = lane_chunks(batch)
     parts = split_chunks((keys, initial_errors, gains if batched_gains else None), chunks)
 
     def measure_chunk(_, part):
-        return _measure_gated_batch(scenario, truth, gated, part[0])
+        return _measure_gated_batch(measuring, truth, gated, part[0])
 
     measured_chunks = run_chunks(measure_chunk, chunks, parts)
     is_target = jnp.concatenate([flags for _, flags in measured_chunks])[:batch]
