@@ -57,6 +57,8 @@ TINY = {
     "gains": {"tune": ["s"], "bounds": {"s": [1e-4, 0.05]}},
     "loss": {"orientation": 0.0, "position": 0.0, "size": 1.0},
     "method": {"temperatures": [0.01], "budget": 24, "population": 8},
+    # The winner's check on the default scene, short (the default: 5 s, 8 keys).
+    "shipping": {"duration": 0.3, "seeds": 2},
 }
 
 
@@ -294,6 +296,13 @@ def test_tune_cli_writes_outputs_and_report(tuned):
     assert [c["gain"] for c in check] == ["s"]
     assert np.isfinite(check[0]["gradient"])
     assert all(np.isfinite(v) for v in check[0]["central_difference"].values())
+    # The shipping decision: the default scene checked with the default gains (and the
+    # winner's, where a tuner won), a reason either way.
+    shipped = report["shipped_defaults"]
+    scene = shipped["default_scene"]
+    assert len(scene["default"]["final_orientation_deg"]) == 2
+    assert (scene["best"] is None) == (report["best_method"] == "default")
+    assert isinstance(shipped["ship"], bool) and shipped["reason"]
     # The held-out loss by motion: the one motion of the tiny configuration.
     assert set(report["heldout_loss_by_motion"]["tuned"]) == {"stationary"}
     np.testing.assert_allclose(
@@ -342,6 +351,8 @@ def test_tuned_gains_toml_round_trips_into_simulate(tuned, problem):
         (lambda d: d["method"].update(budget=4), r"\[method\] budget"),
         (lambda d: d["method"].update(temperatures=[0.01, 0.1]), r"\[method\] temperatures"),
         (lambda d: d["method"].update(name="simplex"), r"\[method\] name"),
+        (lambda d: d["shipping"].update(seeds=-1), r"\[shipping\] seeds = -1: must be an int"),
+        (lambda d: d["shipping"].update(duration=0), r"\[shipping\] duration = 0: must be > 0"),
         (lambda d: d["heldout"].update(seed=0), r"\[heldout\] seed"),
         (lambda d: d["scenarios"].update(size=[0.3, 0.1]), r"\[scenarios\] size"),
         (
@@ -644,3 +655,23 @@ def test_adam_steps_share_the_gradient_program_and_descend(problem):
         theta, batch, problem.parametrisation, problem.weights
     )
     assert np.isfinite(float(value)) and gradient.shape == (1,)
+
+
+def test_shipping_decision_keeps_the_default_scenes_accuracy():
+    from tuning import shipping
+
+    def scene(orientation, size):
+        return {
+            "final_orientation_deg": [orientation] * 8,
+            "median_orientation_deg": orientation,
+            "median_abs_size_pct": size,
+        }
+
+    default = scene(0.25, 0.05)
+    ship = shipping.decide("cmaes", 0.6, 0.5, default, scene(0.26, 0.05))
+    assert ship["ship"] and "candidate defaults" in ship["reason"]
+    # 0.25 -> 0.40 deg: more than TOLERANCE worse on the default scene, not shipped.
+    worse = shipping.decide("cmaes", 0.6, 0.5, default, scene(0.40, 0.05))
+    assert not worse["ship"] and "orientation 0.25 -> 0.4" in worse["reason"]
+    assert not shipping.decide("default", 0.6, 0.6, default, None)["ship"]
+    assert "not checked" in shipping.decide("cmaes", 0.6, 0.5, None, None)["reason"]

@@ -17,7 +17,9 @@ simulation, and writes, each atomically:
   `heldout_loss_by_motion` and `heldout_loss_by_case` of the default and tuned gains, the
   held-out-only motions named in `unseen_motions`), training losses, median settling times
   on the held-out batch (`settling_time_s`), the gains, `simulations_used`, `best_method`
-  (decided on the medians) with a sentence saying who won, `wall_time_s`, peak memory;
+  (decided on the medians) with a sentence saying who won, `shipped_defaults` (whether the
+  winner's gains would become the defaults: only if they also keep `jaxscan simulate`'s
+  default scene's final errors, `tuning.shipping`), `wall_time_s`, peak memory;
 - `DIR/loss.png`: loss against simulations used, for every tuner (its first seed).
 
 `--print-config` prints the configuration that would run (`tuning.config.tuning_config_toml`)
@@ -186,7 +188,7 @@ def run_tune(
     import jax.numpy as jnp
 
     from jaxscan import _files
-    from tuning import search
+    from tuning import search, shipping
     from tuning.problem import (
         build_problem,
         gains_dict,
@@ -295,12 +297,40 @@ def run_tune(
             population_summaries(default_only, training_batch), training_batch, problem.weights
         )[0]
     )
-    wall = time.perf_counter() - start
     n_training = problem.training.size
     gains = {"default": base, "tuned": gains_of(chosen)}
     for name in PEERS:
         runs_of = results[name]
         gains[_KEYS[name]] = gains_of(runs_of[int(np.argmin([r.training_loss for r in runs_of]))])
+    # Issue 18's shipped defaults: the held-out winner only if it keeps the default scene's
+    # final accuracy (`tuning.shipping`).
+    check_scene = config.shipping
+
+    def scene_errors(values):
+        return shipping.default_scene_errors(
+            values,
+            config.tuned,
+            problem.dtype,
+            config.simulation.observer.variant,
+            check_scene.duration,
+            check_scene.seeds,
+        )
+
+    default_scene = best_scene = None
+    if check_scene.seeds > 0:
+        say(
+            f"checking the winner on jaxscan simulate's default scene "
+            f"({check_scene.duration:g} s, {check_scene.seeds} noise keys)"
+        )
+        default_scene = scene_errors(base)
+        if best != "default":
+            best_scene = scene_errors(gains[_KEYS[best]])
+    best_loss = default_value if best == "default" else medians[best]
+    shipped = shipping.decide(
+        best, default_value, best_loss, default_scene, best_scene, check_scene.duration
+    )
+    say(shipped["reason"])
+    wall = time.perf_counter() - start
     report = {
         "method": method,
         "optimiser": config.method.optimiser if method == "gradient" else None,
@@ -341,6 +371,7 @@ def run_tune(
         "heldout_improvement_over_default": improvement,
         "best_method": best,
         "conclusion": sentence,
+        "shipped_defaults": shipped,
         "training_loss": {
             "default": default_training,
             "tuned": float(chosen.training_loss),

@@ -47,6 +47,10 @@ budget = 150            # simulations of the training batch; a gradient counts a
 population = 16         # CMA-ES population (one batched simulation a generation)
 cmaes_sigma = 0.25      # CMA-ES initial step, in units of the log-space box
 seed = 0                # random search and CMA-ES draws
+
+[shipping]              # the held-out winner on `jaxscan simulate`'s default scene
+duration = 5.0          # s; the winner ships only if it keeps its final errors
+seeds = 8               # noise keys (0: no check)   (tuning.shipping)
 ```
 
 Errors are `ValueError`s that name the section and key (`[gains] bounds.R = [0.1, 0.01]:
@@ -79,7 +83,7 @@ PARAMETER_NAMES = GAIN_NAMES + OPTION_NAMES
 METHODS = ("gradient", "cmaes", "random", "tpe")
 OPTIMISERS = ("bfgs", "adam")
 SIZE_SIGNS = ("random", "positive", "negative")
-_SECTIONS = ("simulation", "scenarios", "heldout", "gains", "loss", "method")
+_SECTIONS = ("simulation", "scenarios", "heldout", "gains", "loss", "method", "shipping")
 
 
 def default_config_path() -> Path:
@@ -128,6 +132,15 @@ class MethodSection:
 
 
 @dataclass(frozen=True)
+class ShippingSection:
+    """The check of the held-out winner on the default scene (`tuning.shipping`): the
+    scene's duration (s, > 0) and noise keys (>= 1); 0 keys: not checked."""
+
+    duration: float = 5.0
+    seeds: int = 8
+
+
+@dataclass(frozen=True)
 class TuningConfig:
     """A validated tuning configuration.
 
@@ -142,6 +155,7 @@ class TuningConfig:
         initial: the starting value of each tuned name, inside its bounds.
         loss: the loss weights and floors.
         method: the tuner and its budget.
+        shipping: the default-scene check of the held-out winner (`tuning.shipping`).
         source: the file it was read from (None: built in Python).
         faces_visible: the visible faces of the cases: every motion is simulated with each
             ([scenarios] faces_visible; empty: the [simulation] scene's).
@@ -158,6 +172,7 @@ class TuningConfig:
     initial: dict[str, float]
     loss: LossWeights = field(default_factory=LossWeights)
     method: MethodSection = field(default_factory=MethodSection)
+    shipping: ShippingSection = field(default_factory=ShippingSection)
     source: Path | None = None
     faces_visible: tuple[int, ...] = ()
     extra_heldout_motions: tuple[config_lib.MotionSection, ...] = ()
@@ -487,6 +502,25 @@ def _method(table: dict[str, Any]) -> MethodSection:
     return MethodSection(**values)
 
 
+def _shipping(table: dict[str, Any]) -> ShippingSection:
+    _known("[shipping]", table, ("duration", "seeds"))
+    values: dict[str, Any] = {}
+    if "duration" in table:
+        value = table["duration"]
+        _check("[shipping] duration", _number(value) and value > 0, value, "must be > 0 s")
+        values["duration"] = float(value)
+    if "seeds" in table:
+        value = table["seeds"]
+        _check(
+            "[shipping] seeds",
+            _integer(value) and value >= 0,
+            value,
+            "must be an int >= 0 (0: no check)",
+        )
+        values["seeds"] = value
+    return ShippingSection(**values)
+
+
 def gradient_budget_minimum(method: MethodSection) -> int:
     """The smallest budget the gradient tuner runs with: the exact loss of the start, then
     each stage (at least one) one gradient (3) and the exact loss of its result (1)."""
@@ -578,6 +612,7 @@ def tuning_config_from_dict(data: dict[str, Any], source: Path | None = None) ->
         initial=initial,
         loss=_loss(_table("[loss]", data.get("loss", {}))),
         method=_method(_table("[method]", data.get("method", {}))),
+        shipping=_shipping(_table("[shipping]", data.get("shipping", {}))),
         source=source,
         faces_visible=faces_visible,
         extra_heldout_motions=extra_motions,
@@ -626,6 +661,7 @@ def tuning_config_to_dict(config: TuningConfig) -> dict[str, Any]:
         },
         "loss": _section_dict(config.loss),
         "method": _section_dict(config.method),
+        "shipping": _section_dict(config.shipping),
     }
 
 

@@ -203,7 +203,7 @@ def tunables_of(values: dict[str, float], tuned: tuple[str, ...], dtype, batch: 
     )
 
 
-def _with_options(scenario: sim.Scenario, options: dict) -> sim.Scenario:
+def with_options(scenario: sim.Scenario, options: dict) -> sim.Scenario:
     """`scenario` with the tuned observer options set (none: unchanged)."""
     if not options:
         return scenario
@@ -426,7 +426,7 @@ def summaries(gains: Gains | Tunables, batch: Batch, checkpoint: bool = False) -
                     stacked.scenario,
                     (key, initial_error, motion),
                 )
-                member = _with_options(member, options)
+                member = with_options(member, options)
                 result = sim.observe(
                     member,
                     gains,
@@ -455,7 +455,7 @@ def summaries(gains: Gains | Tunables, batch: Batch, checkpoint: bool = False) -
             member = eqx.tree_at(
                 lambda s: (s.key, s.initial_error), group.scenario, (key, initial_error)
             )
-            member = _with_options(member, options)
+            member = with_options(member, options)
             result = sim.observe(
                 member,
                 gains,
