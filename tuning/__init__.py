@@ -14,6 +14,8 @@ Modules:
     problem: the scenario batches, the loss and the log-space parametrisation of the gains.
     search: the tuners: gradient (optimistix BFGS or an optax minimiser), random search,
         CMA-ES (evosax) and TPE (Optuna), each with a budget of simulations.
+    shipping: whether the held-out winner's gains would become the defaults (only if they
+        keep `jaxscan simulate`'s default scene's final errors).
     cli: `jaxscan tune` (`run_tune`): tunes, compares on held-out scenarios (over
         `--seeds N`), writes `tuned_gains.toml`, `tuning_report.json` and `loss.png`.
 """
