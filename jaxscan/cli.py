@@ -202,6 +202,7 @@ def _replay(args: argparse.Namespace) -> int:
     # Progress as in `simulate`: the step bar is a host callback inside the observer's
     # program, which JAX's persistent cache does not keep; with the cache on, seconds.
     cached = getattr(args, "compilation_cache", None) is not None
+    replay_started = time.perf_counter()
     try:
         with _elapsed_bar("replay", enabled=cached and not args.no_progress):
             result = replay.replay(
@@ -222,6 +223,7 @@ def _replay(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"jaxscan replay: {error}", file=sys.stderr)
         return 2
+    replay_s = time.perf_counter() - replay_started
     summary = simulate.summary_to_dict(result.summary)
     summary["steps"] = recording.n_steps
     summary["wall_time_s"] = time.perf_counter() - start
@@ -230,15 +232,15 @@ def _replay(args: argparse.Namespace) -> int:
     summary.update(report)
     figures_started = time.perf_counter()
     figures = _replay_figures(recording, result, report, parts, Path(args.input).name)
-    # Where the wall time went (wall_time_s is reading the bag, building the observer's
-    # configuration, the initial estimate and the observer; the figures come after it,
-    # before the files are written).
+    # Where the wall time went, each phase timed on its own (wall_time_s holds the first
+    # four and a few host steps between them; the figures come after it, before the files
+    # are written).
     initial_s = info.get("initial_estimate_s", 0.0)
     summary["wall_time_by_phase_s"] = {
         "read": read_s,
         "build": build_s,
         "initial_estimate": initial_s,
-        "observer": summary["wall_time_s"] - read_s - build_s - initial_s,
+        "observer": replay_s - initial_s,
         "figures": time.perf_counter() - figures_started,
     }
     # Everything is computed before anything is written; each file is renamed into place.

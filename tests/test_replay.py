@@ -145,11 +145,13 @@ def test_replay_command_writes_outputs(direct, tmp_path):
     assert summary["no_return"]["nan"] == summary["no_return"]["total"] == nan
     assert summary["no_return"]["readings"] == int(recording.in_view.sum())
     assert summary["final_estimate"]["frame_id"] is None
-    # Where the wall time went: its phases add up to it (the figures come after it).
+    # Where the wall time went: each phase timed on its own; together they are all of the
+    # wall time but the few host steps between them (the figures come after it).
     phases = summary["wall_time_by_phase_s"]
     assert set(phases) == {"read", "build", "initial_estimate", "observer", "figures"}
     within = phases["read"] + phases["build"] + phases["initial_estimate"] + phases["observer"]
-    assert within == pytest.approx(summary["wall_time_s"]) and min(phases.values()) >= 0
+    assert min(phases.values()) >= 0 and phases["observer"] > 0
+    assert within <= summary["wall_time_s"] < within + 0.5
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     assert cli.main(["replay", "--input", str(bad), "--out", str(tmp_path / "x")]) == 2
