@@ -150,6 +150,7 @@ def run_gathered(
             is_target,
             truth.in_view,
             returned,
+            obs.edge_line_step(config),
         )
         inputs = dataclasses.replace(inputs, edges=edges)
     n_iterations = slots

@@ -37,6 +37,7 @@ How Algorithm 1 maps onto these functions:
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Literal
 
 import equinox as eqx
@@ -299,16 +300,21 @@ class EdgeRays(eqx.Module):
     """The silhouette mid-rays next to update rays (`edge_rays`), leading axes (...).
 
     Arguments:
-        present: (...,2) whether the scan line leaves the target between the update ray and
-            the previous (column 0) / next (column 1) mirror step.
-        origins, directions: (...,2,3) the mid-rays between them, in {F} (m, unit).
-        known_at: (...,2) the step at which each edge is known (the neighbour's step).
+        present: (...,E) whether the scan line leaves the target between the update ray and
+            the previous (column 0) / next (column 1) mirror step and, with E = 3, the same
+            mirror step one revolution earlier (column 2, `edge_rays`'s `line_step`).
+        origins, directions: (...,E,3) the mid-rays between them, in {F} (m, unit).
+        known_at: (...,E) the step at which each edge is known (the neighbour's step).
+        sigma_scale: (...,E) the gap between the pair's rays over the in-line gap (one
+            mirror step, 2 pi / n_scans), at least 1: 1 for the in-line edges. A mid-ray's
+            place on the outline is uniform over the gap, so its sigma scales with it.
     """
 
-    present: Bool[Array, "*batch 2"]
-    origins: Float[Array, "*batch 2 3"]
-    directions: Float[Array, "*batch 2 3"]
-    known_at: Int[Array, "*batch 2"]
+    present: Bool[Array, "*batch E"]
+    origins: Float[Array, "*batch E 3"]
+    directions: Float[Array, "*batch E 3"]
+    known_at: Int[Array, "*batch E"]
+    sigma_scale: Float[Array, "*batch E"]
 
 
 class UpdateInputs(eqx.Module):
@@ -375,6 +381,19 @@ def uses_edges(config: ObserverConfig) -> bool:
     if config.variant == "thesis":
         return False
     return bool(getattr(_variant_module(config.variant), "USES_EDGES", False))
+
+
+def edge_line_step(config: ObserverConfig) -> int:
+    """`edge_rays`'s `line_step` for a variant that uses edges: `config.n_scans` (one
+    revolution: the previous scan line at the same mirror step) where its options ask for
+    across-line silhouettes (their `across_line_silhouettes`; options None: the variant
+    module's `ACROSS_LINE_SILHOUETTES`), 0 otherwise."""
+    if not uses_edges(config):
+        return 0
+    wanted = getattr(config.options, "across_line_silhouettes", None)
+    if wanted is None:
+        wanted = getattr(_variant_module(config.variant), "ACROSS_LINE_SILHOUETTES", False)
+    return config.n_scans if wanted else 0
 
 
 def update_block(config: ObserverConfig) -> int | None:
@@ -514,6 +533,26 @@ def gather_inputs(
     )
 
 
+def across_line_run_position(
+    is_target: Bool[Array, " n"],
+    in_view: Bool[Array, " n"],
+    returned: Bool[Array, " n"] | None,
+    line_step: int,
+) -> Int[Array, " n"]:
+    """Per step k (n,): its 1-based place in the run of consecutive steps that each have an
+    across-line edge (k on the target, k - line_step in view, returned and not the target:
+    `edge_rays`), 1 where k has none. Reads steps up to k only (`jax.lax.cummax`)."""
+    n = is_target.shape[0]
+    steps = jnp.arange(n)
+    before = jnp.clip(steps - line_step, 0, n - 1)
+    across = is_target & (steps >= line_step) & in_view[before] & ~is_target[before]
+    if returned is not None:
+        across = across & returned[before]
+    previous = jnp.concatenate([jnp.zeros(1, bool), across[:-1]])
+    last_start = jax.lax.cummax(jnp.where(across & ~previous, steps, -1))
+    return jnp.where(across, steps - last_start + 1, 1).astype(jnp.int32)
+
+
 def edge_rays(
     update_steps: Int[Array, " K"],
     active: Bool[Array, " K"],
@@ -522,12 +561,20 @@ def edge_rays(
     is_target: Bool[Array, " n"],
     in_view: Bool[Array, " n"],
     returned: Bool[Array, " n"] | None = None,
+    line_step: int = 0,
 ) -> EdgeRays:
     """The *edge rays* of each update ray ii (axis K): the mid-rays between ii and its
     neighbours ii-1 and ii+1 where that neighbour is in view, returned a range (`returned`,
     (n,): a finite measurement; None: every step counts as returned) and is not the target
     (the scan line crosses the target's silhouette between them). The edge after ii becomes
     known at step ii+1 (`EdgeRays.known_at`).
+
+    `line_step` > 0 (the scanner's n_scans) adds a third, *across-line* edge: the mid-ray
+    between ii and ii - line_step, the same mirror step one revolution earlier, on the
+    previous scan line of the pan (known at once: it is in the past). The scan lines run
+    along the scan plane, so the in-line edges only find the parts of the outline that the
+    lines cross; an outline parallel to the lines (a head-on cube's top and bottom edges
+    under a horizontal scan plane) is crossed only between lines. 0 (default): two edges.
 
     A neighbour without a return is no evidence of a silhouette: a face seen near edge-on
     returns nothing (drop-outs at grazing incidence), so the target may go on past it.
@@ -550,12 +597,30 @@ def edge_rays(
         mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
         return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
 
-    before, after = edge(-1), edge(1)
+    if not (isinstance(line_step, int) and line_step >= 0):
+        raise ValueError(f"edge_rays: line_step = {line_step!r}: must be an int >= 0")
+    found = [edge(-1), edge(1)] + ([edge(-line_step)] if line_step > 0 else [])
+    scales = [jnp.ones(update_steps.shape, directions.dtype)] * 2
+    if line_step > 0:
+        # Chord |d_ii - d_prev| over the mirror step's chord 2 sin(pi / n_scans): the gap's
+        # angle over one step's (data, not differentiated).
+        previous = directions[jnp.clip(update_steps - line_step, 0, n - 1)]
+        chord = jnp.linalg.norm(directions[index] - previous, axis=-1)
+        step_chord = 2.0 * math.sin(math.pi / line_step)
+        # Along a scan line, the rays next to an outline nearly parallel to the lines share
+        # one crossing (the line's offset from the outline), so their errors are one error:
+        # the k-th edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's weights
+        # summing to at most 1 whatever its length, from the steps so far.
+        place = across_line_run_position(is_target, in_view, returned, line_step)[index]
+        place = place.astype(directions.dtype)
+        scale = jnp.maximum(1.0, chord / step_chord) * jnp.sqrt(place * (place + 1.0))
+        scales.append(jax.lax.stop_gradient(scale))
     return EdgeRays(
-        present=jnp.stack([before[0], after[0]], axis=1),
-        origins=jnp.stack([before[1], after[1]], axis=1),
-        directions=jnp.stack([before[2], after[2]], axis=1),
-        known_at=jnp.stack([before[3], after[3]], axis=1).astype(jnp.int32),
+        present=jnp.stack([e[0] for e in found], axis=1),
+        origins=jnp.stack([e[1] for e in found], axis=1),
+        directions=jnp.stack([e[2] for e in found], axis=1),
+        known_at=jnp.stack([e[3] for e in found], axis=1).astype(jnp.int32),
+        sigma_scale=jnp.stack(scales, axis=1),
     )
 
 

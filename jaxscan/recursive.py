@@ -111,6 +111,36 @@ once, so an update costs O(new rays):
   The numbers above this list were measured with the chord rows (4 mm); on the default
   scene the distance rows measured about the same (64 seeds), on recorded one-face views
   much better.
+- **Across the scan lines** (`RecursiveOptions.across_line_silhouettes`, on by default).
+  The in-line mid-rays find the outline only where a scan line crosses it; the lines run
+  along the scan plane, so an outline parallel to them (a head-on cube's top and bottom
+  edges under a horizontal scan plane) is crossed only *between* lines, and with one face
+  seen nothing else tells where the cube is along the face's vertical: measured on
+  GOALS.md's one-face position row without noise, that error stayed at 11.5 mm for 0.7 s
+  and fell in steps to 7.3 mm at 1.8 s. So each update ray ii also pairs with ii - n_scans,
+  the previous revolution at the same mirror step (known, in the past): where that ray is
+  in view, returned and is off the target, the mid-ray of the two is a silhouette row, in
+  {B} at the two rays' mean step (they are a revolution apart). Its edge sigma is scaled by
+  the gap between the rays over one mirror step's (the pan's line spacing: about 2 steps at
+  the Hokuyo preset's 24 deg/s), and the rays of one line next to one outline edge share a
+  single crossing (the line's offset from the edge), so their errors are one error: the
+  k-th across-line edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's
+  weights summing to less than 1 whatever its length, from the steps so far. Measured (the
+  same row, no noise): the vertical error 11.5 -> 0.3 mm by 0.4 s. With full weight for
+  every row (no run weighting; one noise key) the one-face row measured the same, the
+  3-face orientation row 0.139 -> 0.180 deg against 0.145 weighted (4 keys) and the
+  rotating row (no noise) 0.142 -> 0.316 deg against 0.221 weighted: errors of up to half a
+  line gap counted as ~100 independent rows a line. Weighting each run by 1 / length
+  (which reads the run's end, a look-ahead) measured about as the causal 1 / (k (k + 1)).
+  On benchmarks/bench_replay.py's 20 still bags (far views: line gaps of 1-2.5 steps,
+  6-13 mm), off -> on: medians 0.380 -> 0.399 deg, 0.302 -> 0.309 mm, |size| 0.147 ->
+  0.159 %; size within 1 % 19 -> 17 of 20 (case10 -0.96 -> -1.04 %, case16 -1.15 -> -1.26,
+  case19 +0.13 -> -1.62), orientation better on case06 0.79 -> 0.42 deg, case08 0.93 ->
+  0.51, case09 0.88 -> 0.40, case19 0.98 -> 0.50. Started at the exact truth, case19 ends at
+  -1.59 % without the rows and -1.44 % with them (case16 -1.11 / -1.28, case05 -0.03 /
+  -0.01; the translating case22 2.9 / 0.9 %, 4.6 / 3.0 mm): the bags' size errors are in
+  their sparse silhouettes (a cube 0.8-0.9 m away: ~50 in-line rows in 4 s), not caused by
+  the across-line rows; from the first estimate the runs' paths differ.
 """
 
 from __future__ import annotations
@@ -145,6 +175,10 @@ from jaxscan.spd import solve_spd
 
 USES_EDGES = True
 """`observer.uses_edges`: the simulation passes each update's silhouette mid-rays."""
+
+ACROSS_LINE_SILHOUETTES = True
+"""`observer.edge_line_step` where `ObserverConfig.options` is None: the default options'
+`RecursiveOptions.across_line_silhouettes`."""
 
 
 class RecursiveOptions(robust.RobustOptions):
@@ -215,6 +249,19 @@ class RecursiveOptions(robust.RobustOptions):
             scene, 1 s, float64, 2-core machine, one process each), first call 15.6 ->
             12.2 s at batch 1, 21.5 -> 16.3 s at 64; steady 0.026 -> 0.024 s per simulated
             second at batch 1, 4.0e6 -> 4.7e6 scenario-steps/s at 64, 4.3e6 -> 5.0e6 at 1024.
+        across_line_silhouettes: also a silhouette row between each update ray and the
+            previous revolution's ray at the same mirror step (`observer.edge_rays`'s
+            across-line edge, `observer.edge_line_step`), its sigma scaled by the gap
+            between the lines and by sqrt(k (k + 1)) along a run (module docstring). On by
+            default: measured on GOALS.md's rows (the default options otherwise; medians of
+            4 noise keys, off -> on): one face, late position 5.24 -> 0.83 mm (the goal: 3
+            mm) and size 0.384 -> 0.381 %; 2 faces, pose 0.184 -> 0.212 deg, 0.369 -> 0.363
+            mm, size 0.636 -> 0.611 %; 3 faces, pose 0.118 -> 0.077 deg, 0.079 -> 0.148 mm,
+            orientation alone 0.124 -> 0.145 deg, size alone 0.024 -> 0.034 %; rotating
+            without noise, second-half mean 0.142 -> 0.221 deg (goal 1 deg); the default
+            scene (walk, 8 seeds) final median 0.255 -> 0.250 deg, the largest error after
+            2 s 1.40 -> 1.19 deg; about 5 % more time per simulated second (0.0261 ->
+            0.0275 s, one process, interleaved).
     """
 
     # Not static: the tuner passes it as a traced array (a Python number stays a static
@@ -235,6 +282,7 @@ class RecursiveOptions(robust.RobustOptions):
     trust_angle: float = eqx.field(default=0.2, static=True)
     trust_length: float = eqx.field(default=0.02, static=True)
     twist_paths: bool | None = eqx.field(default=None, static=True)
+    across_line_silhouettes: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if not (self.twist_paths is None or isinstance(self.twist_paths, bool)):
@@ -304,7 +352,7 @@ def options_from_dict(values: dict) -> RecursiveOptions:
     allowed |= {"gate_distance": float, "silhouette_rates": bool, "mismatch_time": float}
     allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
     allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
-    allowed |= {"twist_paths": bool}
+    allowed |= {"twist_paths": bool, "across_line_silhouettes": bool}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -500,20 +548,27 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     count = jnp.sum(inputs.active)
     position = jnp.arange(inputs.step.shape[0])
     known_after = inputs.active & (position < count - 1)
+    # Column 2, where present: the across-line edge (the previous revolution's ray at the
+    # same mirror step, `observer.edge_rays`), known on arrival like column 0.
+    columns = edges.present.shape[1]
     origins = jnp.concatenate(
-        [edges.origins[:, 0], edges.origins[:, 1], state.pending_origin[None]]
+        [edges.origins[:, c] for c in range(columns)] + [state.pending_origin[None]]
     )
     directions = jnp.concatenate(
-        [edges.directions[:, 0], edges.directions[:, 1], state.pending_direction[None]]
+        [edges.directions[:, c] for c in range(columns)] + [state.pending_direction[None]]
     )
-    present = jnp.concatenate(
-        [
-            edges.present[:, 0] & inputs.active,
-            edges.present[:, 1] & known_after,
-            state.pending_present[None],
-        ]
+    arrived = [edges.present[:, 0] & inputs.active, edges.present[:, 1] & known_after]
+    if columns > 2:
+        arrived.append(edges.present[:, 2] & inputs.active)
+    present = jnp.concatenate(arrived + [state.pending_present[None]])
+    # Each row in {B} at its rays' mean time: the across-line pair is a revolution apart.
+    row_steps = [inputs.step, inputs.step]
+    if columns > 2:
+        row_steps.append((inputs.step + edges.known_at[:, 2]) // 2)
+    steps = jnp.concatenate(row_steps + [state.pending_step[None]])
+    sigma_scale = jnp.concatenate(
+        [edges.sigma_scale[:, c] for c in range(columns)] + [jnp.ones(1, edges.sigma_scale.dtype)]
     )
-    steps = jnp.concatenate([inputs.step, inputs.step, state.pending_step[None]])
     poses = robust.window_poses(at_step.estimate, at_step.step, steps, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     body_origins = matvec(transposed, origins - poses[:, :3, 3])
@@ -529,6 +584,7 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
         options,
         weight_gradient=True,
         target=config.target,
+        sigma_scale=sigma_scale,
     )
     if not options.silhouette_orientation:
         jacobian = jacobian.at[:, :3].set(0.0)

@@ -475,6 +475,7 @@ def silhouette_chords(
     options: RobustOptions,
     weight_gradient: bool = False,
     target: Mesh | None = None,
+    sigma_scale: Float[Array, " E"] | None = None,
 ) -> tuple[Float[Array, "E 7"], Float[Array, " E"], Float[Array, " E"]]:
     """Silhouette rows of mid-rays in {B} (m, unit): Jacobian (E,7) of their chords through
     the estimate of `size` with respect to (theta, dp, ds), residual -chord (m), and weight
@@ -483,7 +484,9 @@ def silhouette_chords(
     constant of the reweighted fit, as in this variant's window fit; the recursive variant
     weighs each row once and wants the exact derivative of its run). With
     `options.silhouette_distance` the rows measure the mid-ray's signed distance from the
-    outline of `target` (the unit mesh, required then) instead of its chord."""
+    outline of `target` (the unit mesh, required then) instead of its chord.
+    `sigma_scale` (E,), >= 1: each row's edge sigma is edge_sigma times it (None: 1;
+    `observer.EdgeRays.sigma_scale`)."""
     if options.silhouette_distance and target is None:
         raise ValueError("silhouette_chords: silhouette_distance needs the target mesh")
 
@@ -506,10 +509,11 @@ def silhouette_chords(
     values = chords(zero)
     jacobian = jax.jacfwd(chords)(zero)  # (E, 7)
     error = jnp.where(present, -values, 0.0)
-    cauchy = 1.0 / (1.0 + (error / (3.0 * options.edge_sigma)) ** 2)
+    sigma = options.edge_sigma if sigma_scale is None else options.edge_sigma * sigma_scale
+    cauchy = 1.0 / (1.0 + (error / (3.0 * sigma)) ** 2)
     if not weight_gradient:
         cauchy = jax.lax.stop_gradient(cauchy)
-    weight = jnp.where(present, cauchy, 0.0) / options.edge_sigma**2
+    weight = jnp.where(present, cauchy, 0.0) / sigma**2
     return jnp.where(present[:, None], jacobian, 0.0), error, weight
 
 

@@ -234,3 +234,79 @@ def test_edge_rays_need_a_neighbour_that_returned_a_range():
     expected = (directions[3] + directions[4]) / jnp.linalg.norm(directions[3] + directions[4])
     np.testing.assert_allclose(edges.directions[1, 1], expected, atol=1e-15)
     assert int(edges.known_at[1, 1]) == 4
+
+
+def test_across_line_edges_pair_each_ray_with_the_previous_revolution():
+    """`line_step` adds the mid-ray between ii and ii - line_step (the previous scan line at
+    the same mirror step) where that ray is in view, returned and is not the target; its
+    sigma scale is the rays' gap over one mirror step's, times sqrt(k (k + 1)) for the k-th
+    edge of a run of consecutive ones (checked against a loop)."""
+    n_scans, revolutions = 8, 4
+    n = n_scans * revolutions
+    steps_all = np.arange(n)
+    azimuth = 2 * np.pi * (steps_all % n_scans) / n_scans
+    elevation = 0.05 * (steps_all // n_scans)  # a pan of 0.05 rad a revolution
+    directions = np.stack(
+        [
+            np.cos(azimuth) * np.cos(elevation),
+            np.sin(azimuth) * np.cos(elevation),
+            np.sin(elevation),
+        ],
+        axis=-1,
+    )
+    rng = np.random.default_rng(0)
+    is_target = rng.random(n) < 0.5
+    in_view = rng.random(n) < 0.9
+    returned = rng.random(n) < 0.9
+    origins = rng.normal(size=(n, 3)) * 0.01
+    steps = np.arange(n, dtype=np.int32)
+    active = is_target.copy()
+    edges = obs.edge_rays(
+        jnp.asarray(steps),
+        jnp.asarray(active),
+        jnp.asarray(origins),
+        jnp.asarray(directions),
+        jnp.asarray(is_target),
+        jnp.asarray(in_view),
+        jnp.asarray(returned),
+        line_step=n_scans,
+    )
+    assert edges.present.shape == (n, 3)
+    two = obs.edge_rays(
+        jnp.asarray(steps),
+        jnp.asarray(active),
+        jnp.asarray(origins),
+        jnp.asarray(directions),
+        jnp.asarray(is_target),
+        jnp.asarray(in_view),
+        jnp.asarray(returned),
+    )
+    np.testing.assert_array_equal(edges.present[:, :2], two.present)
+    np.testing.assert_array_equal(edges.sigma_scale[:, :2], 1.0)
+    across = np.zeros(n, bool)
+    for k in range(n_scans, n):
+        j = k - n_scans
+        across[k] = is_target[k] and in_view[j] and returned[j] and not is_target[j]
+    np.testing.assert_array_equal(edges.present[:, 2], across & active)
+    np.testing.assert_array_equal(edges.known_at[:, 2], steps - n_scans)
+    place = np.ones(n)
+    for k in range(1, n):
+        if across[k] and across[k - 1]:
+            place[k] = place[k - 1] + 1
+    gap = np.linalg.norm(directions - directions[np.clip(steps - n_scans, 0, None)], axis=-1)
+    expected = np.maximum(1.0, gap / (2 * np.sin(np.pi / n_scans))) * np.sqrt(place * (place + 1))
+    scale = np.asarray(edges.sigma_scale[:, 2])
+    np.testing.assert_allclose(scale[across], expected[across], rtol=1e-12)
+    mid = directions + directions[np.clip(steps - n_scans, 0, None)]
+    mid /= np.linalg.norm(mid, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(edges.directions[:, 2])[across], mid[across], atol=1e-12)
+    with pytest.raises(ValueError, match="line_step"):
+        obs.edge_rays(
+            jnp.asarray(steps),
+            jnp.asarray(active),
+            jnp.asarray(origins),
+            jnp.asarray(directions),
+            jnp.asarray(is_target),
+            jnp.asarray(in_view),
+            line_step=-1,
+        )

@@ -141,6 +141,28 @@ def test_twist_paths_track_a_moving_cube_without_noise(twist):
     np.testing.assert_allclose(result.final.estimate.T[moving], twist[moving], rtol=0.2)
 
 
+def test_across_line_silhouettes_find_the_position_along_the_scan_lines_edges():
+    """One face seen head-on, noise-free, from 2 cm off (position only): the scan lines run
+    parallel to the cube's top and bottom edges, so only the across-line silhouettes (the
+    previous revolution's ray at the same mirror step) say where the cube is between them.
+    Measured (GOALS.md's position_1face_noise scene without noise), body-frame error at
+    0.4 s: (0.1, -0.4, -0.3) mm with them, (0.1, -0.4, 11.5) mm without (still 7.3 mm at
+    1.8 s)."""
+    data = {
+        "scene": {"faces_visible": 1},
+        "motion": {"kind": "stationary"},
+        "noise": {"model": "none"},
+        "initial_error": {"rotation_deg": 0.0, "position": [0.02 / np.sqrt(3.0)] * 3, "size": 0.0},
+        "observer": {"variant": "recursive"},
+        "gains": {"R": 0.0, "omega": 0.0, "alpha": 0.0, "p": 0.02, "v": 0.0, "a": 0.0, "s": 0.0},
+        "run": {"duration": DURATION},
+    }
+    scenario, gains = config_lib.build(config_lib.config_from_dict(data))
+    assert obs.edge_line_step(scenario.observer) == scenario.scanner.n_scans
+    result = sim.simulate(scenario, gains, save="summary")
+    assert float(result.summary.final_position_error) < 1.5e-3
+
+
 def test_zero_gains_is_pure_prediction():
     scenario = _scenario(rotation=jnp.array([0.1, 0.2, 0.0]), size=0.2)
     result = sim.simulate(scenario, obs.Gains.zeros(), save="summary")
