@@ -261,26 +261,11 @@ def test_across_line_edges_pair_each_ray_with_the_previous_revolution():
     origins = rng.normal(size=(n, 3)) * 0.01
     steps = np.arange(n, dtype=np.int32)
     active = is_target.copy()
-    edges = obs.edge_rays(
-        jnp.asarray(steps),
-        jnp.asarray(active),
-        jnp.asarray(origins),
-        jnp.asarray(directions),
-        jnp.asarray(is_target),
-        jnp.asarray(in_view),
-        jnp.asarray(returned),
-        line_step=n_scans,
-    )
+    arrays = [steps, active, origins, directions, is_target, in_view, returned]
+    arrays = [jnp.asarray(a) for a in arrays]
+    edges = obs.edge_rays(*arrays, line_step=n_scans)
     assert edges.present.shape == (n, 3)
-    two = obs.edge_rays(
-        jnp.asarray(steps),
-        jnp.asarray(active),
-        jnp.asarray(origins),
-        jnp.asarray(directions),
-        jnp.asarray(is_target),
-        jnp.asarray(in_view),
-        jnp.asarray(returned),
-    )
+    two = obs.edge_rays(*arrays)
     np.testing.assert_array_equal(edges.present[:, :2], two.present)
     np.testing.assert_array_equal(edges.sigma_scale[:, :2], 1.0)
     across = np.zeros(n, bool)
@@ -301,12 +286,4 @@ def test_across_line_edges_pair_each_ray_with_the_previous_revolution():
     mid /= np.linalg.norm(mid, axis=-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(edges.directions[:, 2])[across], mid[across], atol=1e-12)
     with pytest.raises(ValueError, match="line_step"):
-        obs.edge_rays(
-            jnp.asarray(steps),
-            jnp.asarray(active),
-            jnp.asarray(origins),
-            jnp.asarray(directions),
-            jnp.asarray(is_target),
-            jnp.asarray(in_view),
-            line_step=-1,
-        )
+        obs.edge_rays(*arrays, line_step=-1)
