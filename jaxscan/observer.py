@@ -384,16 +384,14 @@ def uses_edges(config: ObserverConfig) -> bool:
 
 
 def edge_line_step(config: ObserverConfig) -> int:
-    """`edge_rays`'s `line_step` for a variant that uses edges: `config.n_scans` (one
-    revolution: the previous scan line at the same mirror step) where its options ask for
-    across-line silhouettes (their `across_line_silhouettes`; options None: the variant
-    module's `ACROSS_LINE_SILHOUETTES`), 0 otherwise."""
+    """`edge_rays`'s `line_step` for a variant that uses edges: its module's
+    `edge_line_step(config)` (the recursive variant's: `config.n_scans`, one revolution, the
+    previous scan line at the same mirror step, where its options ask for across-line
+    silhouettes), 0 for variants without one."""
     if not uses_edges(config):
         return 0
-    wanted = getattr(config.options, "across_line_silhouettes", None)
-    if wanted is None:
-        wanted = getattr(_variant_module(config.variant), "ACROSS_LINE_SILHOUETTES", False)
-    return config.n_scans if wanted else 0
+    line_step = getattr(_variant_module(config.variant), "edge_line_step", None)
+    return 0 if line_step is None else int(line_step(config))
 
 
 def update_block(config: ObserverConfig) -> int | None:

@@ -176,10 +176,6 @@ from jaxscan.spd import solve_spd
 USES_EDGES = True
 """`observer.uses_edges`: the simulation passes each update's silhouette mid-rays."""
 
-ACROSS_LINE_SILHOUETTES = True
-"""`observer.edge_line_step` where `ObserverConfig.options` is None: the default options'
-`RecursiveOptions.across_line_silhouettes`."""
-
 
 class RecursiveOptions(robust.RobustOptions):
     """Options of variant "recursive" (see the module docstring): those of
@@ -421,6 +417,12 @@ def _trusted(solution, options: RecursiveOptions):
     theta = _clipped_norm(solution[:3], options.trust_angle)
     rest = _clipped_norm(solution[3:], options.trust_length)
     return jnp.concatenate([theta, rest])
+
+
+def edge_line_step(config: obs.ObserverConfig) -> int:
+    """`observer.edge_line_step`: one revolution (`config.n_scans`) with
+    `RecursiveOptions.across_line_silhouettes`, 0 without."""
+    return config.n_scans if _options_of(config).across_line_silhouettes else 0
 
 
 def block_size(config: obs.ObserverConfig) -> int:
