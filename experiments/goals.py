@@ -261,7 +261,7 @@ COMPARISON_DURATION = 3.0
 # 175 s at 1 s (CI's reproduce --quick 419 -> 360 s).
 QUICK_COMPARISON_DURATION = 1.0
 # Pose and size through the screw for every observer; the EKF (its constant-velocity model),
-# robust (its plane rates, `robust.fit_rates`) and recursive (the same rates from its
+# robust (its plane rates, `window_fit.fit_rates`) and recursive (the same rates from its
 # statistics, at `recursive.TWIST_GAIN`) also estimate the twist. Gauss-Newton's
 # twist parameters were measured unstable with pose and size corrected together (diverged,
 # also on the stationary cube), so its twist path is off here, like the thesis's.

@@ -6,9 +6,9 @@ weights, positions and scatters by power k of their age tau (`FaceMoments`), and
 silhouette rows' information pairs (`EdgeMoments`). What moves them: time (`shift_moments`,
 `decay`), a pose correction (`rigid_transform`, exact) and a twist correction
 (`twist_transform`, first order). What reads them: `face_planes` and `face_rates`, which
-equal `robust.fit_planes` / `robust.fit_rates` of the same points (tests/test_face_sums.py),
-and `face_rates`' marginal information of each face's plane rates. Shapes: n age powers,
-T face slots; lengths in m, ages in s.
+equal `window_fit.fit_planes` / `window_fit.fit_rates` of the same points
+(tests/test_face_sums.py), and `face_rates`' marginal information of each face's plane
+rates. Shapes: n age powers, T face slots; lengths in m, ages in s.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from jaxscan import robust
+from jaxscan import window_fit
 from jaxscan.faces import tangent_basis
 from jaxscan.lie import hat, small_matmul
 from jaxscan.spd import solve_spd, solve_spd_checked
@@ -162,8 +162,8 @@ def _centred(moments: FaceMoments, about_time: Float[Array, " T"], centroid):
 
 def face_planes(
     moments: FaceMoments, face_normals: Float[Array, "T 3"], flat_length: float
-) -> robust.FacePlanes:
-    """`robust.fit_planes` (one unweighted pass) from the sums: each face's plane through
+) -> window_fit.FacePlanes:
+    """`window_fit.fit_planes` (one unweighted pass) from the sums: each face's plane through
     its centroid, the predicted normal tilted in its tangent plane (damped by
     `flat_length`^2). `point_weight` is (0,T): there are no points."""
     dtype = moments.weight.dtype
@@ -188,7 +188,7 @@ def face_planes(
     # sqrt's gradient at 0 is infinite: the double where.
     safe_tilt = jnp.where(squared_tilt > 0, squared_tilt, 1.0)
     tilt = jnp.where(squared_tilt > 0, jnp.arctan(jnp.sqrt(safe_tilt)), 0.0)
-    return robust.FacePlanes(
+    return window_fit.FacePlanes(
         weight=total,
         centroid=centroid,
         normal=normal,
@@ -200,12 +200,12 @@ def face_planes(
 
 def face_rates(
     moments: FaceMoments,
-    planes: robust.FacePlanes,
+    planes: window_fit.FacePlanes,
     face_normals: Float[Array, "T 3"],
     flat_length: float,
     rate_time: float,
-) -> robust.FaceRates:
-    """`robust.fit_rates` from the sums: per face, the plane (n + delta + tau rho) . q' =
+) -> window_fit.FaceRates:
+    """`window_fit.fit_rates` from the sums: per face, the plane (n + delta + tau rho) . q' =
     d0 + tau d1 about the centroid and the points' mean age, the same six unknowns and
     damping."""
     dtype = moments.weight.dtype
@@ -213,7 +213,7 @@ def face_rates(
     mean_time = moments.weight[1] / total
     weight, deviation, scatter = _centred(moments, mean_time, planes.centroid)
     basis = tangent_basis(face_normals)  # (T, 2, 3)
-    # Features (B d, tau B d, -1, -tau), target -n . d (robust.fit_rates).
+    # Features (B d, tau B d, -1, -tau), target -n . d (window_fit.fit_rates).
     tangent_scatter = quadratic(basis, scatter, basis)  # (3,T,2,2)
     tangent_sum = matvec(basis, deviation)  # (3,T,2)
     normal_scatter = matvec(basis, matvec(scatter, face_normals))  # (3,T,2)
@@ -248,7 +248,7 @@ def face_rates(
     )  # (T,6)
     system = system / total[:, None, None]
     rhs = rhs / total[:, None]
-    damping = robust.rate_damping(flat_length, rate_time, dtype)
+    damping = window_fit.rate_damping(flat_length, rate_time, dtype)
     damped = system + jnp.diag(damping)
     solution, positive = solve_spd_checked(damped, rhs)
     # The sums of a face are a Gram matrix of its points' features, positive definite with
@@ -261,7 +261,7 @@ def face_rates(
     offset_rate = solution[:, 5] + jnp.sum(normal_rate * planes.centroid, axis=-1)
     information = _rate_information(damped, total, basis, planes.centroid)
     information = jnp.where(measured[:, None, None], information, 0.0)
-    return robust.FaceRates(
+    return window_fit.FaceRates(
         normal_rate=jnp.where(measured[:, None], normal_rate, 0.0),
         offset_rate=jnp.where(measured, offset_rate, 0.0),
         time_variance=jnp.where(measured, time_variance, 0.0),

@@ -10,8 +10,9 @@ pose):
 
 - **range residuals** (measured - predicted) / sigma for every window ray the estimate hits,
   each predicted against the corrected estimate propagated back to the ray's own step with
-  its own (corrected) twist, as in `jaxscan.robust`: the rays of different times are what
-  make the twist observable, so the window is a sliding-window fit of pose, size and twist;
+  its own (corrected) twist, as in `jaxscan.robust` (`window_fit.window_poses`): the rays of
+  different times are what make the twist observable, so the window is a sliding-window fit
+  of pose, size and twist;
   the measured ranges are bias-compensated when `ObserverConfig.bias_model` is set, and sigma
   is that model's sigma(r, theta) at the
   predicted incidence (floored at `range_sigma_floor`), else `range_sigma`;
@@ -53,7 +54,7 @@ from jaxscan.faces import Faces, chord, mesh_faces
 from jaxscan.kinematics import RigidState
 from jaxscan.lie import so3_exp
 from jaxscan.raycast import raycast
-from jaxscan.robust import window_poses
+from jaxscan.window_fit import window_poses
 
 DEFAULT_WINDOW = 512
 """Measured on the default scene, 3 faces, Hokuyo noise without the walk, from 20 deg, 2 cm,

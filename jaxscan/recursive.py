@@ -61,7 +61,7 @@ once, so an update costs O(new rays):
 - **Settling.** A face is assigned once, by the estimate of the ray's arrival; the robust
   variant re-assigns its whole window every update. Points assigned while the estimate was
   far off would stay for `time_constant`, so the sums also forget at (1 - fit) /
-  `settle_time` (`robust.fit_gate` of the update's full correction). Measured without
+  `settle_time` (`window_fit.fit_gate` of the update's full correction). Measured without
   noise, fast pan, 1 s from 20 deg / +30 %, gains R = s = 0.02: no extra forgetting 47 deg
   (7.1 deg without silhouettes); settle_time 0.02 / 0.05 / 0.2 s: 0.029 / 0.023 / 45 deg
   (0.002 / 0.014 / 0.32 deg without silhouettes). Default 0.05 s.
@@ -88,13 +88,15 @@ once, so an update costs O(new rays):
   with the age^3 sums). Without this transform the plane rates would report a twist error
   already corrected until it is forgotten, and the twist paths would overshoot. A wrench
   correction's effect on past points (order tau^2) is neglected likewise.
-- **The same least squares as robust**, from the sums: plane normals and offsets
-  (`face_sums.face_planes`, `robust.pose_rows`), silhouettes, damping (`robust.solve_pose`), plane
-  rates (`face_sums.face_rates`, `robust.plane_rate_rows`, `robust.solve_twist`), the twist gate,
-  gains and size floor (`robust.correct`), with the same gains R, omega, alpha, p, v, a, s.
+- **The same least squares as robust** (`jaxscan.window_fit`), from the sums: plane normals
+  and offsets (`face_sums.face_planes`, `window_fit.pose_rows`), silhouettes, damping
+  (`window_fit.solve_pose`), plane rates (`face_sums.face_rates`,
+  `window_fit.plane_rate_rows`, `window_fit.solve_twist`), the twist gate, gains and size
+  floor (`window_fit.correct`), with the same gains R, omega, alpha, p, v, a, s.
   One difference: each face's plane rates are weighted by their information with the
-  plane's tilt and offset marginalised out (`robust.FaceRates.information`), where robust weighs
-  each face by its weight, time variance and spread as if those were uncorrelated. Within
+  plane's tilt and offset marginalised out (`window_fit.FaceRates.information`), where
+  robust weighs each face by its weight, time variance and spread as if those were
+  uncorrelated. Within
   one pan sweep a point's age goes with its place on the face, so a tilt reads as an offset
   rate and the uncorrelated weights overstate the rates (tests: about 60 times for a face
   seen in one sweep). Measured (default scene, twist paths at 0.002, 8 keys): from the exact
@@ -103,7 +105,7 @@ once, so an update costs O(new rays):
 - **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
   ones after each but its last active ray (known by the next one's step), and the one after
   the previous block's last ray (carried as pending), in {B} at their rays' steps
-  (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by `robust.silhouette_chords`,
+  (`UpdateInputs.edges`, `observer.edge_rays`): Jacobian by `window_fit.silhouette_chords`,
   weight gated by a Cauchy weight of 3 edge sigmas on arrival. By default a row measures
   the mid-ray's signed distance from the estimate's outline (`faces.silhouette_distance`,
   differentiated through the outline feature nearest the ray only), where robust measures
@@ -154,7 +156,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxscan import _options, robust
+from jaxscan import _options, window_fit
 from jaxscan import observer as obs
 from jaxscan.face_sums import (
     FACE_AGE_POWERS,
@@ -177,17 +179,18 @@ USES_EDGES = True
 """`observer.uses_edges`: the simulation passes each update's silhouette mid-rays."""
 
 
-class RecursiveOptions(robust.RobustOptions):
+class RecursiveOptions(window_fit.FitOptions):
     """Options of variant "recursive" (see the module docstring): those of
-    `robust.RobustOptions` with the same meaning (weights are forgetting-weighted point
-    counts; `outlier_scale` is not used: points are gated on arrival instead), and:
+    `window_fit.FitOptions` (robust's options) with the same meaning (weights are
+    forgetting-weighted point counts; `outlier_scale` is not used: points are gated on
+    arrival instead), and:
 
     Arguments:
         time_constant: s, in (0, inf]; the statistics forget as exp(-age / time_constant)
             (inf: plain sums, nothing forgotten) once the estimate fits them. A number (one
             compiled program per value, as every other option) or a scalar array (traced:
             what `jaxscan tune` tunes and differentiates; not range-checked here).
-        settle_time: s, in (0, inf]; while it does not (the misfit gate `robust.fit_gate`
+        settle_time: s, in (0, inf]; while it does not (the misfit gate `window_fit.fit_gate`
             of the full corrections averaged over `mismatch_time`, below 1), they also forget
             at rate (1 - gate) / settle_time: points assigned to faces by an estimate far off
             are dropped quickly.
@@ -344,7 +347,7 @@ def default_gains() -> obs.Gains:
 
 def options_from_dict(values: dict) -> RecursiveOptions:
     """RecursiveOptions from an `[observer_options]` table (unknown keys are errors)."""
-    allowed = robust.OPTION_TYPES | {"time_constant": float, "settle_time": float}
+    allowed = window_fit.OPTION_TYPES | {"time_constant": float, "settle_time": float}
     allowed |= {"gate_distance": float, "silhouette_rates": bool, "mismatch_time": float}
     allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
     allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
@@ -435,7 +438,7 @@ class RecursiveState(eqx.Module):
 
     Attributes:
         step: the update step the ages refer to (int32; -1 before the first update).
-        mismatch: 1 - `robust.fit_gate` of the latest updates' correction, averaged over
+        mismatch: 1 - `window_fit.fit_gate` of the latest updates' correction, averaged over
             `mismatch_time` (1 at first).
         correction: (7,) that average of the full corrections (theta, dp, ds).
         run_length: update rays in a row (consecutive steps) before the latest one (int32).
@@ -504,7 +507,7 @@ def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, fa
     """The block's rays ii (K,) in {B} of X[ii], each at its own step (the estimate
     propagated from `at_step` with its motion): body-frame points (K,3), whether each
     counts (K,), and its face (K,)."""
-    poses = robust.window_poses(at_step.estimate, at_step.step, inputs.step, config.dt)
+    poses = window_fit.window_poses(at_step.estimate, at_step.step, inputs.step, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     origins = matvec(transposed, inputs.origins[:, 0] - poses[:, :3, 3])
     directions = matvec(transposed, inputs.directions[:, 0])
@@ -571,13 +574,13 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     sigma_scale = jnp.concatenate(
         [edges.sigma_scale[:, c] for c in range(columns)] + [jnp.ones(1, edges.sigma_scale.dtype)]
     )
-    poses = robust.window_poses(at_step.estimate, at_step.step, steps, config.dt)
+    poses = window_fit.window_poses(at_step.estimate, at_step.step, steps, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     body_origins = matvec(transposed, origins - poses[:, :3, 3])
     body_directions = matvec(transposed, directions)
     # The exact derivative of the run (the weight is computed once, on arrival): with the
     # weight's gradient stopped, d/ds and d/dp of a run were 15-23 % off central differences.
-    jacobian, error, weight = robust.silhouette_chords(
+    jacobian, error, weight = window_fit.silhouette_chords(
         body_origins,
         body_directions,
         present,
@@ -684,12 +687,12 @@ def update(
     planes = face_planes(face_moments, faces.normal, options.flat_length)
     used = planes.weight >= options.min_face_points
     weight = jnp.where(used, planes.weight, 0.0)
-    system, rhs = robust.pose_rows(at_step, planes, faces, weight, config, options)
-    active = robust.active_unknowns(gains, dtype)
+    system, rhs = window_fit.pose_rows(at_step, planes, faces, weight, config, options)
+    active = window_fit.active_unknowns(gains, dtype)
     if use_edges:
         system = system + edge_moments.information[0] * active[:, None] * active[None, :]
         rhs = rhs + edge_moments.vector[0] * active
-    solution = robust.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
+    solution = window_fit.solve_pose(system, rhs, active, planes, weight, options, solve_spd)
     solution = _trusted(solution, options)
     if twist_paths:
         rates = face_rates(
@@ -699,10 +702,10 @@ def update(
             options.flat_length,
             options.rate_time,
         )
-        twist_system, twist_rhs = robust.plane_rate_rows(rates, planes, faces, weight, options)
+        twist_system, twist_rhs = window_fit.plane_rate_rows(rates, planes, faces, weight, options)
     if twist_paths and use_edges and options.silhouette_rates:
-        # Silhouettes inform v only (robust._twist_error): rows tau J_p about their mean age,
-        # residuals after this update's correction.
+        # Silhouettes inform v only (window_fit.twist_error): rows tau J_p about their mean
+        # age, residuals after this update's correction.
         total = jnp.maximum(edge_moments.weight[0], 1e-12)
         mean_age = edge_moments.weight[1] / total
         information = edge_moments.information * active[:, None] * active[None, :]
@@ -714,12 +717,12 @@ def update(
         twist_system = twist_system.at[3:, 3:].add(centred[3:6, 3:6])
         twist_rhs = twist_rhs.at[3:].add(rate_rhs[3:6])
     if twist_paths:
-        twist_error = robust.solve_twist(
+        twist_error = window_fit.solve_twist(
             twist_system, twist_rhs, planes, weight, options, solve_spd
         )
     else:
         twist_error = jnp.zeros((6,), dtype)
-    new_state, applied, twist_step = robust.correct(
+    new_state, applied, twist_step = window_fit.correct(
         at_step, at_step.step, solution, twist_error, config, options, solve_gains
     )
 
@@ -747,7 +750,7 @@ def update(
     last = jnp.maximum(count - 1, 0)
     variant_state = RecursiveState(
         step=jnp.asarray(now, jnp.int32),
-        mismatch=1.0 - robust.fit_gate(correction, options),
+        mismatch=1.0 - window_fit.fit_gate(correction, options),
         correction=correction,
         run_length=run_length[last],
         faces=face_moments,

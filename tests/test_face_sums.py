@@ -1,12 +1,13 @@
 """Per-face sums (`jaxscan.face_sums`) against the points they sum: transforms, and the
-plane and plane-rate fits against robust's fits of the same points."""
+plane and plane-rate fits against the window fit's (`window_fit`, robust's) of the same
+points."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxscan import face_sums, recursive, robust
+from jaxscan import face_sums, recursive, window_fit
 from jaxscan.faces import mesh_faces, tangent_basis
 from jaxscan.lie import so3_exp
 from jaxscan.mesh import cube
@@ -79,11 +80,11 @@ def test_planes_and_rates_from_the_statistics_equal_robusts_fits():
     points, ages, membership, faces = _points(2, count=300)
     moments = _moments(points, ages, membership)
     planes = face_sums.face_planes(moments, faces.normal, 0.003)
-    reference = robust.fit_planes(points, membership, faces.normal, 0.003, 0.0)
+    reference = window_fit.fit_planes(points, membership, faces.normal, 0.003, 0.0)
     for name in ("weight", "centroid", "normal", "spread"):
         np.testing.assert_allclose(getattr(planes, name), getattr(reference, name), atol=1e-12)
     rates = face_sums.face_rates(moments, planes, faces.normal, 0.003, 0.1)
-    expected = robust.fit_rates(points, ages, reference, faces.normal, 0.003, 0.1)
+    expected = window_fit.fit_rates(points, ages, reference, faces.normal, 0.003, 0.1)
     for name in ("normal_rate", "offset_rate", "time_variance"):
         np.testing.assert_allclose(getattr(rates, name), getattr(expected, name), atol=1e-12)
 
@@ -91,7 +92,7 @@ def test_planes_and_rates_from_the_statistics_equal_robusts_fits():
 def _rate_information_reference(points, ages, membership, planes, faces, flat_length, rate_time):
     """Per face, in float64 NumPy: the information of (normal rate in the tangent basis,
     offset rate from the origin) as the inverse of the rate block of the rate fit's
-    covariance (robust.fit_rates's features and damping), times the face's weight."""
+    covariance (window_fit.fit_rates's features and damping), times the face's weight."""
     basis = np.asarray(tangent_basis(faces.normal))
     points, ages, membership = (np.asarray(a, np.float64) for a in (points, ages, membership))
     damping = np.diag([flat_length**2] * 2 + [flat_length**2 * rate_time**2] * 2)
@@ -172,14 +173,14 @@ def test_rate_rows_from_isotropic_information_equal_the_diagonal_rows():
     )
     options = recursive.RecursiveOptions()
     weight = planes.weight.at[3].set(0.0)  # a face left out
-    diagonal = robust.plane_rate_rows(
+    diagonal = window_fit.plane_rate_rows(
         eqx.tree_at(lambda r: r.information, rates, None, is_leaf=lambda x: x is None),
         planes,
         faces,
         weight,
         options,
     )
-    full = robust.plane_rate_rows(
+    full = window_fit.plane_rate_rows(
         eqx.tree_at(lambda r: r.information, rates, isotropic), planes, faces, weight, options
     )
     for a, b in zip(full, diagonal, strict=True):

@@ -82,38 +82,6 @@ def _simulate(scenario, gains=None, options=None, max_updates=MAX_UPDATES):
     return result
 
 
-def _noisy_plane(key, count, sigma):
-    """`count` points on the plane z = 0.05 over a 40 mm square, range noise along z."""
-    k1, k2 = jax.random.split(key)
-    xy = jax.random.uniform(k1, (count, 2), minval=-0.02, maxval=0.02)
-    z = 0.05 + sigma * jax.random.normal(k2, (count,))
-    return jnp.concatenate([xy, z[:, None]], axis=1)
-
-
-def test_fitted_normal_is_exact_without_noise_and_improves_with_points():
-    tilted = jnp.array([[0.1, -0.05, 1.0]]) / jnp.linalg.norm(jnp.array([0.1, -0.05, 1.0]))
-    true = jnp.array([0.0, 0.0, 1.0])
-    # Without noise: exact, even linearised about a normal 6 degrees off.
-    points = _noisy_plane(jax.random.key(0), 200, 0.0)
-    planes = robust.fit_planes(points, jnp.ones((200, 1)), tilted, flat_length=1e-9)
-    cosine = float(planes.normal[0] @ true)
-    assert 1 - cosine < 1e-4  # one linearised step: second order in the 6 degree offset
-    planes = robust.fit_planes(points, jnp.ones((200, 1)), true[None], flat_length=1e-9)
-    np.testing.assert_allclose(planes.normal[0], true, atol=1e-12)
-    # With 2 mm noise: the mean angular error shrinks with the neighbourhood's size.
-    errors = []
-    for count in (10, 40, 160, 640):
-        angles = []
-        for trial in range(20):
-            points = _noisy_plane(jax.random.key(100 * count + trial), count, 0.002)
-            planes = robust.fit_planes(points, jnp.ones((count, 1)), true[None], 1e-6)
-            angles.append(float(jnp.arccos(jnp.clip(planes.normal[0] @ true, -1, 1))))
-        errors.append(np.mean(angles))
-    assert all(later < earlier for earlier, later in zip(errors, errors[1:], strict=False))
-    # Least squares: the error falls like 1/sqrt(points) (x4 points -> about /2).
-    assert errors[-1] < errors[0] / 5
-
-
 def test_exact_initial_estimate_stays_exact_without_noise():
     scenario = _scenario()
     result = _simulate(scenario)
@@ -216,31 +184,6 @@ def test_an_estimate_that_sees_nothing_stays_finite():
     result = _simulate(scenario, gains)
     assert bool(jnp.all(jnp.isfinite(result.history.pose)))
     assert bool(jnp.all(jnp.isfinite(result.history.size)))
-
-
-def test_plane_rates_are_exact_for_a_plane_moving_linearly():
-    # Points of the plane n(t) . q = d(t) with n(t) = n + t n_dot (n_dot perpendicular to n)
-    # and d(t) = d + t d_dot, sampled over a 1 s window: fit_rates recovers n_dot and d_dot.
-    key1, key2 = jax.random.split(jax.random.key(3))
-    count = 400
-    times = -jax.random.uniform(key1, (count,), maxval=1.0)
-    xy = jax.random.uniform(key2, (count, 2), minval=-0.03, maxval=0.03)
-    normal = jnp.array([0.0, 0.0, 1.0])
-    normal_rate = jnp.array([0.002, -0.001, 0.0])
-    offset, offset_rate = 0.05, 0.0004
-    # z from (n + t n_dot) . (x, y, z) = d + t d_dot; first order in t n_dot.
-    z = offset + times * offset_rate - times * (xy @ normal_rate[:2])
-    points = jnp.concatenate([xy, z[:, None]], axis=1)
-    membership = jnp.ones((count, 1))
-    planes = robust.fit_planes(points, membership, normal[None], flat_length=1e-9)
-    rates = robust.fit_rates(points, times, planes, normal[None], 1e-9, rate_time=1e-6)
-    # z is first order in the rate: the fitted plane's normal rate matches to its square.
-    np.testing.assert_allclose(rates.normal_rate[0], normal_rate, atol=1e-8)
-    np.testing.assert_allclose(rates.offset_rate[0], offset_rate, atol=1e-8)
-    # The same points stamped within 0.1 ms (a rate 1e4 times larger), with rate_time = 1 s:
-    # damped to a tiny fraction of what the data say.
-    rates = robust.fit_rates(points, 1e-4 * times, planes, normal[None], 1e-3, rate_time=1.0)
-    assert float(jnp.max(jnp.abs(rates.normal_rate))) < 1e-3 * 1e4 * 0.002
 
 
 @pytest.mark.parametrize(
