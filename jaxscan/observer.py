@@ -531,24 +531,32 @@ def gather_inputs(
     )
 
 
-def across_line_run_position(
+def edge_flags(
     is_target: Bool[Array, " n"],
     in_view: Bool[Array, " n"],
     returned: Bool[Array, " n"] | None,
-    line_step: int,
-) -> Int[Array, " n"]:
-    """Per step k (n,): its 1-based place in the run of consecutive steps that each have an
-    across-line edge (k on the target, k - line_step in view, returned and not the target:
-    `edge_rays`), 1 where k has none. Reads steps up to k only (`jax.lax.cummax`)."""
+    offset: int,
+) -> Bool[Array, " n"]:
+    """Per step k (n,): whether the scan crosses the target's silhouette between k and
+    k + `offset`: k is on the target and k + offset is a step (in [0, n)) in view, returned
+    a range (`returned`; None: every step counts as returned) and is not the target."""
     n = is_target.shape[0]
     steps = jnp.arange(n)
-    before = jnp.clip(steps - line_step, 0, n - 1)
-    across = is_target & (steps >= line_step) & in_view[before] & ~is_target[before]
+    neighbour = steps + offset
+    safe = jnp.clip(neighbour, 0, n - 1)
+    flags = is_target & (neighbour >= 0) & (neighbour < n) & in_view[safe] & ~is_target[safe]
     if returned is not None:
-        across = across & returned[before]
-    previous = jnp.concatenate([jnp.zeros(1, bool), across[:-1]])
-    last_start = jax.lax.cummax(jnp.where(across & ~previous, steps, -1))
-    return jnp.where(across, steps - last_start + 1, 1).astype(jnp.int32)
+        flags = flags & returned[safe]
+    return flags
+
+
+def edge_run_place(flags: Bool[Array, " n"]) -> Int[Array, " n"]:
+    """Per step k (n,): its 1-based place in the run of consecutive flagged steps that ends
+    at k, 1 where k is not flagged. Reads steps up to k only (`jax.lax.cummax`)."""
+    steps = jnp.arange(flags.shape[0])
+    previous = jnp.concatenate([jnp.zeros(1, bool), flags[:-1]])
+    last_start = jax.lax.cummax(jnp.where(flags & ~previous, steps, -1))
+    return jnp.where(flags, steps - last_start + 1, 1).astype(jnp.int32)
 
 
 def edge_rays(
@@ -561,11 +569,11 @@ def edge_rays(
     returned: Bool[Array, " n"] | None = None,
     line_step: int = 0,
 ) -> EdgeRays:
-    """The *edge rays* of each update ray ii (axis K): the mid-rays between ii and its
-    neighbours ii-1 and ii+1 where that neighbour is in view, returned a range (`returned`,
-    (n,): a finite measurement; None: every step counts as returned) and is not the target
-    (the scan line crosses the target's silhouette between them). The edge after ii becomes
-    known at step ii+1 (`EdgeRays.known_at`).
+    """The *edge rays* of each update ray ii (axis K; update rays are on the target): the
+    mid-rays between ii and its neighbours ii-1 and ii+1 where that neighbour is in view,
+    returned a range (`returned`, (n,): a finite measurement; None: every step counts as
+    returned) and is not the target (the scan line crosses the target's silhouette between
+    them, `edge_flags`). The edge after ii becomes known at step ii+1 (`EdgeRays.known_at`).
 
     `line_step` > 0 (the scanner's n_scans) adds a third, *across-line* edge: the mid-ray
     between ii and ii - line_step, the same mirror step one revolution earlier, on the
@@ -581,36 +589,34 @@ def edge_rays(
     one face seen, the side faces grazing, noise-free: size -5.6 %, 4.1 mm with them,
     -0.002 %, 0.07 mm without (the cost: no silhouettes against a background out of
     range)."""
-    n = origins.shape[0]
-    index = jnp.clip(update_steps, 0, n - 1)
-
-    def edge(offset):
-        neighbour = update_steps + offset
-        exists = (neighbour >= 0) & (neighbour < n)
-        safe = jnp.clip(neighbour, 0, n - 1)
-        present = active & exists & in_view[safe] & ~is_target[safe]
-        if returned is not None:
-            present = present & returned[safe]
-        mid_direction = directions[index] + directions[safe]
-        mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
-        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
-
     if not (isinstance(line_step, int) and line_step >= 0):
         raise ValueError(f"edge_rays: line_step = {line_step!r}: must be an int >= 0")
-    found = [edge(-1), edge(1)] + ([edge(-line_step)] if line_step > 0 else [])
+    n = origins.shape[0]
+    index = jnp.clip(update_steps, 0, n - 1)
+    offsets = [-1, 1] + ([-line_step] if line_step > 0 else [])
+    flags = [edge_flags(is_target, in_view, returned, offset) for offset in offsets]
+
+    def edge(offset, flag):
+        neighbour = update_steps + offset
+        safe = jnp.clip(neighbour, 0, n - 1)
+        present = active & (update_steps >= 0) & (update_steps < n) & flag[index]
+        mid_direction = directions[index] + directions[safe]
+        mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
+        origin = 0.5 * (origins[index] + origins[safe])
+        return present, origin, mid_direction, neighbour, directions[safe]
+
+    found = [edge(offset, flag) for offset, flag in zip(offsets, flags, strict=True)]
     scales = [jnp.ones(update_steps.shape, directions.dtype)] * 2
     if line_step > 0:
         # Chord |d_ii - d_prev| over the mirror step's chord 2 sin(pi / n_scans): the gap's
         # angle over one step's (data, not differentiated).
-        previous = directions[jnp.clip(update_steps - line_step, 0, n - 1)]
-        chord = jnp.linalg.norm(directions[index] - previous, axis=-1)
+        chord = jnp.linalg.norm(directions[index] - found[2][4], axis=-1)
         step_chord = 2.0 * math.sin(math.pi / line_step)
         # Along a scan line, the rays next to an outline nearly parallel to the lines share
         # one crossing (the line's offset from the outline), so their errors are one error:
         # the k-th edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's weights
         # summing to at most 1 whatever its length, from the steps so far.
-        place = across_line_run_position(is_target, in_view, returned, line_step)[index]
-        place = place.astype(directions.dtype)
+        place = edge_run_place(flags[2])[index].astype(directions.dtype)
         scale = jnp.maximum(1.0, chord / step_chord) * jnp.sqrt(place * (place + 1.0))
         scales.append(jax.lax.stop_gradient(scale))
     return EdgeRays(
