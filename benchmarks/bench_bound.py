@@ -21,9 +21,16 @@ the observer's code):
   size error sqrt(var ds) / s.
 
 Rays the noise model drops (incidence above 75 deg beyond 0.8 m, `noise.valid`) are left out.
+
+The covariance model is checked against the simulator's own noise (`jaxscan.measure.measure`,
+`--draws` noise keys at 5 s, the model's mean subtracted as "bias known"): the linear
+estimator that weighs with the exact covariance (generalised least squares at the truth, an
+oracle: the true faces and Jacobians) should reach the bound, and the one that weighs each ray
+alone by 1 / (sigma^2 + k a^2), k its steps into the target (the recursive observer's walk
+weighting, `RecursiveOptions.walk_step`), shows what ignoring the walk's correlation costs.
 Writes benchmarks/results/bound.json and bound.md.
 
-    python benchmarks/bench_bound.py [--durations 1 2 5]
+    python benchmarks/bench_bound.py [--durations 1 2 5] [--draws 32]
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+from jaxscan import measure as measure_lib  # noqa: E402
 from jaxscan import noise as noise_lib  # noqa: E402
 from jaxscan import scenario as scenario_lib  # noqa: E402
 from jaxscan import simulate as sim  # noqa: E402
@@ -87,9 +95,8 @@ def target_rows(duration: float):
 def fisher(steps, rows, sigma, walk_step, n_scans) -> np.ndarray:
     """Sum over the walk's segments (runs of consecutive target steps within one scan line)
     of J^T C^-1 J."""
-    breaks = np.flatnonzero((np.diff(steps) != 1) | (np.diff(steps // n_scans) != 0)) + 1
     information = np.zeros((4, 4))
-    for segment in np.split(np.arange(len(steps)), breaks):
+    for segment in _segments(steps, n_scans):
         jacobian = rows[segment]
         k = np.arange(len(segment))
         covariance = np.diag(sigma[segment] ** 2)
@@ -97,6 +104,51 @@ def fisher(steps, rows, sigma, walk_step, n_scans) -> np.ndarray:
             covariance = covariance + walk_step**2 * (np.minimum.outer(k, k) + 1.0)
         information += jacobian.T @ np.linalg.solve(covariance, jacobian)
     return information
+
+
+def _segments(steps, n_scans) -> list[np.ndarray]:
+    breaks = np.flatnonzero((np.diff(steps) != 1) | (np.diff(steps // n_scans) != 0)) + 1
+    return np.split(np.arange(len(steps)), breaks)
+
+
+def draws(count: int, duration: float = 5.0) -> dict:
+    """rms errors of the two oracle linear estimators over `count` noise keys (module
+    docstring): "exact" (whitened by each segment's covariance) and "per ray" (diagonal
+    weights 1 / (sigma^2 + k a^2))."""
+    steps, rows, sigma, walk_step, size, n_scans = target_rows(duration)
+    scenario = sim.default_scenario(duration=duration, variant="recursive", key=0)
+    truth = scenario_lib.ground_truth(scenario)
+    ranges = np.asarray(truth.ranges)[steps]
+    mean = np.asarray(noise_lib.mean(scenario.noise, ranges, np.asarray(truth.incidence)[steps]))
+    segments = _segments(steps, n_scans)
+    whiten = {"exact": [], "per_ray": []}
+    for segment in segments:
+        k = np.arange(len(segment))
+        covariance = np.diag(sigma[segment] ** 2) + walk_step**2 * (np.minimum.outer(k, k) + 1)
+        whiten["exact"].append(np.linalg.inv(np.linalg.cholesky(covariance)))
+        whiten["per_ray"].append(np.diag(1 / np.sqrt(sigma[segment] ** 2 + k * walk_step**2)))
+    measure = jax.jit(lambda truth, key: measure_lib.measure(scenario, truth, key))
+    errors = {name: [] for name in whiten}
+    for draw in range(count):
+        measured = np.asarray(measure(truth, jax.random.key(1000 + draw)))[steps]
+        residual = np.where(np.isfinite(measured), measured - mean - ranges, 0.0)
+        for name, maps in whiten.items():
+            normal, right = np.zeros((4, 4)), np.zeros(4)
+            for segment, whitening in zip(segments, maps, strict=True):
+                jacobian, value = whitening @ rows[segment], whitening @ residual[segment]
+                normal += jacobian.T @ jacobian
+                right += jacobian.T @ value
+            solution = np.linalg.solve(normal, right)
+            errors[name].append((math.degrees(np.linalg.norm(solution[:3])), solution[3] / size))
+    out = {"duration_s": duration, "draws": count}
+    for name, values in errors.items():
+        values = np.asarray(values)
+        out[name] = {
+            "orientation_rms_deg": float(np.sqrt(np.mean(values[:, 0] ** 2))),
+            "size_rms_pct": float(100 * np.sqrt(np.mean(values[:, 1] ** 2))),
+            "orientation_above_0_3_deg": float(np.mean(values[:, 0] > 0.3)),
+        }
+    return out
 
 
 def bound(duration: float) -> dict:
@@ -115,10 +167,12 @@ def bound(duration: float) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--durations", type=float, nargs="+", default=[1.0, 2.0, 5.0])
+    parser.add_argument("--draws", type=int, default=32, help="noise keys of the check at 5 s")
     parser.add_argument("--results", default=str(HERE / "results"))
     args = parser.parse_args(argv)
     start = time.time()
     results = [bound(d) for d in args.durations]
+    check = draws(args.draws) if args.draws > 0 else None
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
     ).stdout.strip()
@@ -128,6 +182,7 @@ def main(argv=None) -> None:
         "machine": f"{platform.machine()}, float64 NumPy",
         "issue_bound_5s_no_walk": ISSUE_BOUND_5S,
         "bounds": results,
+        "check_against_the_simulators_noise": check,
         "wall_s": round(time.time() - start, 1),
     }
     folder = Path(args.results)
@@ -160,6 +215,22 @@ def main(argv=None) -> None:
         f"{ISSUE_BOUND_5S['size_pct']} %.",
         "",
     ]
+    if check is not None:
+        lines += [
+            f"Check against the simulator's noise (`jaxscan.measure`, walk on, "
+            f"{check['draws']} noise keys, {check['duration_s']:g} s; oracle linear estimators "
+            "at the truth, module docstring):",
+            "",
+            "| weights | orient. rms (deg) | size rms (%) | draws above 0.3 deg |",
+            "|---|---|---|---|",
+        ]
+        for name, text in (("exact", "the segments' covariance"), ("per_ray", "per ray")):
+            row = check[name]
+            lines.append(
+                f"| {text} | {row['orientation_rms_deg']:.3f} | {row['size_rms_pct']:.3f} | "
+                f"{row['orientation_above_0_3_deg']:.2f} |"
+            )
+        lines.append("")
     (folder / "bound.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
