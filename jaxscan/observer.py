@@ -536,15 +536,18 @@ def edge_flags(
     in_view: Bool[Array, " n"],
     returned: Bool[Array, " n"] | None,
     offset: int,
-) -> Bool[Array, " n"]:
-    """Per step k (n,): whether the scan crosses the target's silhouette between k and
-    k + `offset`: k is on the target and k + offset is a step (in [0, n)) in view, returned
-    a range (`returned`; None: every step counts as returned) and is not the target."""
+    steps: Int[Array, " K"] | None = None,
+) -> Bool[Array, " K"]:
+    """Per step k of `steps` (K,; None: every step, K = n): whether the scan crosses the
+    target's silhouette between k and k + `offset`: k is a step (in [0, n)) on the target and
+    k + offset a step in view, returned a range (`returned`; None: every step counts as
+    returned) and not the target."""
     n = is_target.shape[0]
-    steps = jnp.arange(n)
+    steps = jnp.arange(n) if steps is None else steps
     neighbour = steps + offset
     safe = jnp.clip(neighbour, 0, n - 1)
-    flags = is_target & (neighbour >= 0) & (neighbour < n) & in_view[safe] & ~is_target[safe]
+    exists = (steps >= 0) & (steps < n) & (neighbour >= 0) & (neighbour < n)
+    flags = exists & is_target[jnp.clip(steps, 0, n - 1)] & in_view[safe] & ~is_target[safe]
     if returned is not None:
         flags = flags & returned[safe]
     return flags
@@ -593,30 +596,30 @@ def edge_rays(
         raise ValueError(f"edge_rays: line_step = {line_step!r}: must be an int >= 0")
     n = origins.shape[0]
     index = jnp.clip(update_steps, 0, n - 1)
-    offsets = [-1, 1] + ([-line_step] if line_step > 0 else [])
-    flags = [edge_flags(is_target, in_view, returned, offset) for offset in offsets]
 
-    def edge(offset, flag):
+    def edge(offset):
         neighbour = update_steps + offset
         safe = jnp.clip(neighbour, 0, n - 1)
-        present = active & (update_steps >= 0) & (update_steps < n) & flag[index]
+        present = active & edge_flags(is_target, in_view, returned, offset, update_steps)
         mid_direction = directions[index] + directions[safe]
         mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
-        origin = 0.5 * (origins[index] + origins[safe])
-        return present, origin, mid_direction, neighbour, directions[safe]
+        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
 
-    found = [edge(offset, flag) for offset, flag in zip(offsets, flags, strict=True)]
+    found = [edge(-1), edge(1)] + ([edge(-line_step)] if line_step > 0 else [])
     scales = [jnp.ones(update_steps.shape, directions.dtype)] * 2
     if line_step > 0:
         # Chord |d_ii - d_prev| over the mirror step's chord 2 sin(pi / n_scans): the gap's
         # angle over one step's (data, not differentiated).
-        chord = jnp.linalg.norm(directions[index] - found[2][4], axis=-1)
+        previous = directions[jnp.clip(update_steps - line_step, 0, n - 1)]
+        chord = jnp.linalg.norm(directions[index] - previous, axis=-1)
         step_chord = 2.0 * math.sin(math.pi / line_step)
         # Along a scan line, the rays next to an outline nearly parallel to the lines share
         # one crossing (the line's offset from the outline), so their errors are one error:
         # the k-th edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's weights
         # summing to at most 1 whatever its length, from the steps so far.
-        place = edge_run_place(flags[2])[index].astype(directions.dtype)
+        # The run needs every step's flag (all n), the presence only the update rays'.
+        across = edge_flags(is_target, in_view, returned, -line_step)
+        place = edge_run_place(across)[index].astype(directions.dtype)
         scale = jnp.maximum(1.0, chord / step_chord) * jnp.sqrt(place * (place + 1.0))
         scales.append(jax.lax.stop_gradient(scale))
     return EdgeRays(
