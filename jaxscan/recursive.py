@@ -102,6 +102,34 @@ once, so an update costs O(new rays):
   seen in one sweep). Measured (default scene, twist paths at 0.002, 8 keys): from the exact
   estimate without the walk the largest error after 2 s fell from 46.8 to 4.3 deg; with the
   walk from 20 deg, final median 1.25 -> 1.05 deg; issue 9's moving cases unchanged.
+- **Range rows whitened along the scan lines** (`RecursiveOptions.whitened_range_rows`,
+  off by default: it helps where the data have the walk and costs where they do not, below;
+  `jaxscan.line_rows`). The surface walk makes the rays of one scan line one
+  correlated measurement, across the cube's edges too, and the plane fits above weigh each
+  ray alone (1 / (sigma^2 + k a^2), `walk_step`); `benchmarks/bench_bound.py` measured that
+  weighting at 0.289 deg / 0.293 % rms on the default scene (5 s, oracle at the truth)
+  against 0.180 / 0.181 with each line's covariance. So, once the estimate has settled,
+  the pose and size rows are each ray's range residual, linear in the correction through
+  a 13-vector that every face shares, whitened by a Kalman filter of the walk level along
+  its line; their 13 x 13 sum moves exactly with each correction, like the face sums. Each
+  ray enters it with weight `settled` (the walk weighting's factor below), and the plane
+  rows above stand in with weight 1 - settled (while the estimate is far off: rays then
+  are assigned to the wrong faces near the edges and linearised far from the truth); a ray
+  whose innovation exceeds `row_gate` sigmas is left out. The plane fits still gate each
+  point, weigh the faces in the damping and feed the twist paths. Measured (medians of 8
+  seeds or 4 keys; off -> on): the default scene (walk, 5 s, from 20 deg / +30 %) final
+  orientation 0.250 -> 0.258 deg, seeds above 0.3 deg 3 -> 4, the largest error after 2 s
+  1.19 -> 0.74 deg (none above 1 deg), |size| at most 0.198 %; started at the truth with
+  the gains at 1e-9 (the solve alone), its full correction at 4.85 s was 0.08-0.28 deg
+  (the oracle linear estimator on the same noise: 0.07-0.33). GOALS.md's rows (noise, no
+  walk): 2 faces size 0.611 -> 0.494 % (goal 0.5), pose 0.212 -> 0.288 deg, 0.363 -> 0.406
+  mm; 3 faces pose 0.077 -> 0.168 deg, 0.148 -> 0.189 mm, size 0.030 -> 0.041 %;
+  orientation alone 0.145 -> 0.158 deg; size alone 0.034 -> 0.076 %; one face size 0.381
+  -> 0.113 %, position 0.83 -> 0.82 mm; rotating without noise 0.221 -> 0.241 deg;
+  settling 1.55 -> 1.27 s. Each row is built at the estimate's predicted point moved by
+  the filter's prediction of the walk, not at the measured point (`line_rows.add_rows`):
+  with the measured point every row's rotation derivative carries its own noise, which
+  whitening turns into a bias (oracle at the truth: 0.57 against 0.21 deg rms).
 - **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
   ones after each but its last active ray (known by the next one's step), and the one after
   the previous block's last ray (carried as pending), in {B} at their rays' steps
@@ -156,7 +184,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxscan import _options, window_fit
+from jaxscan import _options, line_rows, window_fit
 from jaxscan import observer as obs
 from jaxscan.face_sums import (
     FACE_AGE_POWERS,
@@ -248,6 +276,13 @@ class RecursiveOptions(window_fit.FitOptions):
             scene, 1 s, float64, 2-core machine, one process each), first call 15.6 ->
             12.2 s at batch 1, 21.5 -> 16.3 s at 64; steady 0.026 -> 0.024 s per simulated
             second at batch 1, 4.0e6 -> 4.7e6 scenario-steps/s at 64, 4.3e6 -> 5.0e6 at 1024.
+        whitened_range_rows: the pose and size rows from each ray's range residual,
+            whitened along its scan line for a surface walk of `walk_step` (`jaxscan.line_rows`;
+            module docstring), once the estimate has settled. Off by default (the face sums'
+            plane fits alone): measured, it helps on the default scene (walk on) and costs
+            on data without the walk, e.g. the recorded one-face views (module docstring).
+        row_gate: sigmas, > 0: a ray whose innovation along its line exceeds this many of
+            its sigmas is left out of the whitened rows (inf: none).
         across_line_silhouettes: also a silhouette row between each update ray and the
             previous revolution's ray at the same mirror step (`observer.edge_rays`'s
             across-line edge, `observer.edge_line_step`), its sigma scaled by the gap
@@ -282,6 +317,8 @@ class RecursiveOptions(window_fit.FitOptions):
     trust_length: float = eqx.field(default=0.02, static=True)
     twist_paths: bool | None = eqx.field(default=None, static=True)
     across_line_silhouettes: bool = eqx.field(default=True, static=True)
+    whitened_range_rows: bool = eqx.field(default=False, static=True)
+    row_gate: float = eqx.field(default=4.0, static=True)
 
     def __check_init__(self):
         if not (self.twist_paths is None or isinstance(self.twist_paths, bool)):
@@ -294,7 +331,12 @@ class RecursiveOptions(window_fit.FitOptions):
                 "RecursiveOptions.silhouette_rates = True needs the twist paths: "
                 "twist_paths = False leaves them out"
             )
-        for name, unit in (("time_constant", "s"), ("settle_time", "s"), ("gate_distance", "m")):
+        for name, unit in (
+            ("time_constant", "s"),
+            ("settle_time", "s"),
+            ("gate_distance", "m"),
+            ("row_gate", "sigmas"),
+        ):
             value = getattr(self, name)
             if isinstance(value, jax.Array | jax.core.Tracer):
                 continue  # a traced time constant (the tuner's): checked where it is made
@@ -352,6 +394,7 @@ def options_from_dict(values: dict) -> RecursiveOptions:
     allowed |= {"walk_step": float, "settled_angle": float, "settled_length": float}
     allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
     allowed |= {"twist_paths": bool, "across_line_silhouettes": bool}
+    allowed |= {"whitened_range_rows": bool, "row_gate": float}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -444,6 +487,8 @@ class RecursiveState(eqx.Module):
         run_length: update rays in a row (consecutive steps) before the latest one (int32).
         faces: FaceMoments of the face points.
         edges: EdgeMoments of the silhouette rows.
+        lines: the whitened range rows (`jaxscan.line_rows`; empty without
+            `whitened_range_rows`).
         pending_present: the silhouette after the latest update ray was seen (bool).
         pending_origin, pending_direction: (3,) its mid-ray in {F} (m, unit).
         pending_step: the step of that update ray (int32).
@@ -455,6 +500,7 @@ class RecursiveState(eqx.Module):
     run_length: Int[Array, ""]
     faces: FaceMoments
     edges: EdgeMoments
+    lines: line_rows.LineRows
     pending_present: Bool[Array, ""]
     pending_origin: Float[Array, "3"]
     pending_direction: Float[Array, "3"]
@@ -484,6 +530,7 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
             information=zeros((edge_powers, 7, 7), dtype),
             vector=zeros((edge_powers, 7), dtype),
         ),
+        lines=line_rows.empty(dtype),
         pending_present=jnp.asarray(False),
         pending_origin=zeros((3,), dtype),
         pending_direction=zeros((3,), dtype),
@@ -506,7 +553,8 @@ def block_gains(gains: obs.Gains, count: Float[Array, ""]) -> obs.Gains:
 def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, faces: Faces):
     """The block's rays ii (K,) in {B} of X[ii], each at its own step (the estimate
     propagated from `at_step` with its motion): body-frame points (K,3), whether each
-    counts (K,), and its face (K,)."""
+    counts (K,), its face (K,), its direction in {B} (K,3), and where the estimate predicts
+    it (K,3) and how much farther it was measured (K,) (m; 0 where it does not count)."""
     poses = window_fit.window_poses(at_step.estimate, at_step.step, inputs.step, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     origins = matvec(transposed, inputs.origins[:, 0] - poses[:, :3, 3])
@@ -520,7 +568,10 @@ def _new_points(at_step: obs.ObserverState, inputs: obs.UpdateInputs, config, fa
     present = jnp.isfinite(measured) & hits.hit & inputs.active
     safe = jnp.where(present, measured, 0.0)
     face = faces.label[jnp.maximum(hits.triangle, 0)]
-    return origins + safe[:, None] * directions, present, face
+    predicted_range = jnp.where(present, hits.range, 0.0)
+    predicted = origins + predicted_range[:, None] * directions
+    difference = safe - predicted_range
+    return origins + safe[:, None] * directions, present, face, directions, predicted, difference
 
 
 def _gate(moments: FaceMoments, points, face, faces: Faces, options: RecursiveOptions):
@@ -628,22 +679,47 @@ def update(
     rate = 1.0 / options.time_constant + state.mismatch / options.settle_time
     face_moments = decay(shift_moments(state.faces, elapsed), jnp.exp(-elapsed * rate))
     edge_moments = decay(shift_moments(state.edges, elapsed), jnp.exp(-elapsed * rate))
+    lines = line_rows.decay(state.lines, jnp.exp(-elapsed * rate))
 
     # The new rays, gated against their faces' planes, enter at their ages tau <= 0 with
     # the forgetting of those ages.
-    points, present, face = _new_points(at_step, inputs, config, faces)
+    points, present, face, body_directions, predicted, difference = _new_points(
+        at_step, inputs, config, faces
+    )
     accept = present & _gate(face_moments, points, face, faces, options)
     age = jnp.where(inputs.active, inputs.step - now, 0).astype(dtype) * config.dt
     weight = jnp.where(accept, jnp.exp(age * rate), 0.0)
     # The surface walk grows along a scan line from where it reached the target: a ray k
     # steps in carries k walk steps of variance, so its weight is 1 / (1 + k a^2 / sigma^2).
     run_length = _run_lengths(inputs.step, inputs.active, state)
+    # The walk is modelled only once the estimate fits (1 - mismatch): while it is far off,
+    # the rays nearest the silhouette, which its model favours, are the likeliest to be
+    # assigned to the wrong face.
+    misfit = jnp.sum(state.correction[:3] ** 2) / options.settled_angle**2
+    misfit = misfit + jnp.sum(state.correction[3:] ** 2) / options.settled_length**2
+    settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
+    if options.whitened_range_rows:
+        # Rows enter the generalised least squares in proportion to `settled` (the plane
+        # rows stand in for the rest, below): rows put into {B} by an estimate far off are
+        # assigned to the wrong faces near the edges and linearised far from the truth.
+        lines, _ = line_rows.add_rows(
+            lines,
+            predicted,
+            difference,
+            body_directions,
+            faces.normal[face],
+            faces.offset[face],
+            at_step.size,
+            inputs.step,
+            accept,
+            weight * settled,
+            run_length,
+            config.n_scans,
+            options.walk_step**2 * settled,
+            options.range_sigma**2,
+            options.row_gate,
+        )
     if options.walk_step > 0:
-        # Only once the estimate fits (1 - mismatch): while it is far off, the rays nearest the
-        # silhouette are the likeliest to be assigned to the wrong face.
-        misfit = jnp.sum(state.correction[:3] ** 2) / options.settled_angle**2
-        misfit = misfit + jnp.sum(state.correction[3:] ** 2) / options.settled_length**2
-        settled = jnp.where(state.step >= 0, jnp.exp(-misfit), 0.0)
         ratio = (options.walk_step / options.range_sigma) ** 2 * settled
         weight = weight / (1.0 + ratio * run_length.astype(dtype))
     twist_paths = _twist_paths_on(options)
@@ -687,7 +763,16 @@ def update(
     planes = face_planes(face_moments, faces.normal, options.flat_length)
     used = planes.weight >= options.min_face_points
     weight = jnp.where(used, planes.weight, 0.0)
-    system, rhs = window_fit.pose_rows(at_step, planes, faces, weight, config, options)
+    if options.whitened_range_rows:
+        system, rhs = line_rows.pose_system(lines.information, at_step.size)
+        plane_system, plane_rhs = window_fit.pose_rows(
+            at_step, planes, faces, weight, config, options
+        )
+        # While the estimate has not settled, the plane rows stand in (module docstring).
+        system = system + (1.0 - settled) * plane_system
+        rhs = rhs + (1.0 - settled) * plane_rhs
+    else:
+        system, rhs = window_fit.pose_rows(at_step, planes, faces, weight, config, options)
     active = window_fit.active_unknowns(gains, dtype)
     if use_edges:
         system = system + edge_moments.information[0] * active[:, None] * active[None, :]
@@ -728,6 +813,8 @@ def update(
 
     # The correction moves every stored point (and silhouette row) by the same map.
     face_moments = rigid_transform(face_moments, so3_exp(applied[:3]), applied[3:6])
+    if options.whitened_range_rows:
+        lines = line_rows.transform(lines, so3_exp(applied[:3]), applied[3:6])
     if twist_paths:
         face_moments = twist_transform(face_moments, twist_step[:3], twist_step[3:])
     if use_edges:
@@ -755,6 +842,7 @@ def update(
         run_length=run_length[last],
         faces=face_moments,
         edges=edge_moments,
+        lines=lines,
         pending_present=pending[0],
         pending_origin=pending[1].astype(dtype),
         pending_direction=pending[2].astype(dtype),

@@ -58,6 +58,32 @@ def test_exact_initial_estimate_stays_close_without_noise():
     assert abs(float(result.summary.final_size_error)) < 1e-9
 
 
+def test_whitened_range_rows_keep_the_exact_estimate_and_converge():
+    """`whitened_range_rows` (the walk's generalised least squares, `jaxscan.line_rows`):
+    without noise the exact estimate is a fixed point of the rows (no silhouettes: to
+    rounding), and the observer converges from 20 deg and +30 %."""
+    whitened = recursive.RecursiveOptions(whitened_range_rows=True, edges=False)
+    scenario = _scenario()
+    scenario = dataclasses.replace(
+        scenario, observer=dataclasses.replace(scenario.observer, options=whitened)
+    )
+    result = sim.simulate(scenario, save="summary")
+    assert float(result.summary.final_orientation_error) < 1e-8
+    assert abs(float(result.summary.final_size_error)) < 1e-9
+    whitened = recursive.RecursiveOptions(whitened_range_rows=True)
+    scenario = _scenario(
+        duration=TWENTY_DEGREES_DURATION,
+        rotation=jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / np.sqrt(14.0),
+        size=0.3,
+    )
+    scenario = dataclasses.replace(
+        scenario, observer=dataclasses.replace(scenario.observer, options=whitened)
+    )
+    summary = sim.simulate(scenario, save="summary").summary
+    assert float(jnp.rad2deg(summary.final_orientation_error)) < 1.0
+    assert abs(float(summary.final_size_error)) < 0.01
+
+
 # 1.2 s: with the distance silhouettes (the default since they replaced the chords) the
 # fourth axis was still 1.43 deg off at 0.6 s (0.43 deg with the chords), 0.09 deg at 1.2 s.
 TWENTY_DEGREES_DURATION = 1.2
