@@ -126,7 +126,13 @@ once, so an update costs O(new rays):
   mm; 3 faces pose 0.077 -> 0.168 deg, 0.148 -> 0.189 mm, size 0.030 -> 0.041 %;
   orientation alone 0.145 -> 0.158 deg; size alone 0.034 -> 0.076 %; one face size 0.381
   -> 0.113 %, position 0.83 -> 0.82 mm; rotating without noise 0.221 -> 0.241 deg;
-  settling 1.55 -> 1.27 s. Each row is built at the estimate's predicted point moved by
+  settling 1.55 -> 1.27 s. `benchmarks/bench_replay.py`'s 20 still bags (written without
+  the walk): orientation median 0.399 -> 0.310 deg, position 0.309 -> 0.500 mm, |size|
+  0.159 -> 0.226 %; orientation within 1 deg 20 -> 18 of 20 (one-face views: case09 0.40 ->
+  1.34 deg, case16 0.65 -> 1.12), size within 1 % 17 of 20 both (case09 -1.29 %, case10
+  -1.15, case16 -1.85 on; case19 -1.62 -> -0.23): where the data have no walk, whitening
+  for one discards the absolute level of each line, which a one-face view needs for its
+  tilt across the lines. Hence off by default. Each row is built at the estimate's predicted point moved by
   the filter's prediction of the walk, not at the measured point (`line_rows.add_rows`):
   with the measured point every row's rotation derivative carries its own noise, which
   whitening turns into a bias (oracle at the truth: 0.57 against 0.21 deg rms).
