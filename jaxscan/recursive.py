@@ -132,8 +132,9 @@ once, so an update costs O(new rays):
   1.34 deg, case16 0.65 -> 1.12), size within 1 % 17 of 20 both (case09 -1.29 %, case10
   -1.15, case16 -1.85 on; case19 -1.62 -> -0.23): where the data have no walk, whitening
   for one discards the absolute level of each line, which a one-face view needs for its
-  tilt across the lines. Hence off by default. Each row is built at the estimate's predicted point moved by
-  the filter's prediction of the walk, not at the measured point (`line_rows.add_rows`):
+  tilt across the lines. Hence off by default. Each row is built at the estimate's
+  predicted point moved by the filter's prediction of the walk, not at the measured point
+  (`line_rows.add_rows`):
   with the measured point every row's rotation derivative carries its own noise, which
   whitening turns into a bias (oracle at the truth: 0.57 against 0.21 deg rms).
 - **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
