@@ -102,41 +102,42 @@ once, so an update costs O(new rays):
   seen in one sweep). Measured (default scene, twist paths at 0.002, 8 keys): from the exact
   estimate without the walk the largest error after 2 s fell from 46.8 to 4.3 deg; with the
   walk from 20 deg, final median 1.25 -> 1.05 deg; issue 9's moving cases unchanged.
-- **Range rows whitened along the scan lines** (`RecursiveOptions.whitened_range_rows`,
-  off by default: it helps where the data have the walk and costs where they do not, below;
-  `jaxscan.line_rows`). The surface walk makes the rays of one scan line one
-  correlated measurement, across the cube's edges too, and the plane fits above weigh each
-  ray alone (1 / (sigma^2 + k a^2), `walk_step`); `benchmarks/bench_bound.py` measured that
-  weighting at 0.289 deg / 0.293 % rms on the default scene (5 s, oracle at the truth)
-  against 0.180 / 0.181 with each line's covariance. So, once the estimate has settled,
-  the pose and size rows are each ray's range residual, linear in the correction through
-  a 13-vector that every face shares, whitened by a Kalman filter of the walk level along
-  its line; their 13 x 13 sum moves exactly with each correction, like the face sums. Each
-  ray enters it with weight `settled` (the walk weighting's factor below), and the plane
-  rows above stand in with weight 1 - settled (while the estimate is far off: rays then
-  are assigned to the wrong faces near the edges and linearised far from the truth); a ray
-  whose innovation exceeds `row_gate` sigmas is left out. The plane fits still gate each
-  point, weigh the faces in the damping and feed the twist paths. Measured (medians of 8
-  seeds or 4 keys; off -> on): the default scene (walk, 5 s, from 20 deg / +30 %) final
-  orientation 0.250 -> 0.258 deg, seeds above 0.3 deg 3 -> 4, the largest error after 2 s
-  1.19 -> 0.74 deg (none above 1 deg), |size| at most 0.198 %; started at the truth with
-  the gains at 1e-9 (the solve alone), its full correction at 4.85 s was 0.08-0.28 deg
-  (the oracle linear estimator on the same noise: 0.07-0.33). GOALS.md's rows (noise, no
+- **Range rows whitened along the scan lines** (`RecursiveOptions.whitened_range_rows`, off
+  by default: it helps where the data have the walk and costs where they do not, below;
+  `jaxscan.line_rows`). The surface walk makes the rays of one scan line one correlated
+  measurement, across the cube's edges too, and the plane fits above weigh each ray alone (1
+  / (sigma^2 + k a^2), `walk_step`); `benchmarks/bench_bound.py` measured that weighting at
+  0.289 deg / 0.293 % rms on the default scene (5 s, oracle at the truth) against 0.180 /
+  0.181 with each line's covariance. So, once the estimate has settled, the pose and size
+  rows are each ray's range residual, linear in the correction through a 13-vector that
+  every face shares, whitened by a Kalman filter of the walk level along its line; their 13
+  x 13 sum moves exactly with each correction, like the face sums. Each ray enters it with
+  weight `settled` (the walk weighting's factor below), and the plane rows above stand in
+  with weight 1 - settled (while the estimate is far off: rays then are assigned to the
+  wrong faces near the edges and linearised far from the truth); a ray whose innovation
+  exceeds `row_gate` sigmas is left out. The plane fits still gate each point, weigh the
+  faces in the damping and feed the twist paths. Measured (off -> on): the default scene
+  (walk, 5 s, from 20 deg / +30 %, seeds 0-31) final orientation median 0.246 -> 0.304 deg,
+  above 0.3 deg 12 -> 16 of 32, runs with an error above 1 deg after 2 s 6 -> 0 (largest
+  1.86 -> 0.83 deg), |size| at most 0.225 -> 0.223 %. The rows' solve alone is better than
+  the running observer: started at the truth with the gains at 1e-9, the full correction at
+  4.85 s was 0.08-0.28 deg on seeds 0-7 (the oracle linear estimator on the same noise,
+  position free: 0.07-0.33), where the observer with its default gains, started at the truth
+  too, ends at 0.07-0.40 deg (why is open). Medians of 4 keys, GOALS.md's rows (noise, no
   walk): 2 faces size 0.611 -> 0.494 % (goal 0.5), pose 0.212 -> 0.288 deg, 0.363 -> 0.406
-  mm; 3 faces pose 0.077 -> 0.168 deg, 0.148 -> 0.189 mm, size 0.030 -> 0.041 %;
-  orientation alone 0.145 -> 0.158 deg; size alone 0.034 -> 0.076 %; one face size 0.381
-  -> 0.113 %, position 0.83 -> 0.82 mm; rotating without noise 0.221 -> 0.241 deg;
-  settling 1.55 -> 1.27 s. `benchmarks/bench_replay.py`'s 20 still bags (written without
-  the walk): orientation median 0.399 -> 0.310 deg, position 0.309 -> 0.500 mm, |size|
-  0.159 -> 0.226 %; orientation within 1 deg 20 -> 18 of 20 (one-face views: case09 0.40 ->
-  1.34 deg, case16 0.65 -> 1.12), size within 1 % 17 of 20 both (case09 -1.29 %, case10
-  -1.15, case16 -1.85 on; case19 -1.62 -> -0.23): where the data have no walk, whitening
-  for one discards the absolute level of each line, which a one-face view needs for its
-  tilt across the lines. Hence off by default. Each row is built at the estimate's
-  predicted point moved by the filter's prediction of the walk, not at the measured point
-  (`line_rows.add_rows`):
-  with the measured point every row's rotation derivative carries its own noise, which
-  whitening turns into a bias (oracle at the truth: 0.57 against 0.21 deg rms).
+  mm; 3 faces pose 0.077 -> 0.168 deg, 0.148 -> 0.189 mm, size 0.030 -> 0.041 %; orientation
+  alone 0.145 -> 0.158 deg; size alone 0.034 -> 0.076 %; one face size 0.381 -> 0.113 %,
+  position 0.83 -> 0.82 mm; rotating without noise 0.221 -> 0.241 deg; settling 1.55 -> 1.27
+  s. `benchmarks/bench_replay.py`'s 20 still bags (written without the walk): orientation
+  median 0.399 -> 0.310 deg, position 0.309 -> 0.500 mm, |size| 0.159 -> 0.226 %;
+  orientation within 1 deg 20 -> 18 of 20 (one-face views: case09 0.40 -> 1.34 deg, case16
+  0.65 -> 1.12), size within 1 % 17 of 20 both (case09 -1.29 %, case10 -1.15, case16 -1.85
+  on; case19 -1.62 -> -0.23): where the data have no walk, whitening for one discards the
+  absolute level of each line, which a one-face view needs for its tilt across the lines.
+  Hence off by default. Each row is built at the estimate's predicted point moved by the
+  filter's prediction of the walk, not at the measured point (`line_rows.add_rows`): with
+  the measured point every row's rotation derivative carries its own noise, which whitening
+  turns into a bias (oracle at the truth: 0.57 against 0.21 deg rms).
 - **Silhouettes.** Each update adds the silhouette mid-rays before each of its rays, the
   ones after each but its last active ray (known by the next one's step), and the one after
   the previous block's last ray (carried as pending), in {B} at their rays' steps
