@@ -96,6 +96,30 @@ def _rays(rng, count):
     return points, directions, normal, np.full(count, 0.5), size
 
 
+def _add_block(state, rays, difference, steps, taken, **options):
+    """`line_rows.add_rows` of one block of `rays` (`_rays`' first four, and the size) with
+    unit weights and no rays skipped before a line's first."""
+    points, directions, normal, offset, size = rays
+    count = steps.shape[0]
+    return line_rows.add_rows(
+        state,
+        jnp.asarray(points),
+        jnp.asarray(difference),
+        jnp.asarray(directions),
+        jnp.asarray(normal),
+        jnp.asarray(offset),
+        jnp.asarray(size),
+        jnp.asarray(steps, jnp.int32),
+        jnp.asarray(taken),
+        jnp.ones(count),
+        jnp.zeros(count, jnp.int32),
+        N_SCANS,
+        WALK_VARIANCE,
+        SIGMA2,
+        **options,
+    )
+
+
 def test_residual_information_is_the_dense_gls_of_the_ranges():
     """c0^T M c0 (the rows' information at the estimate) is r^T C^-1 r of the measured
     differences r, whatever the rows' split into prediction and innovation."""
@@ -106,22 +130,8 @@ def test_residual_information_is_the_dense_gls_of_the_ranges():
     state = line_rows.empty(jnp.float64)
     for start in range(0, steps.size, BLOCK):
         block = slice(start, start + BLOCK)
-        state, used = line_rows.add_rows(
-            state,
-            jnp.asarray(points[block]),
-            jnp.asarray(difference[block]),
-            jnp.asarray(directions[block]),
-            jnp.asarray(normal[block]),
-            jnp.asarray(offset[block]),
-            jnp.asarray(size),
-            jnp.asarray(steps[block], jnp.int32),
-            jnp.asarray(taken[block]),
-            jnp.ones(BLOCK),
-            jnp.zeros(BLOCK, jnp.int32),
-            N_SCANS,
-            WALK_VARIANCE,
-            SIGMA2,
-        )
+        rays = (points[block], directions[block], normal[block], offset[block], size)
+        state, used = _add_block(state, rays, difference[block], steps[block], taken[block])
         np.testing.assert_array_equal(np.asarray(used), taken[block])
     base = np.r_[np.eye(3).reshape(9), np.zeros(3), -size]
     value = base @ np.asarray(state.information) @ base
@@ -135,22 +145,9 @@ def test_gate_leaves_out_an_outlier():
     points, directions, normal, offset, size = _rays(rng, BLOCK)
     difference = rng.normal(0.0, 0.002, BLOCK)
     difference[5] = 0.2
-    _, used = line_rows.add_rows(
-        line_rows.empty(jnp.float64),
-        jnp.asarray(points),
-        jnp.asarray(difference),
-        jnp.asarray(directions),
-        jnp.asarray(normal),
-        jnp.asarray(offset),
-        jnp.asarray(size),
-        jnp.asarray(steps, jnp.int32),
-        jnp.ones(BLOCK, bool),
-        jnp.ones(BLOCK),
-        jnp.zeros(BLOCK, jnp.int32),
-        N_SCANS,
-        WALK_VARIANCE,
-        SIGMA2,
-        gate_sigmas=4.0,
+    rays = (points, directions, normal, offset, size)
+    _, used = _add_block(
+        line_rows.empty(jnp.float64), rays, difference, steps, np.ones(BLOCK, bool), gate_sigmas=4.0
     )
     np.testing.assert_array_equal(np.asarray(used), np.arange(BLOCK) != 5)
 
@@ -223,21 +220,10 @@ def test_add_rows_is_jit_and_vmap_compatible():
     points, directions, normal, offset, size = _rays(rng, BLOCK)
 
     def one(difference):
-        state, _ = line_rows.add_rows(
-            line_rows.empty(jnp.float64),
-            jnp.asarray(points),
-            difference,
-            jnp.asarray(directions),
-            jnp.asarray(normal),
-            jnp.asarray(offset),
-            jnp.asarray(size),
-            jnp.arange(BLOCK, dtype=jnp.int32),
-            jnp.ones(BLOCK, bool),
-            jnp.ones(BLOCK),
-            jnp.zeros(BLOCK, jnp.int32),
-            N_SCANS,
-            WALK_VARIANCE,
-            SIGMA2,
+        rays = (points, directions, normal, offset, size)
+        steps = np.arange(BLOCK)
+        state, _ = _add_block(
+            line_rows.empty(jnp.float64), rays, difference, steps, np.ones(BLOCK, bool)
         )
         return state.information
 

@@ -39,6 +39,13 @@ def _scenario(duration=DURATION, noise=False, sweep_time=0.25, twist=None, **err
     return scenario
 
 
+def _with_options(scenario, options):
+    """`scenario` with the observer's options replaced."""
+    return dataclasses.replace(
+        scenario, observer=dataclasses.replace(scenario.observer, options=options)
+    )
+
+
 def test_exact_initial_estimate_stays_close_without_noise():
     result = sim.simulate(_scenario(), save="summary")
     assert int(result.summary.n_updates) > 400
@@ -50,9 +57,7 @@ def test_exact_initial_estimate_stays_close_without_noise():
     # Without them (planes only), the exact estimate is a fixed point to rounding.
     planes_only = recursive.RecursiveOptions(edges=False)
     scenario = _scenario()
-    scenario = dataclasses.replace(
-        scenario, observer=dataclasses.replace(scenario.observer, options=planes_only)
-    )
+    scenario = _with_options(scenario, planes_only)
     result = sim.simulate(scenario, save="summary")
     assert float(result.summary.final_orientation_error) < 1e-8
     assert abs(float(result.summary.final_size_error)) < 1e-9
@@ -64,9 +69,7 @@ def test_whitened_range_rows_keep_the_exact_estimate_and_converge():
     rounding), and the observer converges from 20 deg and +30 %."""
     whitened = recursive.RecursiveOptions(whitened_range_rows=True, edges=False)
     scenario = _scenario()
-    scenario = dataclasses.replace(
-        scenario, observer=dataclasses.replace(scenario.observer, options=whitened)
-    )
+    scenario = _with_options(scenario, whitened)
     result = sim.simulate(scenario, save="summary")
     assert float(result.summary.final_orientation_error) < 1e-8
     assert abs(float(result.summary.final_size_error)) < 1e-9
@@ -76,9 +79,7 @@ def test_whitened_range_rows_keep_the_exact_estimate_and_converge():
         rotation=jnp.deg2rad(20.0) * jnp.array([1.0, 2.0, 3.0]) / np.sqrt(14.0),
         size=0.3,
     )
-    scenario = dataclasses.replace(
-        scenario, observer=dataclasses.replace(scenario.observer, options=whitened)
-    )
+    scenario = _with_options(scenario, whitened)
     summary = sim.simulate(scenario, save="summary").summary
     assert float(jnp.rad2deg(summary.final_orientation_error)) < 1.0
     assert abs(float(summary.final_size_error)) < 0.01
