@@ -42,6 +42,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxscan.lie import hat
+
 __all__ = [
     "ROW_SIZE",
     "LineRows",
@@ -303,16 +305,13 @@ def pose_system(
     dtype = information.dtype
     eye = jnp.eye(3, dtype=dtype)
     # c(theta, dp, ds) = c0 + jacobian (theta, dp, ds): vec(I + [theta]x), -dp, -(size + ds),
-    # with [theta]x = sum_k theta_k G_k (G_k the generator of a rotation about axis k).
-    generators = jnp.zeros((3, 3, 3), dtype)
-    generators = generators.at[0, 2, 1].set(1.0).at[0, 1, 2].set(-1.0)
-    generators = generators.at[1, 0, 2].set(1.0).at[1, 2, 0].set(-1.0)
-    generators = generators.at[2, 1, 0].set(1.0).at[2, 0, 1].set(-1.0)
+    # with [theta]x = sum_k theta_k hat(e_k) (the generators of rotations about the axes).
+    generators = hat(eye)  # (3, 3, 3): hat(e_k) for k = 0, 1, 2
     jacobian = jnp.zeros((ROW_SIZE, 7), dtype)
     jacobian = jacobian.at[:9, :3].set(generators.reshape(3, 9).T)
     jacobian = jacobian.at[9:12, 3:6].set(-eye)
     jacobian = jacobian.at[12, 6].set(-1.0)
-    base = jnp.concatenate([eye.reshape(9), jnp.zeros(3, dtype), -size[None]])
+    base = _base(size)
     system = jacobian.T @ information @ jacobian
     rhs = -(jacobian.T @ (information @ base))
     return system, rhs
