@@ -687,7 +687,7 @@ def update(
     rate = 1.0 / options.time_constant + state.mismatch / options.settle_time
     face_moments = decay(shift_moments(state.faces, elapsed), jnp.exp(-elapsed * rate))
     edge_moments = decay(shift_moments(state.edges, elapsed), jnp.exp(-elapsed * rate))
-    lines = line_rows.decay(state.lines, jnp.exp(-elapsed * rate))
+    lines = state.lines
 
     # The new rays, gated against their faces' planes, enter at their ages tau <= 0 with
     # the forgetting of those ages.
@@ -711,7 +711,7 @@ def update(
         # rows stand in for the rest, below): rows put into {B} by an estimate far off are
         # assigned to the wrong faces near the edges and linearised far from the truth.
         lines, _ = line_rows.add_rows(
-            lines,
+            line_rows.decay(lines, jnp.exp(-elapsed * rate)),
             predicted,
             difference,
             body_directions,
@@ -771,16 +771,12 @@ def update(
     planes = face_planes(face_moments, faces.normal, options.flat_length)
     used = planes.weight >= options.min_face_points
     weight = jnp.where(used, planes.weight, 0.0)
+    system, rhs = window_fit.pose_rows(at_step, planes, faces, weight, config, options)
     if options.whitened_range_rows:
-        system, rhs = line_rows.pose_system(lines.information, at_step.size)
-        plane_system, plane_rhs = window_fit.pose_rows(
-            at_step, planes, faces, weight, config, options
-        )
-        # While the estimate has not settled, the plane rows stand in (module docstring).
-        system = system + (1.0 - settled) * plane_system
-        rhs = rhs + (1.0 - settled) * plane_rhs
-    else:
-        system, rhs = window_fit.pose_rows(at_step, planes, faces, weight, config, options)
+        # The plane rows stand in while the estimate has not settled (module docstring).
+        line_system, line_rhs = line_rows.pose_system(lines.information, at_step.size)
+        system = line_system + (1.0 - settled) * system
+        rhs = line_rhs + (1.0 - settled) * rhs
     active = window_fit.active_unknowns(gains, dtype)
     if use_edges:
         system = system + edge_moments.information[0] * active[:, None] * active[None, :]
@@ -820,9 +816,10 @@ def update(
     )
 
     # The correction moves every stored point (and silhouette row) by the same map.
-    face_moments = rigid_transform(face_moments, so3_exp(applied[:3]), applied[3:6])
+    correction_rotation = so3_exp(applied[:3])
+    face_moments = rigid_transform(face_moments, correction_rotation, applied[3:6])
     if options.whitened_range_rows:
-        lines = line_rows.transform(lines, so3_exp(applied[:3]), applied[3:6])
+        lines = line_rows.transform(lines, correction_rotation, applied[3:6])
     if twist_paths:
         face_moments = twist_transform(face_moments, twist_step[:3], twist_step[3:])
     if use_edges:
