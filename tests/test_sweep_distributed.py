@@ -86,6 +86,9 @@ def _start(config: Path, out: Path, *extra: str, paused: bool = False) -> list[s
     port = _free_port()
     arguments = ["--config", str(config), "--out", str(out), "--distributed", "--no-progress"]
     processes = []
+    # stderr into files, not pipes: a pipe nobody reads while the test waits for the first
+    # chunk fills up (64 KB: XLA prints two 3-KB lines for each program it loads from a warm
+    # compilation cache, jax-ml/jax#38445), and the process then blocks writing to it.
     for index in range(2):
         env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # one device each
         env.update(
@@ -96,17 +99,23 @@ def _start(config: Path, out: Path, *extra: str, paused: bool = False) -> list[s
             JAX_PROCESS_ID=str(index),
         )
         command = ["-c", _PAUSED] if paused and index == 0 else ["-m", "experiments.sweep"]
-        processes.append(
-            subprocess.Popen(
+        log = out.parent / f"{out.name}-stderr-{port}-{index}.txt"
+        with open(log, "w") as stderr:
+            process = subprocess.Popen(
                 [sys.executable, *command, *arguments, *extra],
                 cwd=ROOT,
                 env=env,
                 stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
+                stderr=stderr,
             )
-        )
+        process.stderr_log = log
+        processes.append(process)
     return processes
+
+
+def _stderr(process: subprocess.Popen) -> str:
+    """What the process wrote to stderr so far."""
+    return process.stderr_log.read_text(errors="replace")
 
 
 def _finish(processes: list[subprocess.Popen], timeout_s: float = TIMEOUT_S) -> list[str]:
@@ -115,11 +124,11 @@ def _finish(processes: list[subprocess.Popen], timeout_s: float = TIMEOUT_S) -> 
     deadline = time.monotonic() + timeout_s
     try:
         for process in processes:
-            _, err = process.communicate(timeout=max(1.0, deadline - time.monotonic()))
-            errors.append(err)
+            process.wait(timeout=max(1.0, deadline - time.monotonic()))
+            errors.append(_stderr(process))
     except subprocess.TimeoutExpired:
         _kill(processes)
-        tails = [p.communicate()[1][-2000:] for p in processes]
+        tails = [_stderr(p)[-2000:] for p in processes]
         pytest.fail(f"the two sweep processes did not finish in {timeout_s} s: {tails}")
     return errors
 
@@ -164,7 +173,7 @@ def test_killed_process_then_resume_completes_the_single_process_grid(config, tm
         while not batch.chunk_path(chunks, 0).exists():
             if any(p.poll() is not None for p in processes) or time.monotonic() > deadline:
                 _kill(processes)
-                tails = [p.communicate()[1][-2000:] for p in processes]
+                tails = [_stderr(p)[-2000:] for p in processes]
                 pytest.fail(f"no first chunk: {tails}")
             time.sleep(0.05)
         processes[0].send_signal(signal.SIGKILL)  # the writer, paused after chunk 0
