@@ -765,7 +765,7 @@ def main(argv: list[str] | None = None) -> int:
     _cache.add_option(parser)
     args = parser.parse_args(argv)
     # JAX's persistent compilation cache, as for `jaxscan` (`jaxscan._cache`).
-    _cache.setup(args)
+    _cache.setup(args, program=argv is None)
     try:
         reproduce(args.out, quick=args.quick)
     except ValueError as error:

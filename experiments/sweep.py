@@ -555,7 +555,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _cache.add_option(command)
     args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
     # JAX's persistent compilation cache, as for `jaxscan sweep` (`jaxscan._cache`).
-    _cache.setup(args)
+    _cache.setup(args, program=argv is None)
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan sweep`).
     return _interrupt.run(args.func, args)

@@ -123,7 +123,15 @@ def add_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def setup(args: argparse.Namespace) -> CacheChoice:
+def setup(args: argparse.Namespace, program: bool = False) -> CacheChoice:
     """`configure(resolve(os.environ, args.no_compilation_cache))`: what an entry point
-    calls after parsing its arguments, before anything compiles."""
-    return configure(resolve(os.environ, getattr(args, "no_compilation_cache", False)))
+    calls after parsing its arguments, before anything compiles. `program`: the entry point
+    runs as its own process (its `main()` was called without arguments, not by a test or a
+    notebook); then, with the cache on, the lines XLA prints for every program it loads
+    from the cache are kept off stderr (`jaxscan._xla_log_filter`)."""
+    choice = configure(resolve(os.environ, getattr(args, "no_compilation_cache", False)))
+    if program and choice.folder is not None:
+        from jaxscan import _xla_log_filter
+
+        _xla_log_filter.install()
+    return choice

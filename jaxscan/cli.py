@@ -453,7 +453,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from jaxscan import _cache, _executables, _interrupt
 
     # JAX's persistent compilation cache, before anything compiles (`jaxscan._cache`).
-    args.compilation_cache = _cache.setup(args).folder
+    args.compilation_cache = _cache.setup(args, program=argv is None).folder
     # Beside it, the executables of the large programs under keys that need no tracing
     # (`jaxscan._executables`); off with the cache.
     store = None

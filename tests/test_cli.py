@@ -305,6 +305,9 @@ def test_compilation_cache_is_made_and_filled(tmp_path):
         assert f"Finished tracing {name} " in first_log
         assert f"Finished tracing {name} " not in second_log
     assert first == second
+    # XLA's line for each program loaded from the cache on CPUs with tuning preferences
+    # (`jaxscan._xla_log_filter`) reaches neither run's stderr.
+    assert "Target machine feature +prefer-no-" not in first_log + second_log
 
 
 _JAX_CACHE_SETTINGS = (

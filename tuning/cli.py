@@ -533,7 +533,7 @@ def main(argv=None) -> int:
         _cache.add_option(command)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
     # JAX's persistent compilation cache, as for `jaxscan tune` (`jaxscan._cache`).
-    _cache.setup(args)
+    _cache.setup(args, program=argv is None)
 
     # Ctrl-C: "interrupted" on stderr and status 130, no traceback (as `jaxscan tune`).
     return _interrupt.run(args.func, args)
