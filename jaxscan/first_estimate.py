@@ -21,15 +21,23 @@ visible face is seen whole. So, on the target points of the first sweep, in {F}:
    the pan never cuts; the rectangle follows such a cut). For a symmetric target (the cube)
    the tuples give the same rotation modulo the symmetry group, which is all the observer
    needs.
-3. **Size.** Along each face's rectangle axes, the extent of its points over the face
-   polygon's extent at unit size, the smaller of two estimates: from the points' 1 % and 99 %
-   quantiles, widened as for an even spread (a stray point moves it little), and from their
-   variance less the range noise's share (noise along the rays, its size read off the scatter
-   across the plane); the largest over the faces and axes (a face cut by the field of view
-   only shrinks). Measured: the tests' 60 noise-free sweeps -1.0..+1.8 % (the quantiles alone
-   the same; the extremes -2.6..+0.7 %); the default scene with the Hokuyo noise, 4 keys,
-   +1.3..+6.8 % (quantiles alone +11..+17 %, variance alone +4.8..+12.7 %, both measured
-   before the plane search set its distance from the noise).
+3. **Size.** Along an axis of a face's rectangle that crosses the edge it shares with another
+   fitted face, the distance from that edge (the two planes' intersection: near it the two
+   faces' points mix, within the inlier distance of both planes) to the face's far end (its
+   points' 99 % quantile, widened as below), over the face polygon's extent at unit size;
+   the largest of these. Without a shared edge (one face), along each face's rectangle axes,
+   the extent of its points over the polygon's extent at unit size, the smaller of two
+   estimates: from the points' 1 % and 99 % quantiles, widened as for an even spread (a stray
+   point moves it little), and from their variance less the range noise's share (noise along
+   the rays, its size read off the scatter across the plane); the largest over the faces and
+   axes (a face cut by the field of view only shrinks). Measured with the shared edges
+   (before: from the points' extents alone):
+   the tests' 60 noise-free sweeps -1.7..+0.9 % (-1.0..+1.8 %), position median 0.55 / 0.76 /
+   1.29 mm for 1 / 2 / 3 faces (0.73 / 1.02 / 1.67); the default scene with the Hokuyo noise
+   and walk, bias compensated as replay does, 8 keys: +2.4..+5.8 % (+3.0..+10.0 %), position
+   median 1.9 mm (2.8); benchmarks/bench_replay.py's 20 still bags: -6.8..+1.6 %
+   (-6.8..+19.6 %; the +19.6 % was a face whose points near its shared edge included 109 of
+   the neighbour's), position within 1 cm 19/20 (18/20), median 1.7 mm (2.4).
 4. **Position.** Least squares of the plane equations n . c = d - s h (h: the face's offset at
    unit size) and, with a smaller weight, the points' midpoints along the faces' rectangle
    axes.
@@ -436,12 +444,17 @@ def _spans(along: np.ndarray) -> np.ndarray:
 
 
 def _size(points, sensor, normals, matched, rotation, faces):
-    sizes = []
-    for (_, _, members), j in zip(normals, matched, strict=True):
+    world = [rotation @ faces[j].normal for j in matched]
+    # Each fitted face's plane offset n . x (its points' mean along its matched normal).
+    offsets = [
+        float(n @ points[m].mean(axis=0)) for n, (_, _, m) in zip(world, normals, strict=True)
+    ]
+    anchored, free = [], []
+    for i, ((_, _, members), j) in enumerate(zip(normals, matched, strict=True)):
         face = points[members]
         axes = faces[j].axes @ rotation.T
-        normal = rotation @ faces[j].normal
-        low, high = _spans(face @ axes.T)
+        along = face @ axes.T
+        low, high = _spans(along)
         quantile = high - low
         # Range noise moves a point along its ray: across the face by e (d . a), off it by
         # e (d . n), so the off-plane scatter gives the noise's share of the in-plane variance;
@@ -449,15 +462,33 @@ def _size(points, sensor, normals, matched, rotation, faces):
         rays = face - sensor
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         centred = face - face.mean(axis=0)
-        off_plane = np.var(centred @ normal) / max(np.mean((rays @ normal) ** 2), 1e-6)
+        off_plane = np.var(centred @ world[i]) / max(np.mean((rays @ world[i]) ** 2), 1e-6)
         noise = off_plane * np.mean((rays @ axes.T) ** 2, axis=0)
         spread = np.sqrt(np.maximum(12.0 * (np.var(centred @ axes.T, axis=0) - noise), 0.0))
         # Each alone overshoots where the other does not (noise-free sweeps: the variance;
         # noisy ones: the quantiles), so the smaller of the two.
-        sizes.extend(np.minimum(spread, quantile) / faces[j].extent)
+        plain = np.minimum(spread, quantile) / faces[j].extent
+        for k in range(2):
+            # An axis across the edge shared with another fitted face: that end is the other
+            # plane (a fit of all its points), not this face's last points, which near the
+            # edge mix with the other face's (within the inlier distance of both planes).
+            # With the other plane n . x = d, n = c_n n_i + c_a a_k + c_b a_l: the edge runs
+            # along a_l where c_b = 0, at a_k . x = (d - c_n d_i) / c_a, and this face lies on
+            # the side where n . x < d (a convex target).
+            edge = None
+            for o in range(len(normals)):
+                c_a, c_b = world[o] @ axes[k], world[o] @ axes[1 - k]
+                if o != i and abs(c_b) < 0.02 and abs(c_a) > 0.3:
+                    edge = (offsets[o] - (world[o] @ world[i]) * offsets[i]) / c_a
+                    far = low[k] if c_a > 0 else high[k]
+            if edge is None:
+                free.append(plain[k])
+            else:
+                anchored.append(abs(edge - far) / faces[j].extent[k])
     # The largest over the faces and axes: a face cut by the field of view only shrinks (their
-    # median came out 3-7 % small on the tests' noise-free sweeps).
-    return max(sizes)
+    # median came out 3-7 % small on the tests' noise-free sweeps). Extents from a shared edge
+    # where there are any (module docstring: measured).
+    return max(anchored) if anchored else max(free)
 
 
 def _position(points, normals, matched, rotation, faces, size):

@@ -1,6 +1,7 @@
 """`jaxscan.first_estimate`: the global first estimate from one sweep of target points."""
 
 import dataclasses
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -215,3 +216,21 @@ def test_the_sweep_window_covers_both_ends_of_the_pan(base_scenario):
     # No pan: no window (one plane of scan lines).
     still = np.tile([1.0, 0.0, 0.0, 0.0], (100, 1))
     assert first_estimate.sweep_window(still, 7) is None
+
+
+def test_faces_sharing_an_edge_take_their_size_from_it():
+    # The first sweep of benchmarks/bench_replay.py's case01 (written by that script's own
+    # ray caster and noise, not jaxscan's; bias compensated as replay fits it): a 0.1 m cube
+    # 0.66 m away, two faces fitted. The larger face's points near the shared edge include
+    # ~100 of the neighbour's, some of them centimetres off along grazing rays: its extent
+    # across the edge from its points alone was 0.12 m (size +19.6 %, centre 10.9 mm off);
+    # from the other plane to its far end it is within 2 %.
+    data = np.load(Path(__file__).parent / "data" / "first_sweep_case01.npz")
+    estimate = first_estimate.fit(
+        data["points"], data["sensor"], cube(1.0), 0.1, lines=data["lines"]
+    )
+    truth = data["true_pose"]
+    assert estimate.n_planes == 2
+    assert abs(estimate.size / float(data["true_size"]) - 1.0) < 0.02
+    assert np.linalg.norm(estimate.pose[:3, 3] - truth[:3, 3]) < 0.005
+    assert orientation_error_deg(estimate.pose[:3, :3], truth[:3, :3]) < 2.0
