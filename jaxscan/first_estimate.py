@@ -32,15 +32,25 @@ visible face is seen whole. So, on the target points of the first sweep, in {F}:
    the rays, its size read off the scatter across the plane); the largest over the faces and
    axes (a face cut by the field of view only shrinks). Measured with the shared edges
    (before: from the points' extents alone):
-   the tests' 60 noise-free sweeps -1.7..+0.9 % (-1.0..+1.8 %), position median 0.55 / 0.76 /
-   1.29 mm for 1 / 2 / 3 faces (0.73 / 1.02 / 1.67); the default scene with the Hokuyo noise
-   and walk, bias compensated as replay does, 8 keys: +2.4..+5.8 % (+3.0..+10.0 %), position
-   median 1.9 mm (2.8); benchmarks/bench_replay.py's 20 still bags: -6.8..+1.6 %
-   (-6.8..+19.6 %; the +19.6 % was a face whose points near its shared edge included 109 of
-   the neighbour's), position within 1 cm 19/20 (18/20), median 1.7 mm (2.4).
+   the tests' 60 noise-free sweeps -1.7..+0.9 % (-1.0..+1.8 %); the default scene with the
+   Hokuyo noise and walk, bias compensated as replay does, 8 keys: +2.4..+5.8 %
+   (+3.0..+10.0 %); benchmarks/bench_replay.py's 20 still bags: -6.8..+1.6 % (-6.8..+19.6 %;
+   the +19.6 % was a face whose points near its shared edge included 109 of the
+   neighbour's).
 4. **Position.** Least squares of the plane equations n . c = d - s h (h: the face's offset at
-   unit size) and, with a smaller weight, the points' midpoints along the faces' rectangle
-   axes.
+   unit size) and, with a smaller weight, the points' midpoints along those of the faces'
+   rectangle axes that no fitted face's normal gives. Where the pan cuts a face short (the
+   target is taller than the pan reaches; `at_pan_end` marks the points of the scan lines at
+   the pan's ends), the midpoint along an axis with the cut at one end is half the size from
+   the other end. Measured (before: every axis's midpoint, no cut, the size of the points'
+   extents alone): the tests' 60 noise-free sweeps, median 0.73 / 1.02 / 1.67 mm for 1 / 2 /
+   3 faces -> 0.38 / 0.47 / 0.39 mm; bench_replay's 20 still bags, median 2.4 -> 1.3 mm, the
+   worst 10.9 -> 4.5 mm, within 1 cm 18 -> 20 of 20 (case12: 3 of the cube's 8 corners
+   swept, 10.7 -> 1.3 mm); the noise-free default scanner with a cube at 0.45 m and 8-12 deg
+   elevation (cut by the 12-deg pan), 1-3 faces, 9 poses: 0.3-31 mm -> 0.3-2.9 mm; the
+   default scene with noise and walk, 8 keys: median 2.8 -> 2.2 mm (1.9 with every axis's
+   midpoint kept: on this one scene the midpoints average noise the plane offsets keep, on
+   the noise-free sweeps and the bags they add bias).
 
 Everything is NumPy on the host: it runs once, before the observer, on a few thousand points.
 Where fewer than `min_points` points or no plane is found (a scanner that does not pan sees
@@ -58,7 +68,7 @@ import numpy as np
 from jaxscan.faces import mesh_faces
 from jaxscan.mesh import Mesh
 
-__all__ = ["FirstEstimate", "FitError", "fit", "sweep_window"]
+__all__ = ["FirstEstimate", "FitError", "at_pan_ends", "fit", "sweep_window"]
 
 
 class FitError(ValueError):
@@ -100,22 +110,44 @@ def sweep_window(quaternions: np.ndarray, first: int) -> slice | None:
     scanner configuration (a ROS bag's pan is unknown). A pan whose ends are not both seen
     after `first` gives everything from `first`.
     """
-    q = np.asarray(quaternions, dtype=np.float64)
-    relative = _quat_multiply(_quat_conjugate(q[0]), q)
-    rotvec = _rotvec(relative)
-    if not np.any(np.linalg.norm(rotvec, axis=-1) > 1e-6):
+    signed = _pan_angle(quaternions)
+    if signed is None:
         return None
-    # The pan's axis: the principal direction of the rotation vectors.
-    _, _, vt = np.linalg.svd(rotvec - rotvec.mean(axis=0), full_matrices=False)
-    signed = rotvec @ vt[0]
     low, high = signed.min(), signed.max()
-    tolerance = 0.02 * (high - low)
+    tolerance = _PAN_END * (high - low)
     after = signed[first:]
     low_seen = np.flatnonzero(after <= low + tolerance)
     high_seen = np.flatnonzero(after >= high - tolerance)
     if low_seen.size == 0 or high_seen.size == 0:
-        return slice(first, len(q))
+        return slice(first, len(signed))
     return slice(first, first + max(low_seen[0], high_seen[0]) + 1)
+
+
+_PAN_END = 0.02
+"""A step is at an end of the pan within this share of the pan's range."""
+
+
+def at_pan_ends(quaternions: np.ndarray) -> np.ndarray | None:
+    """(n,) bool: the steps whose sensor orientation (w, x, y, z) (n, 4) is at either end of
+    the pan (within 2 % of its range), where a target taller than the pan reaches is cut off;
+    None when the sensor does not turn."""
+    signed = _pan_angle(quaternions)
+    if signed is None:
+        return None
+    low, high = signed.min(), signed.max()
+    tolerance = _PAN_END * (high - low)
+    return (signed <= low + tolerance) | (signed >= high - tolerance)
+
+
+def _pan_angle(quaternions: np.ndarray) -> np.ndarray | None:
+    """(n,) the rotation from the first orientation about the pan's axis (the principal
+    direction of the rotation vectors), rad; None when the sensor does not turn."""
+    q = np.asarray(quaternions, dtype=np.float64)
+    rotvec = _rotvec(_quat_multiply(_quat_conjugate(q[0]), q))
+    if not np.any(np.linalg.norm(rotvec, axis=-1) > 1e-6):
+        return None
+    _, _, vt = np.linalg.svd(rotvec - rotvec.mean(axis=0), full_matrices=False)
+    return rotvec @ vt[0]
 
 
 def fit(
@@ -125,6 +157,7 @@ def fit(
     nominal_size: float,
     *,
     lines: np.ndarray | None = None,
+    at_pan_end: np.ndarray | None = None,
     threshold: float | None = None,
     min_points: int = 30,
     min_fraction: float = 0.05,
@@ -140,6 +173,9 @@ def fit(
         nominal_size: the expected size, m: scales the default `threshold`.
         lines: (N,) the scan line (revolution) of each point, the points in step order: a
             face seen alone takes its rotation about its normal from the lines' end points.
+        at_pan_end: (N,) bool, whether each point's scan line is at an end of the pan
+            (`at_pan_ends`): where a face's such points lie at one end of one of its axes,
+            the pan cut it there, and its position along that axis comes from its other end.
         threshold: RANSAC inlier distance, m (default 5 % of `nominal_size`).
         min_points, min_fraction: a plane needs this many points and this share of them.
         iterations: RANSAC samples a plane; seed: its random generator's seed.
@@ -162,6 +198,14 @@ def fit(
                 f"first_estimate.fit: lines must be ({len(finite_mask)},), got {lines.shape}"
             )
         lines = lines[finite]
+    if at_pan_end is None:
+        at_pan_end = np.zeros(len(finite_mask), bool)
+    at_pan_end = np.asarray(at_pan_end, bool)
+    if at_pan_end.shape != (len(finite_mask),):
+        raise ValueError(
+            f"first_estimate.fit: at_pan_end must be ({len(finite_mask)},), got {at_pan_end.shape}"
+        )
+    at_pan_end = at_pan_end[finite]
     if len(points) < min_points:
         raise FitError(f"first estimate: {len(points)} target points, need >= {min_points}")
     if not (nominal_size > 0):
@@ -182,7 +226,7 @@ def fit(
     faces = _mesh_faces(mesh)
     rotation, matched = _orientation(points, normals, faces, lines)
     size = _size(points, sensor, normals, matched, rotation, faces)
-    centre = _position(points, normals, matched, rotation, faces, size)
+    centre = _position(points, normals, matched, rotation, faces, size, at_pan_end)
     pose = np.eye(4)
     pose[:3, :3] = rotation
     pose[:3, 3] = centre
@@ -491,7 +535,16 @@ def _size(points, sensor, normals, matched, rotation, faces):
     return max(anchored) if anchored else max(free)
 
 
-def _position(points, normals, matched, rotation, faces, size):
+_CUT_POINTS = 3
+"""A face is cut by the pan's reach only where at least this many of its points are at an
+end of the pan."""
+
+_CUT_MARGIN = 0.05
+"""An end of a face's extent along an axis is the pan's cut where most of its points within
+this share of the extent from that end are at an end of the pan."""
+
+
+def _position(points, normals, matched, rotation, faces, size, at_pan_end):
     rows, values, weights = [], [], []
     for (_, _, members), j in zip(normals, matched, strict=True):
         face = faces[j]
@@ -501,9 +554,28 @@ def _position(points, normals, matched, rotation, faces, size):
         values.append(float(world_normal @ points[members].mean(axis=0)) - size * face.offset)
         weights.append(1.0)
         axes = face.axes @ rotation.T
-        low, high = _spans(points[members] @ axes.T)
+        along = points[members] @ axes.T
+        low, high = _spans(along)
         middle = 0.5 * (low + high)
+        cut = at_pan_end[members]
         for k in range(2):
+            # An axis along another fitted face's normal is that face's plane equation's
+            # already (an exact fit of all its points); the midpoint adds only its bias.
+            if any(abs((rotation @ faces[o].normal) @ axes[k]) > 0.9 for o in matched):
+                continue
+            # A face the pan cuts ends at the scan line of the pan's end: where most points
+            # at one end of this axis are on such lines, that end is the cut, and the face's
+            # midpoint is half its size from the other end. Where both ends are, the
+            # midpoint is all there is.
+            if cut.sum() >= _CUT_POINTS:
+                half = 0.5 * size * face.extent[k]
+                margin = _CUT_MARGIN * (high[k] - low[k])
+                low_cut = np.mean(cut[along[:, k] <= low[k] + margin]) > 0.5
+                high_cut = np.mean(cut[along[:, k] >= high[k] - margin]) > 0.5
+                if low_cut and not high_cut:
+                    middle[k] = high[k] - half
+                elif high_cut and not low_cut:
+                    middle[k] = low[k] + half
             rows.append(axes[k])
             values.append(middle[k] - size * face.middle[k])
             weights.append(0.3)

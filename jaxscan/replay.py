@@ -63,14 +63,22 @@ def auto_initial_estimate(
         )
     ranges = np.asarray(recording.ranges)
     first = int(np.argmax(flags))
-    window = first_estimate.sweep_window(np.asarray(recording.sensor_quaternion), first)
+    quaternions = np.asarray(recording.sensor_quaternion)
+    window = first_estimate.sweep_window(quaternions, first)
     if window is not None:
         chosen = np.zeros_like(flags)
         chosen[window] = flags[window]
         try:
             lines = np.flatnonzero(chosen) // recording.scanner.n_scans
+            at_pan_end = first_estimate.at_pan_ends(quaternions)[chosen]
             fitted = _fit_first_sweep(
-                origins[chosen], directions[chosen], ranges[chosen], lines, observer, nominal_size
+                origins[chosen],
+                directions[chosen],
+                ranges[chosen],
+                lines,
+                at_pan_end,
+                observer,
+                nominal_size,
             )
             return fitted.pose, fitted.size, "planes"
         except first_estimate.FitError:
@@ -113,14 +121,19 @@ def _identify_jit(measured, difference_assumption, range_assumption, delta_max, 
 _compensate_bias = jax.jit(obs.compensate_bias)
 
 
-def _fit_first_sweep(origins, directions, ranges, lines, observer, nominal_size):
+def _fit_first_sweep(origins, directions, ranges, lines, at_pan_end, observer, nominal_size):
     """`first_estimate.fit` of the rays' points; with the observer's `bias_model`, fitted again
     on ranges less the model's mean bias at each point's incidence on its fitted face (the
     observer subtracts it too; table 5.1's bias, -18 mm head-on at 0.5 m, would otherwise
     move the first estimate along the rays by about as much)."""
     sensor = origins.mean(axis=0)
     fitted = first_estimate.fit(
-        origins + directions * ranges[:, None], sensor, observer.target, nominal_size, lines=lines
+        origins + directions * ranges[:, None],
+        sensor,
+        observer.target,
+        nominal_size,
+        lines=lines,
+        at_pan_end=at_pan_end,
     )
     if observer.bias_model is None:
         return fitted
@@ -136,6 +149,7 @@ def _fit_first_sweep(origins, directions, ranges, lines, observer, nominal_size)
         observer.target,
         nominal_size,
         lines=lines,
+        at_pan_end=at_pan_end,
     )
 
 

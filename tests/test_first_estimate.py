@@ -6,6 +6,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from jaxscan import first_estimate, metrics
 from jaxscan import simulate as sim
@@ -30,8 +31,10 @@ def base_scenario():
     return sim.default_scenario(noise=False, duration=1.2)
 
 
-def sweep_points(scenario, rotation, position, size=0.1):
-    """The target points of the first sweep of a noise-free run with the cube at a pose."""
+def sweep_points(scenario, rotation, position, size=0.1, pan_ends=False):
+    """The target points of the first sweep of a noise-free run with the cube at a pose, the
+    sensor, the points' scan lines and, with `pan_ends`, whether each is at an end of the
+    pan (`first_estimate.at_pan_ends`)."""
     motion = dataclasses.replace(
         scenario.motion, S=make_pose(jnp.asarray(rotation), jnp.asarray(position))
     )
@@ -49,6 +52,9 @@ def sweep_points(scenario, rotation, position, size=0.1):
     chosen[window] = flags[window]
     points = origins[chosen] + directions[chosen] * np.asarray(measured)[chosen, None]
     lines = np.flatnonzero(chosen) // scenario.scanner.n_scans
+    if pan_ends:
+        at_pan_end = first_estimate.at_pan_ends(quaternions)[chosen]
+        return points, origins[chosen].mean(axis=0), lines, at_pan_end
     return points, origins[chosen].mean(axis=0), lines
 
 
@@ -234,3 +240,40 @@ def test_faces_sharing_an_edge_take_their_size_from_it():
     assert abs(estimate.size / float(data["true_size"]) - 1.0) < 0.02
     assert np.linalg.norm(estimate.pose[:3, 3] - truth[:3, 3]) < 0.005
     assert orientation_error_deg(estimate.pose[:3, :3], truth[:3, :3]) < 2.0
+
+
+@pytest.mark.parametrize("faces", [1, 2, 3])
+def test_a_face_the_pan_cuts_short_is_placed_from_its_other_end(base_scenario, faces):
+    # The default pan (+-12 deg) reaches 9.6 cm above the axis at 0.45 m; a 0.1 m cube whose
+    # centre is 10 deg up there is cut: its faces' midpoints lie below their centres. Without
+    # the pan's ends the centre came out 6-22 mm off; from the uncut ends 0.5-1.6 mm.
+    elevation = np.deg2rad(10.0)
+    position = 0.45 * np.array([np.cos(elevation), 0.0, np.sin(elevation)])
+    points, sensor, lines, at_pan_end = sweep_points(
+        base_scenario, BASE[faces], position, pan_ends=True
+    )
+    assert at_pan_end.sum() >= 30  # the cut scan lines
+    cut = first_estimate.fit(points, sensor, cube(1.0), 0.1, lines=lines, at_pan_end=at_pan_end)
+    plain = first_estimate.fit(points, sensor, cube(1.0), 0.1, lines=lines)
+    assert np.linalg.norm(cut.pose[:3, 3] - position) < 0.003
+    assert np.linalg.norm(plain.pose[:3, 3] - position) > 0.005
+    assert orientation_error_deg(cut.pose[:3, :3], BASE[faces]) < 2.0
+    assert abs(cut.size / 0.1 - 1.0) < 0.02
+
+
+def test_pan_ends_are_the_steps_at_the_pans_extremes(base_scenario):
+    from jaxscan import scanner as scanner_lib
+
+    steps = jnp.arange(base_scenario.n_steps, dtype=jnp.int32)
+    pose = scanner_lib.sensor_pose(base_scenario.scanner, steps)
+    ends = first_estimate.at_pan_ends(np.asarray(pose.quaternion))
+    # The pan angle of each step, independently: the rotation about the pan axis (y) that
+    # scipy reads off the quaternions (scipy's order is x, y, z, w).
+    w, x, y, z = np.asarray(pose.quaternion, dtype=np.float64).T
+    rotations = Rotation.from_quat(np.stack([x, y, z, w], axis=1)).as_matrix()
+    angle = np.arctan2(rotations[:, 0, 2], rotations[:, 0, 0])
+    span = angle.max() - angle.min()
+    near = (angle <= angle.min() + 0.02 * span) | (angle >= angle.max() - 0.02 * span)
+    np.testing.assert_array_equal(ends, near)
+    assert 0.0 < ends.mean() < 0.2
+    assert first_estimate.at_pan_ends(np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))) is None
