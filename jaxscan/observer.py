@@ -726,15 +726,44 @@ def predict_hits(
 def compensate_bias(
     measured: Float[Array, "*rays"], incidence: Float[Array, "*rays"], model: NoiseModel
 ) -> Float[Array, "*rays"]:
-    """Measured ranges less the noise model's mean bias mu(r, theta) (eq. 5.2).
+    """The range r whose mean measurement r + mu(r, theta) (eq. 5.1/5.2) is the measured one.
 
     theta is the *predicted* incidence of the same ray (the measurement carries none); where
     the prediction misses (theta NaN) the range is left as measured, since mu depends
     strongly on theta (-18 mm head-on, +7 mm at 1 rad for table 5.1 at 0.5 m).
+
+    mu is a function of the true range, which the measurement is not: `measured - mu(measured)`
+    is off by about -mu' mu (table 5.1 head-on at 0.5 m: mu = -18.4 mm, dmu/dr = 0.024, so
+    0.45 mm too long; 0.5 mm at 75 deg), a bias of every plane the observers fit. So r is
+    solved by fixed-point iteration r <- measured - mu(r) from r = measured: it contracts by
+    |dmu/dr| (0.02-0.2 for table 5.1 over 0.3-1 m), and `_BIAS_ITERATIONS` steps leave
+    < 1e-3 mm there (0-75 deg; the first step alone is the value before 2026-12-25).
+    Differentiable (a few polynomial evaluations). Measured against that first step, the
+    default (recursive) observer, medians of 4 noise keys: GOALS.md's 1-face size row
+    0.379 -> 0.084 % (every key better), 1-face position 0.83 -> 0.77 mm, 2-face pose-size row
+    0.192 / 0.398 / 0.621 -> 0.211 deg / 0.375 mm / 0.617 %; the 3-face pose-size row's
+    orientation 0.069 -> 0.102 deg (every key worse; position 0.100 -> 0.083 mm, size 0.036
+    -> 0.057 %); the default scene (walk on, 16 keys) median final 0.246 -> 0.266 deg
+    (paired differences centred on +0.01), size -0.06 -> -0.08 %, runs above 1 deg after
+    2 s 3 -> 2; bench_replay's 20 bags (their writer applies mu at the true range) medians
+    0.339 -> 0.339 deg, 0.29 -> 0.32 mm, 0.15 -> 0.17 %, the nearest one-face bag (case11,
+    0.39 m) 0.12 -> 0.52 mm. On that bag's own ranges (the writer's rays, noise redrawn) the
+    compensated ranges' mean error on the cube is 0.61 mm with the first step alone and
+    0.06 mm (standard error 0.03) with the iteration (case03: 0.27 / 0.03 mm): the ranges are
+    now right, and the 3-face and replay results say another bias of about that size remains
+    in the observer, which the naive step used to offset.
     """
     known = jnp.isfinite(measured) & jnp.isfinite(incidence)
-    bias = noise_lib.mean(model, jnp.where(known, measured, 0.0), jnp.where(known, incidence, 0.0))
-    return jnp.where(known, measured - bias, measured)
+    safe_measured = jnp.where(known, measured, 0.0)
+    safe_incidence = jnp.where(known, incidence, 0.0)
+    corrected = safe_measured
+    for _ in range(_BIAS_ITERATIONS):
+        corrected = safe_measured - noise_lib.mean(model, corrected, safe_incidence)
+    return jnp.where(known, corrected, measured)
+
+
+_BIAS_ITERATIONS = 4
+"""Fixed-point steps of `compensate_bias` (each multiplies the error by |dmu/dr|)."""
 
 
 def step(

@@ -192,8 +192,19 @@ def test_compensate_bias_subtracts_the_model_mean_at_the_predicted_incidence():
     measured = jnp.array([0.48, 0.5, jnp.nan, 0.52])
     incidence = jnp.array([0.0, 0.5, 0.3, jnp.nan])
     corrected = obs.compensate_bias(measured, incidence, model)
-    expected = measured[:2] - noise.mean(model, measured[:2], incidence[:2])
-    np.testing.assert_allclose(corrected[:2], expected)
+    # The range whose mean measurement r + mu(r, theta) is the measured one: scipy's root of
+    # it (not measured - mu(measured), which is 0.45 mm off at 0.5 m head-on).
+    from scipy.optimize import brentq
+
+    for i in range(2):
+
+        def mean_measurement(r, i=i):
+            return float(r + noise.mean(model, jnp.asarray(r), incidence[i])) - float(measured[i])
+
+        expected = brentq(mean_measurement, 0.3, 0.7, xtol=1e-12)
+        np.testing.assert_allclose(float(corrected[i]), expected, rtol=0, atol=1e-7)
+    naive = float(measured[0] - noise.mean(model, measured[0], incidence[0]))
+    assert 3e-4 < naive - float(corrected[0]) < 6e-4
     assert np.isnan(corrected[2])
     assert corrected[3] == measured[3]  # no predicted incidence: left as measured
     # Table 5.1 at 0.5 m head-on is about -18 mm: the correction lengthens the range.
