@@ -127,14 +127,14 @@ def _fit_first_sweep(origins, directions, ranges, lines, at_pan_end, observer, n
     observer subtracts it too; table 5.1's bias, -18 mm head-on at 0.5 m, would otherwise
     move the first estimate along the rays by about as much)."""
     sensor = origins.mean(axis=0)
-    fitted = first_estimate.fit(
-        origins + directions * ranges[:, None],
-        sensor,
-        observer.target,
-        nominal_size,
-        lines=lines,
-        at_pan_end=at_pan_end,
-    )
+
+    def fit(ranges):
+        points = origins + directions * ranges[:, None]
+        return first_estimate.fit(
+            points, sensor, observer.target, nominal_size, lines=lines, at_pan_end=at_pan_end
+        )
+
+    fitted = fit(ranges)
     if observer.bias_model is None:
         return fitted
     incidence = np.full(len(ranges), np.nan)
@@ -143,14 +143,7 @@ def _fit_first_sweep(origins, directions, ranges, lines, at_pan_end, observer, n
     corrected = np.asarray(
         _compensate_bias(jnp.asarray(ranges), jnp.asarray(incidence), observer.bias_model)
     )
-    return first_estimate.fit(
-        origins + directions * corrected[:, None],
-        sensor,
-        observer.target,
-        nominal_size,
-        lines=lines,
-        at_pan_end=at_pan_end,
-    )
+    return fit(corrected)
 
 
 def auto_initial_pose(
