@@ -544,6 +544,11 @@ _CUT_MARGIN = 0.05
 this share of the extent from that end are at an end of the pan."""
 
 
+def _mostly(flags: np.ndarray) -> bool:
+    """More than half of `flags` are set (False for none)."""
+    return flags.size > 0 and 2 * int(np.count_nonzero(flags)) > flags.size
+
+
 def _position(points, normals, matched, rotation, faces, size, at_pan_end):
     rows, values, weights = [], [], []
     for (_, _, members), j in zip(normals, matched, strict=True):
@@ -570,8 +575,8 @@ def _position(points, normals, matched, rotation, faces, size, at_pan_end):
             if cut.sum() >= _CUT_POINTS:
                 half = 0.5 * size * face.extent[k]
                 margin = _CUT_MARGIN * (high[k] - low[k])
-                low_cut = np.mean(cut[along[:, k] <= low[k] + margin]) > 0.5
-                high_cut = np.mean(cut[along[:, k] >= high[k] - margin]) > 0.5
+                low_cut = _mostly(cut[along[:, k] <= low[k] + margin])
+                high_cut = _mostly(cut[along[:, k] >= high[k] - margin])
                 if low_cut and not high_cut:
                     middle[k] = high[k] - half
                 elif high_cut and not low_cut:
