@@ -306,8 +306,14 @@ class EdgeRays(eqx.Module):
         origins, directions: (...,E,3) the mid-rays between them, in {F} (m, unit).
         known_at: (...,E) the step at which each edge is known (the neighbour's step).
         sigma_scale: (...,E) the gap between the pair's rays over the in-line gap (one
-            mirror step, 2 pi / n_scans), at least 1: 1 for the in-line edges. A mid-ray's
-            place on the outline is uniform over the gap, so its sigma scales with it.
+            mirror step, 2 pi / n_scans), at least 1: 1 for the in-line edges, times
+            `run_scale`. A mid-ray's place on the outline is uniform over the gap, so its
+            sigma scales with it.
+        run_scale: (...,E) the across-line edges' run factor sqrt(k (k + 1)) (`edge_rays`),
+            1 for the in-line edges.
+        origin_gaps, direction_gaps: (...,E,3) the neighbour's ray minus the update ray's
+            (origin, m; unnormalised direction), in {F}: the pair the mid-ray lies between,
+            for a sigma from the gap across the outline (`window_fit.silhouette_chords`).
     """
 
     present: Bool[Array, "*batch E"]
@@ -315,6 +321,9 @@ class EdgeRays(eqx.Module):
     directions: Float[Array, "*batch E 3"]
     known_at: Int[Array, "*batch E"]
     sigma_scale: Float[Array, "*batch E"]
+    run_scale: Float[Array, "*batch E"]
+    origin_gaps: Float[Array, "*batch E 3"]
+    direction_gaps: Float[Array, "*batch E 3"]
 
 
 class UpdateInputs(eqx.Module):
@@ -584,6 +593,8 @@ def edge_rays(
     along the scan plane, so the in-line edges only find the parts of the outline that the
     lines cross; an outline parallel to the lines (a head-on cube's top and bottom edges
     under a horizontal scan plane) is crossed only between lines. 0 (default): two edges.
+    With it, `EdgeRays.run_scale` also counts the in-line edges' runs across revolutions (the
+    same pair of mirror steps an edge revolution after revolution: one error, below).
 
     A neighbour without a return is no evidence of a silhouette: a face seen near edge-on
     returns nothing (drop-outs at grazing incidence), so the target may go on past it.
@@ -603,10 +614,29 @@ def edge_rays(
         present = active & edge_flags(is_target, in_view, returned, offset, update_steps)
         mid_direction = directions[index] + directions[safe]
         mid_direction = mid_direction / jnp.linalg.norm(mid_direction, axis=-1, keepdims=True)
-        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour
+        gaps = jax.lax.stop_gradient(
+            (origins[safe] - origins[index], directions[safe] - directions[index])
+        )
+        return present, 0.5 * (origins[index] + origins[safe]), mid_direction, neighbour, gaps
 
     found = [edge(-1), edge(1)] + ([edge(-line_step)] if line_step > 0 else [])
     scales = [jnp.ones(update_steps.shape, directions.dtype)] * 2
+    run_scales = list(scales)
+    if line_step > 0:
+        # Across the revolutions: with a still target and an outline edge across the scan
+        # lines, the same pair of mirror steps straddles it revolution after revolution
+        # (the beam grid is fixed), and its mid-ray's place in the gap is one error: the
+        # k-th revolution of a run in which the pair is an edge weighs 1 / (k (k + 1)), as
+        # the across-line runs below.
+        run_scales = []
+        revolutions = -(-n // line_step)
+        for offset in (-1, 1):
+            flags = edge_flags(is_target, in_view, returned, offset)
+            flags = jnp.concatenate([flags, jnp.zeros(revolutions * line_step - n, bool)])
+            by_revolution = flags.reshape(revolutions, line_step)
+            place = jax.vmap(edge_run_place, in_axes=1, out_axes=1)(by_revolution)
+            place = place.reshape(-1)[:n][index].astype(directions.dtype)
+            run_scales.append(jax.lax.stop_gradient(jnp.sqrt(place * (place + 1.0))))
     if line_step > 0:
         # Chord |d_ii - d_prev| over the mirror step's chord 2 sin(pi / n_scans): the gap's
         # angle over one step's (data, not differentiated).
@@ -620,14 +650,18 @@ def edge_rays(
         # The run needs every step's flag (all n), the presence only the update rays'.
         across = edge_flags(is_target, in_view, returned, -line_step)
         place = edge_run_place(across)[index].astype(directions.dtype)
-        scale = jnp.maximum(1.0, chord / step_chord) * jnp.sqrt(place * (place + 1.0))
-        scales.append(jax.lax.stop_gradient(scale))
+        run_scale = jax.lax.stop_gradient(jnp.sqrt(place * (place + 1.0)))
+        scales.append(jax.lax.stop_gradient(jnp.maximum(1.0, chord / step_chord)) * run_scale)
+        run_scales.append(run_scale)
     return EdgeRays(
         present=jnp.stack([e[0] for e in found], axis=1),
         origins=jnp.stack([e[1] for e in found], axis=1),
         directions=jnp.stack([e[2] for e in found], axis=1),
         known_at=jnp.stack([e[3] for e in found], axis=1).astype(jnp.int32),
         sigma_scale=jnp.stack(scales, axis=1),
+        run_scale=jnp.stack(run_scales, axis=1),
+        origin_gaps=jnp.stack([e[4][0] for e in found], axis=1),
+        direction_gaps=jnp.stack([e[4][1] for e in found], axis=1),
     )
 
 

@@ -179,6 +179,39 @@ once, so an update costs O(new rays):
   -0.01; the translating case22 2.9 / 0.9 %, 4.6 / 3.0 mm): the bags' size errors are in
   their sparse silhouettes (a cube 0.8-0.9 m away: ~50 in-line rows in 4 s), not caused by
   the across-line rows; from the first estimate the runs' paths differ.
+- **Silhouette sigmas from the gap** (`RecursiveOptions.edge_sigma_from_gap`, on, and
+  `edge_gap_floor`, 0.1 mm). A mid-ray's place on the outline is uniform over the gap
+  between its pair's rays, but over the gap *across* the outline, not along it: each pair's
+  two rays are put into {B} at their own steps and the difference of their distances from
+  the outline feature nearest the mid-ray is that gap (`window_fit.silhouette_chords`);
+  sigma = gap / sqrt(12), in quadrature with the floor. With a still target the beam grid
+  is fixed: a vertical edge under a horizontal scan plane falls between the same two mirror
+  steps revolution after revolution (on GOALS.md's 2-face row, the left and right edges at
+  steps 319/320 and 364/365 for every line of the pan), so the in-line mid-rays repeat one
+  error, up to half a beam spacing (1.5 mm at 0.5 m), which the pan hardly dithers; they
+  now count as one row per run of revolutions (`observer.edge_rays`'s run_scale, weights
+  1 / (k (k + 1))). The across-line pair at such an edge is the same mirror step a
+  revolution apart, a scan line higher: across the edge its rays differ by the pan's drift
+  only, so where the edge passes between them its mid-ray pins it (a sigma near the floor).
+  Measured without noise from the exact estimate, 2 faces, the cube moved sideways by 0,
+  0.4, 0.8, 1.2, 1.6 mm (a beam spacing is 3.1 mm there): late size +0.63 / +0.53 / -1.68 /
+  -1.71 / +0.32 % before, +0.10 / +0.06 / -0.53 / -0.35 / -0.12 % now (mean |.| 0.97 ->
+  0.23 %; the gap sigma alone 0.73 at a 0.3-mm floor, the runs alone 0.94; robust with its
+  2048-ray window 0.35). The floor: 0.3 / 1 / 3 mm gave 0.40 / 0.75 / 0.81 % there. Medians
+  of 4 noise keys on GOALS.md's rows (before -> after): 2 faces pose + size 0.211 -> 0.155
+  deg, 0.375 -> 0.146 mm, 0.617 -> 0.019 %; 3 faces pose + size 0.102 -> 0.180 deg, 0.083
+  -> 0.060 mm, 0.057 -> 0.065 %; orientation 0.151 -> 0.113 deg; orientation + size 0.151
+  -> 0.124 deg, 0.053 -> 0.066 %; with the walk 0.352 -> 0.212 deg, 0.200 -> 0.151 %; size
+  alone 0.018 -> 0.017 % (3 faces), 0.084 -> 0.091 % (1 face); 1-face position 0.77 -> 0.84
+  mm; strong gains 0.167 -> 0.100 deg; rotating without noise, second-half mean 0.221 ->
+  0.290 deg (settling 1.63 -> 2.25 s; at a 3-mm floor 0.152: without noise the planes are
+  exact and silhouette weight only adds the grid's error). The default scene (walk, 5 s,
+  seeds 0-15): final median 0.266 -> 0.261 deg, runs above 1 deg after 2 s 2 -> 0 (largest
+  1.25 -> 0.94), |size| median 0.082 -> 0.070 %. benchmarks/bench_replay.py's 20 still bags:
+  medians 0.339 -> 0.333 deg, 0.323 -> 0.244 mm, |size| 0.175 -> 0.135 %, size within 1 %
+  17 -> 18 of 20 (case10 -1.06 -> -0.51, case16 -1.30 -> -1.04, case19 -1.61 -> -1.14). The
+  simulated beams (and the bench's) are ideal rays; a real scanner's angular jitter or beam
+  footprint would call for a larger floor.
 """
 
 from __future__ import annotations
@@ -291,6 +324,12 @@ class RecursiveOptions(window_fit.FitOptions):
             on data without the walk, e.g. the recorded one-face views (module docstring).
         row_gate: sigmas, > 0: a ray whose innovation along its line exceeds this many of
             its sigmas is left out of the whitened rows (inf: none).
+        edge_sigma_from_gap, edge_gap_floor: on, 0.1 mm (m, in [0, inf)): with the distance
+            rows, each silhouette row's sigma is its pair's gap across the estimate's outline
+            over sqrt(12), in quadrature with the floor, and the in-line rows' runs across
+            revolutions count as one (module docstring, "Silhouette sigmas from the gap");
+            `edge_sigma` is then not used. Off: `edge_sigma` times the gap along the pair
+            (the across-line rows' scale), in-line rows at full weight each revolution.
         across_line_silhouettes: also a silhouette row between each update ray and the
             previous revolution's ray at the same mirror step (`observer.edge_rays`'s
             across-line edge, `observer.edge_line_step`), its sigma scaled by the gap
@@ -327,6 +366,8 @@ class RecursiveOptions(window_fit.FitOptions):
     across_line_silhouettes: bool = eqx.field(default=True, static=True)
     whitened_range_rows: bool = eqx.field(default=False, static=True)
     row_gate: float = eqx.field(default=4.0, static=True)
+    edge_sigma_from_gap: bool = eqx.field(default=True, static=True)
+    edge_gap_floor: float = eqx.field(default=0.0001, static=True)
 
     def __check_init__(self):
         if not (self.twist_paths is None or isinstance(self.twist_paths, bool)):
@@ -362,6 +403,10 @@ class RecursiveOptions(window_fit.FitOptions):
         if not (self.walk_step >= 0 and self.walk_step < float("inf")):
             raise ValueError(
                 f"RecursiveOptions.walk_step = {self.walk_step!r}: must be in [0, inf) m"
+            )
+        if not (self.edge_gap_floor >= 0 and self.edge_gap_floor < float("inf")):
+            raise ValueError(
+                f"RecursiveOptions.edge_gap_floor = {self.edge_gap_floor!r}: must be in [0, inf) m"
             )
         if not (isinstance(self.solve_every, int) and self.solve_every >= 1):
             raise ValueError(
@@ -403,6 +448,7 @@ def options_from_dict(values: dict) -> RecursiveOptions:
     allowed |= {"solve_every": int, "trust_angle": float, "trust_length": float}
     allowed |= {"twist_paths": bool, "across_line_silhouettes": bool}
     allowed |= {"whitened_range_rows": bool, "row_gate": float}
+    allowed |= {"edge_sigma_from_gap": bool, "edge_gap_floor": float}
     return _options.build(RecursiveOptions, _options.parse_table(values, allowed, "recursive"))
 
 
@@ -500,6 +546,8 @@ class RecursiveState(eqx.Module):
         pending_present: the silhouette after the latest update ray was seen (bool).
         pending_origin, pending_direction: (3,) its mid-ray in {F} (m, unit).
         pending_step: the step of that update ray (int32).
+        pending_origin_gap, pending_direction_gap: (3,) its pair's gap in {F}
+            (`observer.EdgeRays.origin_gaps`).
     """
 
     step: Int[Array, ""]
@@ -513,6 +561,8 @@ class RecursiveState(eqx.Module):
     pending_origin: Float[Array, "3"]
     pending_direction: Float[Array, "3"]
     pending_step: Int[Array, ""]
+    pending_origin_gap: Float[Array, "3"]
+    pending_direction_gap: Float[Array, "3"]
 
 
 def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
@@ -543,6 +593,8 @@ def initial_variant_state(config: obs.ObserverConfig, dtype) -> RecursiveState:
         pending_origin=zeros((3,), dtype),
         pending_direction=zeros((3,), dtype),
         pending_step=jnp.asarray(-1, jnp.int32),
+        pending_origin_gap=zeros((3,), dtype),
+        pending_direction_gap=zeros((3,), dtype),
     )
 
 
@@ -630,13 +682,40 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
     if columns > 2:
         row_steps.append((inputs.step + edges.known_at[:, 2]) // 2)
     steps = jnp.concatenate(row_steps + [state.pending_step[None]])
+    gap_sigma = options.edge_sigma_from_gap and options.silhouette_distance
+    scales = edges.run_scale if gap_sigma else edges.sigma_scale
     sigma_scale = jnp.concatenate(
-        [edges.sigma_scale[:, c] for c in range(columns)] + [jnp.ones(1, edges.sigma_scale.dtype)]
+        [scales[:, c] for c in range(columns)] + [jnp.ones(1, scales.dtype)]
+    )
+    origin_gaps = jnp.concatenate(
+        [edges.origin_gaps[:, c] for c in range(columns)] + [state.pending_origin_gap[None]]
+    )
+    direction_gaps = jnp.concatenate(
+        [edges.direction_gaps[:, c] for c in range(columns)] + [state.pending_direction_gap[None]]
     )
     poses = window_fit.window_poses(at_step.estimate, at_step.step, steps, config.dt)
     transposed = jnp.swapaxes(poses[:, :3, :3], -1, -2)
     body_origins = matvec(transposed, origins - poses[:, :3, 3])
     body_directions = matvec(transposed, directions)
+    # The pair's gap in {B}, each of its rays put there at its own step: a revolution apart
+    # (the across-line pair) a moving target has moved between them.
+    ray_steps = jnp.concatenate([inputs.step] * columns + [state.pending_step[None]])
+    neighbour_steps = jnp.concatenate(
+        [edges.known_at[:, c] for c in range(columns)] + [state.pending_step[None] + 1]
+    )
+    ends = []
+    for sign, end_steps in ((-0.5, ray_steps), (0.5, neighbour_steps)):
+        end_poses = window_fit.window_poses(at_step.estimate, at_step.step, end_steps, config.dt)
+        end_transposed = jnp.swapaxes(end_poses[:, :3, :3], -1, -2)
+        end_origins = origins + sign * origin_gaps
+        ends.append(
+            (
+                matvec(end_transposed, end_origins - end_poses[:, :3, 3]),
+                matvec(end_transposed, directions + sign * direction_gaps),
+            )
+        )
+    # Not stopped: the sigma follows the estimate (the exact derivative of the run, below).
+    gaps = (ends[1][0] - ends[0][0], ends[1][1] - ends[0][1])
     # The exact derivative of the run (the weight is computed once, on arrival): with the
     # weight's gradient stopped, d/ds and d/dp of a run were 15-23 % off central differences.
     jacobian, error, weight = window_fit.silhouette_chords(
@@ -649,6 +728,8 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
         weight_gradient=True,
         target=config.target,
         sigma_scale=sigma_scale,
+        gaps=gaps if gap_sigma else None,
+        gap_floor=options.edge_gap_floor,
     )
     if not options.silhouette_orientation:
         jacobian = jacobian.at[:, :3].set(0.0)
@@ -659,6 +740,8 @@ def _edge_rows(at_step, inputs, state: RecursiveState, faces, config, options):
         jnp.where(has_last, edges.origins[last, 1], state.pending_origin),
         jnp.where(has_last, edges.directions[last, 1], state.pending_direction),
         jnp.where(has_last, inputs.step[last], state.pending_step).astype(jnp.int32),
+        jnp.where(has_last, edges.origin_gaps[last, 1], state.pending_origin_gap),
+        jnp.where(has_last, edges.direction_gaps[last, 1], state.pending_direction_gap),
     )
     return jacobian, error, weight, steps, pending
 
@@ -763,6 +846,8 @@ def update(
             state.pending_origin,
             state.pending_direction,
             state.pending_step,
+            state.pending_origin_gap,
+            state.pending_direction_gap,
         )
 
     # Each gain as the fraction that `count` per-ray updates would apply together.
@@ -852,5 +937,7 @@ def update(
         pending_origin=pending[1].astype(dtype),
         pending_direction=pending[2].astype(dtype),
         pending_step=pending[3],
+        pending_origin_gap=pending[4].astype(dtype),
+        pending_direction_gap=pending[5].astype(dtype),
     )
     return eqx.tree_at(lambda s: s.variant_state, new_state, variant_state)

@@ -433,6 +433,8 @@ def silhouette_chords(
     weight_gradient: bool = False,
     target: Mesh | None = None,
     sigma_scale: Float[Array, " E"] | None = None,
+    gaps: tuple[Float[Array, "E 3"], Float[Array, "E 3"]] | None = None,
+    gap_floor: float = 0.0,
 ) -> tuple[Float[Array, "E 7"], Float[Array, " E"], Float[Array, " E"]]:
     """Silhouette rows of mid-rays in {B} (m, unit): Jacobian (E,7) of their chords through
     the estimate of `size` with respect to (theta, dp, ds), residual -chord (m), and weight
@@ -443,7 +445,18 @@ def silhouette_chords(
     `options.silhouette_distance` the rows measure the mid-ray's signed distance from the
     outline of `target` (the unit mesh, required then) instead of its chord.
     `sigma_scale` (E,), >= 1: each row's edge sigma is edge_sigma times it (None: 1;
-    `observer.EdgeRays.sigma_scale`)."""
+    `observer.EdgeRays.sigma_scale`).
+    `gaps` (with `options.silhouette_distance`): each mid-ray's pair, as (origin, direction)
+    of the neighbour's ray minus the other's, in {B} (`observer.EdgeRays.origin_gaps`,
+    `direction_gaps`). The mid-ray's place on the outline is uniform over the pair's gap
+    *across the outline* (the difference of the two rays' distances from the outline feature
+    nearest the mid-ray), so its sigma is that gap over sqrt(12), in quadrature with
+    `gap_floor` (m), times `sigma_scale` (then the run factor only); `edge_sigma` is used
+    only where that is zero (a zero gap with a zero floor).
+    A pair one revolution apart next to an outline edge across the scan lines (a vertical
+    edge under a horizontal scan plane) differs only by the pan's drift there: its mid-ray
+    pins the edge where the fixed beam grid's in-line mid-rays, the same every revolution,
+    leave it anywhere in one mirror step."""
     if options.silhouette_distance and target is None:
         raise ValueError("silhouette_chords: silhouette_distance needs the target mesh")
 
@@ -466,7 +479,23 @@ def silhouette_chords(
     values = chords(zero)
     jacobian = jax.jacfwd(chords)(zero)  # (E, 7)
     error = jnp.where(present, -values, 0.0)
-    sigma = options.edge_sigma if sigma_scale is None else options.edge_sigma * sigma_scale
+    if gaps is not None and options.silhouette_distance:
+        origin_gaps, direction_gaps = gaps
+        ends = [
+            feature_distance(
+                origins + sign * origin_gaps, directions + sign * direction_gaps, *feature, size
+            )
+            for sign in (-0.5, 0.5)
+        ]
+        across = ends[1] - ends[0]
+        variance = across * across / 12.0 + gap_floor**2
+        # Double where: a zero gap with a zero floor (or an absent row) has a finite gradient.
+        usable = present & (variance > 0)
+        sigma = jnp.where(usable, jnp.sqrt(jnp.where(usable, variance, 1.0)), options.edge_sigma)
+        if sigma_scale is not None:
+            sigma = sigma * sigma_scale
+    else:
+        sigma = options.edge_sigma if sigma_scale is None else options.edge_sigma * sigma_scale
     cauchy = 1.0 / (1.0 + (error / (3.0 * sigma)) ** 2)
     if not weight_gradient:
         cauchy = jax.lax.stop_gradient(cauchy)

@@ -269,6 +269,13 @@ def test_across_line_edges_pair_each_ray_with_the_previous_revolution():
     is_target = rng.random(n) < 0.5
     in_view = rng.random(n) < 0.9
     returned = rng.random(n) < 0.9
+    # Mirror steps 2 and 3 on the target, 1 and 4 off it, every revolution: runs of in-line
+    # edges across the revolutions.
+    mirror = steps_all % n_scans
+    is_target[(mirror == 2) | (mirror == 3)] = True
+    is_target[(mirror == 1) | (mirror == 4)] = False
+    in_view[(mirror >= 1) & (mirror <= 4)] = True
+    returned[(mirror >= 1) & (mirror <= 4)] = True
     origins = rng.normal(size=(n, 3)) * 0.01
     steps = np.arange(n, dtype=np.int32)
     active = is_target.copy()
@@ -296,5 +303,30 @@ def test_across_line_edges_pair_each_ray_with_the_previous_revolution():
     mid = directions + directions[np.clip(steps - n_scans, 0, None)]
     mid /= np.linalg.norm(mid, axis=-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(edges.directions[:, 2])[across], mid[across], atol=1e-12)
+    # run_scale: the across-line column's run factor alone; the in-line columns' runs count
+    # revolutions in which the same pair of mirror steps is an edge (a loop over steps).
+    run = np.asarray(edges.run_scale)
+    np.testing.assert_allclose(run[across, 2], np.sqrt(place * (place + 1))[across], rtol=1e-12)
+    for column, offset in enumerate((-1, 1)):
+        flag = np.zeros(n, bool)
+        for k in range(n):
+            j = k + offset
+            if 0 <= j < n:
+                flag[k] = is_target[k] and in_view[j] and returned[j] and not is_target[j]
+        revolution_place = np.ones(n)
+        for k in range(n_scans, n):
+            if flag[k] and flag[k - n_scans]:
+                revolution_place[k] = revolution_place[k - n_scans] + 1
+        assert revolution_place.max() >= 2  # the case has such runs
+        expected_run = np.sqrt(revolution_place * (revolution_place + 1))
+        np.testing.assert_allclose(run[flag, column], expected_run[flag], rtol=1e-12)
+        neighbour = np.clip(steps + offset, 0, n - 1)
+        np.testing.assert_allclose(edges.origin_gaps[:, column], origins[neighbour] - origins)
+        np.testing.assert_allclose(
+            edges.direction_gaps[:, column], directions[neighbour] - directions
+        )
+    previous = np.clip(steps - n_scans, 0, None)
+    np.testing.assert_allclose(edges.direction_gaps[:, 2], directions[previous] - directions)
+    np.testing.assert_array_equal(two.run_scale, 1.0)
     with pytest.raises(ValueError, match="line_step"):
         obs.edge_rays(*arrays, line_step=-1)

@@ -50,8 +50,11 @@ def test_exact_initial_estimate_stays_close_without_noise():
     result = sim.simulate(_scenario(), save="summary")
     assert int(result.summary.n_updates) > 400
     # Silhouette mid-rays are up to half a mirror step off the edge (as in robust); measured
-    # 0.016 deg, +0.087 %, 0.07 mm with the chord rows (before the distance rows).
-    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.1
+    # 0.016 deg, +0.087 %, 0.07 mm with the chord rows (before the distance rows); 0.143 deg,
+    # +0.060 %, 0.063 mm with each row's sigma from its pair's gap across the outline
+    # (`RecursiveOptions.edge_sigma_from_gap`; 0.016 deg without: the in-line rows along
+    # the outline's shallow edges then weigh more against the planes, exact here).
+    assert float(jnp.rad2deg(result.summary.final_orientation_error)) < 0.2
     assert abs(float(result.summary.final_size_error)) < 2e-3
     assert float(result.summary.final_position_error) < 5e-4
     # Without them (planes only), the exact estimate is a fixed point to rounding.
@@ -364,6 +367,9 @@ def test_options_and_config_are_validated():
         recursive.RecursiveOptions(gate_distance=-1.0)
     with pytest.raises(ValueError, match=r"walk_step = -0.001: must be in \[0, inf\) m"):
         recursive.options_from_dict({"walk_step": -0.001})
+    with pytest.raises(ValueError, match=r"edge_gap_floor = -0.0001: must be in \[0, inf\) m"):
+        recursive.options_from_dict({"edge_gap_floor": -0.0001})
+    assert recursive.options_from_dict({"edge_sigma_from_gap": False}).edge_sigma_from_gap is False
     with pytest.raises(ValueError, match=r"mismatch_time = inf: must be in \[0, inf\) s"):
         recursive.RecursiveOptions(mismatch_time=float("inf"))
     with pytest.raises(ValueError, match=r"settled_angle = 0.0: must be in \(0, inf\] rad"):

@@ -71,3 +71,48 @@ def test_plane_rates_are_exact_for_a_plane_moving_linearly():
     # damped to a tiny fraction of what the data say.
     rates = window_fit.fit_rates(points, 1e-4 * times, planes, normal[None], 1e-3, rate_time=1.0)
     assert float(jnp.max(jnp.abs(rates.normal_rate))) < 1e-3 * 1e4 * 0.002
+
+
+def test_silhouette_sigma_is_the_pairs_gap_across_the_outline():
+    """With the pair's gaps, a distance row's sigma is the gap across the outline (the two
+    rays' distances from the mid-ray's outline feature) over sqrt(12), in quadrature with
+    the floor, times the run factor: a pair straddling a head-on cube's vertical edge
+    sideways (3 mm apart) against one a scan line apart along it (0.2 mm across)."""
+    from jaxscan import mesh as mesh_lib
+    from jaxscan import recursive
+    from jaxscan.faces import mesh_faces
+
+    target = mesh_lib.cube(1.0, dtype=jnp.float64)
+    faces = mesh_faces(target)
+    size = jnp.asarray(0.1)
+    options = recursive.RecursiveOptions()
+    floor = 3e-4
+    # Mid-rays along +x past the edge y = 0.05 of the face x = -0.05, 0.5 mm outside.
+    origins = jnp.array([[-0.5, 0.0505, 0.0], [-0.5, 0.0505, 0.0], [-0.5, 0.0505, 0.0]])
+    directions = jnp.tile(jnp.array([1.0, 0.0, 0.0]), (3, 1))
+    origin_gaps = jnp.array([[0.0, 0.003, 0.0], [0.0, 0.0002, 0.003], [0.0, 0.003, 0.0]])
+    present = jnp.array([True, True, True])
+    run = jnp.array([1.0, 1.0, 2.0])
+    _, error, weight = window_fit.silhouette_chords(
+        origins,
+        directions,
+        present,
+        faces,
+        size,
+        options,
+        target=target,
+        sigma_scale=run,
+        gaps=(origin_gaps, jnp.zeros_like(origin_gaps)),
+        gap_floor=floor,
+    )
+    np.testing.assert_allclose(error, 0.0005, atol=1e-12)  # the distance outside
+    across = np.array([0.003, 0.0002, 0.003])
+    sigma = np.sqrt(across**2 / 12 + floor**2) * np.asarray(run)
+    expected = 1.0 / (1.0 + (0.0005 / (3 * sigma)) ** 2) / sigma**2
+    np.testing.assert_allclose(weight, expected, rtol=1e-10)
+    # Without gaps: edge_sigma times the scale.
+    _, _, plain = window_fit.silhouette_chords(
+        origins, directions, present, faces, size, options, target=target, sigma_scale=run
+    )
+    sigma = options.edge_sigma * np.asarray(run)
+    np.testing.assert_allclose(plain, 1.0 / (1.0 + (0.0005 / (3 * sigma)) ** 2) / sigma**2)
