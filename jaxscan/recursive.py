@@ -150,68 +150,32 @@ once, so an update costs O(new rays):
   scene the distance rows measured about the same (64 seeds), on recorded one-face views
   much better.
 - **Across the scan lines** (`RecursiveOptions.across_line_silhouettes`, on by default).
-  The in-line mid-rays find the outline only where a scan line crosses it; the lines run
-  along the scan plane, so an outline parallel to them (a head-on cube's top and bottom
-  edges under a horizontal scan plane) is crossed only *between* lines, and with one face
-  seen nothing else tells where the cube is along the face's vertical: measured on
-  GOALS.md's one-face position row without noise, that error stayed at 11.5 mm for 0.7 s
-  and fell in steps to 7.3 mm at 1.8 s. So each update ray ii also pairs with ii - n_scans,
-  the previous revolution at the same mirror step (known, in the past): where that ray is
-  in view, returned and is off the target, the mid-ray of the two is a silhouette row, in
-  {B} at the two rays' mean step (they are a revolution apart). Its edge sigma is scaled by
-  the gap between the rays over one mirror step's (the pan's line spacing: about 2 steps at
-  the Hokuyo preset's 24 deg/s), and the rays of one line next to one outline edge share a
-  single crossing (the line's offset from the edge), so their errors are one error: the
-  k-th across-line edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's
-  weights summing to less than 1 whatever its length, from the steps so far. Measured (the
-  same row, no noise): the vertical error 11.5 -> 0.3 mm by 0.4 s. With full weight for
-  every row (no run weighting; one noise key) the one-face row measured the same, the
-  3-face orientation row 0.139 -> 0.180 deg against 0.145 weighted (4 keys) and the
-  rotating row (no noise) 0.142 -> 0.316 deg against 0.221 weighted: errors of up to half a
-  line gap counted as ~100 independent rows a line. Weighting each run by 1 / length
-  (which reads the run's end, a look-ahead) measured about as the causal 1 / (k (k + 1)).
-  On benchmarks/bench_replay.py's 20 still bags (far views: line gaps of 1-2.5 steps,
-  6-13 mm), off -> on: medians 0.380 -> 0.399 deg, 0.302 -> 0.309 mm, |size| 0.147 ->
-  0.159 %; size within 1 % 19 -> 17 of 20 (case10 -0.96 -> -1.04 %, case16 -1.15 -> -1.26,
-  case19 +0.13 -> -1.62), orientation better on case06 0.79 -> 0.42 deg, case08 0.93 ->
-  0.51, case09 0.88 -> 0.40, case19 0.98 -> 0.50. Started at the exact truth, case19 ends at
-  -1.59 % without the rows and -1.44 % with them (case16 -1.11 / -1.28, case05 -0.03 /
-  -0.01; the translating case22 2.9 / 0.9 %, 4.6 / 3.0 mm): the bags' size errors are in
-  their sparse silhouettes (a cube 0.8-0.9 m away: ~50 in-line rows in 4 s), not caused by
-  the across-line rows; from the first estimate the runs' paths differ.
+  The in-line mid-rays find the outline only where a scan line crosses it; an outline
+  parallel to the lines (a head-on cube's top and bottom edges under a horizontal scan
+  plane) is crossed only *between* lines. So each update ray ii also pairs with ii -
+  n_scans, the previous revolution at the same mirror step (known, in the past): where that
+  ray is in view, returned and is off the target, the mid-ray of the two is a silhouette
+  row, in {B} at the two rays' mean step. The rays of one line next to one outline edge
+  share a single crossing (the line's offset from the edge), so their errors are one error:
+  the k-th across-line edge of a run of consecutive ones weighs 1 / (k (k + 1)), a run's
+  weights summing to less than 1 whatever its length, from the steps so far. Measured on
+  GOALS.md's one-face position row without noise: the vertical error 11.5 -> 0.3 mm by 0.4
+  s (docs/recursive-silhouettes.md: the other rows and the replay bags).
 - **Silhouette sigmas from the gap** (`RecursiveOptions.edge_sigma_from_gap`, on, and
   `edge_gap_floor`, 0.1 mm). A mid-ray's place on the outline is uniform over the gap
-  between its pair's rays, but over the gap *across* the outline, not along it: each pair's
-  two rays are put into {B} at their own steps and the difference of their distances from
-  the outline feature nearest the mid-ray is that gap (`window_fit.silhouette_chords`);
-  sigma = gap / sqrt(12), in quadrature with the floor. With a still target the beam grid
-  is fixed: a vertical edge under a horizontal scan plane falls between the same two mirror
-  steps revolution after revolution (on GOALS.md's 2-face row, the left and right edges at
-  steps 319/320 and 364/365 for every line of the pan), so the in-line mid-rays repeat one
-  error, up to half a beam spacing (1.5 mm at 0.5 m), which the pan hardly dithers; they
-  now count as one row per run of revolutions (`observer.edge_rays`'s run_scale, weights
-  1 / (k (k + 1))). The across-line pair at such an edge is the same mirror step a
-  revolution apart, a scan line higher: across the edge its rays differ by the pan's drift
-  only, so where the edge passes between them its mid-ray pins it (a sigma near the floor).
-  Measured without noise from the exact estimate, 2 faces, the cube moved sideways by 0,
-  0.4, 0.8, 1.2, 1.6 mm (a beam spacing is 3.1 mm there): late size +0.63 / +0.53 / -1.68 /
-  -1.71 / +0.32 % before, +0.10 / +0.06 / -0.53 / -0.35 / -0.12 % now (mean |.| 0.97 ->
-  0.23 %; the gap sigma alone 0.73 at a 0.3-mm floor, the runs alone 0.94; robust with its
-  2048-ray window 0.35). The floor: 0.3 / 1 / 3 mm gave 0.40 / 0.75 / 0.81 % there. Medians
-  of 4 noise keys on GOALS.md's rows (before -> after): 2 faces pose + size 0.211 -> 0.155
-  deg, 0.375 -> 0.146 mm, 0.617 -> 0.019 %; 3 faces pose + size 0.102 -> 0.180 deg, 0.083
-  -> 0.060 mm, 0.057 -> 0.065 %; orientation 0.151 -> 0.113 deg; orientation + size 0.151
-  -> 0.124 deg, 0.053 -> 0.066 %; with the walk 0.352 -> 0.212 deg, 0.200 -> 0.151 %; size
-  alone 0.018 -> 0.017 % (3 faces), 0.084 -> 0.091 % (1 face); 1-face position 0.77 -> 0.84
-  mm; strong gains 0.167 -> 0.100 deg; rotating without noise, second-half mean 0.221 ->
-  0.290 deg (settling 1.63 -> 2.25 s; at a 3-mm floor 0.152: without noise the planes are
-  exact and silhouette weight only adds the grid's error). The default scene (walk, 5 s,
-  seeds 0-15): final median 0.266 -> 0.261 deg, runs above 1 deg after 2 s 2 -> 0 (largest
-  1.25 -> 0.94), |size| median 0.082 -> 0.070 %. benchmarks/bench_replay.py's 20 still bags:
-  medians 0.339 -> 0.333 deg, 0.323 -> 0.244 mm, |size| 0.175 -> 0.135 %, size within 1 %
-  17 -> 18 of 20 (case10 -1.06 -> -0.51, case16 -1.30 -> -1.04, case19 -1.61 -> -1.14). The
-  simulated beams (and the bench's) are ideal rays; a real scanner's angular jitter or beam
-  footprint would call for a larger floor.
+  between its pair's rays *across* the outline: each pair's two rays are put into {B} at
+  their own steps and the difference of their distances from the outline feature nearest
+  the mid-ray is that gap (`window_fit.silhouette_chords`); sigma = gap / sqrt(12), in
+  quadrature with the floor. With a still target the beam grid is fixed: an edge across the
+  scan lines falls between the same two mirror steps revolution after revolution, so those
+  in-line rows repeat one error (up to half a beam spacing), and count as one row per run
+  of revolutions (`observer.edge_rays`'s run_scale, 1 / (k (k + 1))); the across-line pair
+  there differs across the edge by the pan's drift only, and pins it. Measured (noise-free
+  2-face row from the exact estimate, 8 sideways placements within a beam spacing:
+  benchmarks/results/silhouette_grid.md; GOALS.md's rows, the default scene and the replay
+  bags: docs/recursive-silhouettes.md): the 2-face size's placement error about a quarter
+  of what it was; the cost, without noise (the planes exact), more weight on the grid's
+  error: the rotating row 0.221 -> 0.290 deg, the exact start's drift 0.016 -> 0.143 deg.
 """
 
 from __future__ import annotations
@@ -268,16 +232,8 @@ class RecursiveOptions(window_fit.FitOptions):
             average, a persistent misfit does not.
         silhouette_distance, edge_sigma: on, and 1.3 mm (robust: off, 4 mm): a silhouette
             mid-ray's row is its signed distance from the estimate's outline
-            (`faces.silhouette_distance`), not its chord, with the sigma of the mid-ray's
-            place in the beam spacing (uniform over 5 mm at 0.86 m with the Hokuyo: 1.5 mm).
-            Measured with replay's defaults on benchmarks/bench_replay.py's 20 still bags:
-            all three final goals (1 deg, 2 mm, 1 %) 19 of 20 against 14 of 20 with the
-            chord rows at 4 mm (one face nearly edge-on to the rays: the chord jumps from
-            the target's depth inside to millimetres outside within one beam spacing, and
-            drifted a noise-free replay started at the truth to 1.5 deg / -2.4 %); the
-            default scene (64 seeds, 5 s) about the same (settling past 2 s 19 against 21
-            of 64, final orientation medians 0.265 / 0.272 against 0.258 / 0.287 deg);
-            about 30 % more time per update.
+            (`faces.silhouette_distance`), not its chord; `edge_sigma` is its sigma where
+            `edge_sigma_from_gap` is off (measured: docs/recursive-silhouettes.md).
         twist_gate_angle, twist_gate_length: rad, m: the misfit gate's scales (robust's
             meaning; they gate the twist paths too). Wider than robust's 0.02 rad / 2 mm:
             under the default noise and walk the corrections fluctuate at about that size,
@@ -325,11 +281,9 @@ class RecursiveOptions(window_fit.FitOptions):
         row_gate: sigmas, > 0: a ray whose innovation along its line exceeds this many of
             its sigmas is left out of the whitened rows (inf: none).
         edge_sigma_from_gap, edge_gap_floor: on, 0.1 mm (m, in [0, inf)): with the distance
-            rows, each silhouette row's sigma is its pair's gap across the estimate's outline
-            over sqrt(12), in quadrature with the floor, and the in-line rows' runs across
-            revolutions count as one (module docstring, "Silhouette sigmas from the gap");
-            `edge_sigma` is then not used. Off: `edge_sigma` times the gap along the pair
-            (the across-line rows' scale), in-line rows at full weight each revolution.
+            rows, a row's sigma is its pair's gap across the outline over sqrt(12) (in
+            quadrature with the floor), in-line runs across revolutions count once (module
+            docstring). Off: `edge_sigma`, every revolution's in-line rows at full weight.
         across_line_silhouettes: also a silhouette row between each update ray and the
             previous revolution's ray at the same mirror step (`observer.edge_rays`'s
             across-line edge, `observer.edge_line_step`), its sigma scaled by the gap
