@@ -313,6 +313,24 @@ class Recording:
         return self.target_pose is not None
 
 
+def _orthonormality_error(R: np.ndarray) -> np.ndarray:
+    """max |R R^T - I| of each of the (n, 3, 3) matrices, from the rows' dot products:
+    elementwise over n, which is ~10x faster than a batched `@` of 3x3 matrices (0.1 s for
+    a 4-s recording's 146,432 poses)."""
+    rows = [R[:, i, :] for i in range(3)]
+    error = np.zeros(R.shape[0])
+    for i in range(3):
+        for j in range(i, 3):
+            dot = sum(rows[i][:, k] * rows[j][:, k] for k in range(3))
+            error = np.maximum(error, np.abs(dot - (1.0 if i == j else 0.0)))
+    return error
+
+
+def _determinant(R: np.ndarray) -> np.ndarray:
+    """det of each of the (n, 3, 3) matrices: the rows' triple product r0 . (r1 x r2)."""
+    return np.einsum("ni,ni->n", R[:, 0, :], np.cross(R[:, 1, :], R[:, 2, :]))
+
+
 def _check_target_pose(value: Any, n: int) -> np.ndarray:
     pose = _float_array("target_pose", value)
     _check_shape("target_pose", pose, (n, 4, 4))
@@ -326,8 +344,8 @@ def _check_target_pose(value: Any, n: int) -> np.ndarray:
             "expected [0, 0, 0, 1]"
         )
     R = p64[:, :3, :3]
-    ortho_error = np.max(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)), axis=(-1, -2))
-    bad = (ortho_error > _UNIT_TOLERANCE) | (np.linalg.det(R) <= 0)
+    ortho_error = _orthonormality_error(R)
+    bad = (ortho_error > _UNIT_TOLERANCE) | (_determinant(R) <= 0)
     if np.any(bad):
         k = int(np.argmax(bad))
         raise ValueError(

@@ -267,6 +267,24 @@ def _unit_mesh(
     )
 
 
+def _unit_mesh_of_concrete(
+    points: tuple[tuple[int, int, int], ...],
+    triangles: tuple[tuple[int, int, int], ...],
+    extents: ArrayLike,
+    dtype: jnp.dtype,
+    name: str,
+) -> Mesh:
+    """`_unit_mesh` of concrete edge lengths, computed on the host: the same numbers (halving
+    and multiplying by +-1 are exact in any float dtype; the one rounding, of the edge
+    lengths to `dtype`, comes first either way) without the eager JAX operations, which cost
+    a compiled program each in a new process (0.1-0.17 s for a cube)."""
+    half = np.asarray(np.asarray(extents), dtype=dtype) / 2
+    vertices = np.asarray(points, dtype=dtype) * half
+    return Mesh(
+        jnp.asarray(vertices, dtype=dtype), np.asarray(triangles, dtype=np.int32), name=name
+    )
+
+
 def cube(size: ArrayLike, *, name: str = "cube", dtype: jnp.dtype | None = None) -> Mesh:
     """The thesis cube: 8 points (eq. 4.18) and 12 triangles (eq. 4.19, 0-based), centred.
 
@@ -279,7 +297,12 @@ def cube(size: ArrayLike, *, name: str = "cube", dtype: jnp.dtype | None = None)
         Mesh with vertices (s/2) * CUBE_POINTS in {B} and triangles CUBE_TRIANGLES.
     """
     _check_positive(size, f"cube {name!r} size", ())
-    half = jnp.asarray(size, _float_dtype(size, dtype)) / 2
+    dtype = _float_dtype(size, dtype)
+    if _is_concrete(size):
+        return _unit_mesh_of_concrete(
+            CUBE_POINTS, CUBE_TRIANGLES, np.broadcast_to(size, 3), dtype, name
+        )
+    half = jnp.asarray(size, dtype) / 2
     return _unit_mesh(CUBE_POINTS, CUBE_TRIANGLES, jnp.broadcast_to(half, (3,)), name)
 
 
@@ -296,7 +319,10 @@ def box(extents: ArrayLike, *, name: str = "box", dtype: jnp.dtype | None = None
         CUBE_TRIANGLES (eq. 4.19).
     """
     _check_positive(extents, f"box {name!r} extents", (3,))
-    half = jnp.asarray(extents, _float_dtype(extents, dtype)) / 2
+    dtype = _float_dtype(extents, dtype)
+    if _is_concrete(extents):
+        return _unit_mesh_of_concrete(CUBE_POINTS, CUBE_TRIANGLES, extents, dtype, name)
+    half = jnp.asarray(extents, dtype) / 2
     return _unit_mesh(CUBE_POINTS, CUBE_TRIANGLES, half, name)
 
 

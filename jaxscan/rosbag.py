@@ -56,7 +56,7 @@ from jaxscan.rosbag_messages import (
     NS_PER_S,
     POSE_STAMPED,
     quaternion_to_matrix,
-    slerp,
+    slerp_between,
 )
 from jaxscan.rosbag_write import write_bag
 from jaxscan.scanner import ScannerConfig
@@ -502,7 +502,7 @@ def _interpolate_poses(
     u = np.clip((times - t0) / (t1 - t0), 0.0, 1.0)
     p0, p1 = poses.position[index], poses.position[index + 1]
     position = p0 + u[:, None] * (p1 - p0)
-    quaternion = slerp(poses.quaternion[index], poses.quaternion[index + 1], u)
+    quaternion = slerp_between(poses.quaternion, index, u)
     return position, quaternion
 
 

@@ -33,6 +33,25 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def slerp_between(quaternions: np.ndarray, index: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """`slerp(quaternions[index], quaternions[index + 1], t)`, the same numbers bit for bit:
+    the arc of each of the m - 1 neighbouring pairs (m, 4) is computed once, not once for
+    each of the n steps that interpolate it (n >> m for a recording's steps between pose
+    stamps; index (n,) in [0, m - 2], t (n,))."""
+    q0, q1 = quaternions[:-1], quaternions[1:]
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    chord_sq = np.sum(np.square(q0 - q1), axis=-1, keepdims=True)
+    near = chord_sq < 1e-10
+    angle = 2.0 * np.arctan2(np.sqrt(chord_sq), np.linalg.norm(q0 + q1, axis=-1, keepdims=True))
+    sin_angle = np.where(near, 1.0, np.sin(angle))
+    near, angle, sin_angle = near[index], angle[index], sin_angle[index]
+    t = t[:, None]
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * angle) / sin_angle)
+    w1 = np.where(near, t, np.sin(t * angle) / sin_angle)
+    q = w0 * q0[index] + w1 * q1[index]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """(m, 3, 3) rotation matrices of unit (w, x, y, z) quaternions (m, 4)."""
     w, x, y, z = np.moveaxis(q, -1, 0)

@@ -218,6 +218,20 @@ BAD = {
 }
 
 
+def test_rotation_checks_match_batched_linear_algebra(rng):
+    # The target poses' rotation check, elementwise over the poses: max |R R^T - I| and det
+    # as NumPy's batched matmul and LAPACK's det give them (rotations, a scaled one, a
+    # reflection, random matrices).
+    R = np.array(lie.quat_to_matrix(rng.normal(size=(300, 4))), dtype=np.float64)
+    R[5] *= 1.01
+    R[7, 0] *= -1.0
+    R[10:20] = rng.normal(size=(10, 3, 3))
+    expected = np.max(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)), axis=(-1, -2))
+    np.testing.assert_allclose(io._orthonormality_error(R), expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(io._determinant(R), np.linalg.det(R), rtol=1e-12, atol=1e-14)
+    assert np.sum(io._determinant(R[:10]) < 0) == 1
+
+
 @pytest.mark.parametrize("case", BAD, ids=list(BAD))
 def test_bad_file_raises_naming_file_and_field(tmp_path, case):
     edit, field = BAD[case]

@@ -64,6 +64,21 @@ def test_cube_is_eq_4_18_and_4_19(size):
     np.testing.assert_allclose(areas(c), size**2 / 2, rtol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_concrete_and_traced_sizes_build_the_same_vertices(dtype, rng):
+    # A concrete size is built on the host (no eager JAX operations, `_unit_mesh_of_concrete`),
+    # a traced one with jnp: the same numbers to the bit, in the same dtype.
+    for size in rng.uniform(1e-3, 10.0, size=20):
+        concrete = mesh.cube(size, dtype=dtype).vertices
+        traced = jax.jit(lambda s: mesh.cube(s, dtype=dtype).vertices)(jnp.asarray(size, dtype))
+        assert concrete.dtype == traced.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(concrete), np.asarray(traced))
+        extents = rng.uniform(1e-3, 10.0, size=3)
+        concrete = mesh.box(extents, dtype=dtype).vertices
+        traced = jax.jit(lambda e: mesh.box(e, dtype=dtype).vertices)(jnp.asarray(extents, dtype))
+        np.testing.assert_array_equal(np.asarray(concrete), np.asarray(traced))
+
+
 def test_box_scales_the_cube_per_axis():
     b = mesh.box((4.0, 4.0, 3.0), name="room")
     v = np.asarray(b.vertices)

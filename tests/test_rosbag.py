@@ -270,6 +270,22 @@ def test_numpy_slerp_and_matrix_helpers_match_lie(rng):
     assert np.all(rosbag_messages.matrix_to_quaternion(R)[:, 0] >= 0)
 
 
+def test_slerp_between_neighbours_is_slerp_bit_for_bit(rng):
+    # What the reader interpolates the poses with (the arc of each pair of neighbouring
+    # stamps computed once): the numbers of `slerp` of the gathered pairs, to the bit,
+    # through the nlerp branch (equal neighbours) and the sign flip (opposite hemispheres).
+    quaternions = rng.normal(size=(50, 4))
+    quaternions[7] = quaternions[6]
+    quaternions[12] = -quaternions[11] + 1e-9
+    quaternions /= np.linalg.norm(quaternions, axis=-1, keepdims=True)
+    index = np.sort(rng.integers(0, 49, size=5000))
+    index[:3] = [6, 11, 48]
+    t = rng.uniform(size=5000)
+    t[:2] = [0.0, 1.0]
+    gathered = rosbag_messages.slerp(quaternions[index], quaternions[index + 1], t)
+    np.testing.assert_array_equal(rosbag_messages.slerp_between(quaternions, index, t), gathered)
+
+
 def test_single_pose_is_fixed_and_time_increment_zero(tmp_path):
     q = rot_z(0.3)
     path = write_raw(
