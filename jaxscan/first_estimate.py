@@ -68,7 +68,7 @@ import numpy as np
 from jaxscan.faces import mesh_faces
 from jaxscan.mesh import Mesh
 
-__all__ = ["FirstEstimate", "FitError", "at_pan_ends", "fit", "sweep_window"]
+__all__ = ["FirstEstimate", "FitError", "at_pan_ends", "fit", "pan_angle", "sweep_window"]
 
 
 class FitError(ValueError):
@@ -101,16 +101,19 @@ class FirstEstimate:
         return tuple(len(m) for m in self.members)
 
 
-def sweep_window(quaternions: np.ndarray, first: int) -> slice | None:
+def sweep_window(
+    quaternions: np.ndarray, first: int, *, pan: np.ndarray | None = None
+) -> slice | None:
     """Steps from `first` until the sensor has panned over its whole range (both ends of the
     recording's pan seen since `first`): one sweep, up to one and a half; None when the
     sensor does not turn (its scan lines all lie in one plane: no face can be fitted).
 
     The pan is read from the per-step sensor orientations (w, x, y, z) (n, 4), so it needs no
     scanner configuration (a ROS bag's pan is unknown). A pan whose ends are not both seen
-    after `first` gives everything from `first`.
+    after `first` gives everything from `first`. `pan`: `pan_angle(quaternions)` if the
+    caller has it (it is the costly part: ~30 ms for a 4-s recording's 146,432 steps).
     """
-    signed = _pan_angle(quaternions)
+    signed = pan_angle(quaternions) if pan is None else pan
     if signed is None:
         return None
     low, high = signed.min(), signed.max()
@@ -127,11 +130,11 @@ _PAN_END = 0.02
 """A step is at an end of the pan within this share of the pan's range."""
 
 
-def at_pan_ends(quaternions: np.ndarray) -> np.ndarray | None:
+def at_pan_ends(quaternions: np.ndarray, *, pan: np.ndarray | None = None) -> np.ndarray | None:
     """(n,) bool: the steps whose sensor orientation (w, x, y, z) (n, 4) is at either end of
     the pan (within 2 % of its range), where a target taller than the pan reaches is cut off;
-    None when the sensor does not turn."""
-    signed = _pan_angle(quaternions)
+    None when the sensor does not turn. `pan`: `pan_angle(quaternions)`, as in `sweep_window`."""
+    signed = pan_angle(quaternions) if pan is None else pan
     if signed is None:
         return None
     low, high = signed.min(), signed.max()
@@ -139,7 +142,7 @@ def at_pan_ends(quaternions: np.ndarray) -> np.ndarray | None:
     return (signed <= low + tolerance) | (signed >= high - tolerance)
 
 
-def _pan_angle(quaternions: np.ndarray) -> np.ndarray | None:
+def pan_angle(quaternions: np.ndarray) -> np.ndarray | None:
     """(n,) the rotation from the first orientation about the pan's axis (the principal
     direction of the rotation vectors), rad; None when the sensor does not turn."""
     q = np.asarray(quaternions, dtype=np.float64)

@@ -64,13 +64,14 @@ def auto_initial_estimate(
     ranges = np.asarray(recording.ranges)
     first = int(np.argmax(flags))
     quaternions = np.asarray(recording.sensor_quaternion)
-    window = first_estimate.sweep_window(quaternions, first)
+    pan = first_estimate.pan_angle(quaternions)
+    window = first_estimate.sweep_window(quaternions, first, pan=pan)
     if window is not None:
         chosen = np.zeros_like(flags)
         chosen[window] = flags[window]
         try:
             lines = np.flatnonzero(chosen) // recording.scanner.n_scans
-            at_pan_end = first_estimate.at_pan_ends(quaternions)[chosen]
+            at_pan_end = first_estimate.at_pan_ends(quaternions, pan=pan)[chosen]
             fitted = _fit_first_sweep(
                 origins[chosen],
                 directions[chosen],

@@ -21,16 +21,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     Host-side float64 twin of `jaxscan.lie.slerp` (same formula: angle 2 atan2(|q0 - q1|,
     |q0 + q1|), normalised lerp when the chord is below 1e-5), independent of JAX's x64 flag.
     """
-    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
-    chord_sq = np.sum(np.square(q0 - q1), axis=-1, keepdims=True)
-    near = chord_sq < 1e-10
-    angle = 2.0 * np.arctan2(np.sqrt(chord_sq), np.linalg.norm(q0 + q1, axis=-1, keepdims=True))
-    sin_angle = np.where(near, 1.0, np.sin(angle))
-    t = t[:, None]
-    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * angle) / sin_angle)
-    w1 = np.where(near, t, np.sin(t * angle) / sin_angle)
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return _along(q0, *_arcs(q0, q1), t)
 
 
 def slerp_between(quaternions: np.ndarray, index: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -38,17 +29,27 @@ def slerp_between(quaternions: np.ndarray, index: np.ndarray, t: np.ndarray) -> 
     the arc of each of the m - 1 neighbouring pairs (m, 4) is computed once, not once for
     each of the n steps that interpolate it (n >> m for a recording's steps between pose
     stamps; index (n,) in [0, m - 2], t (n,))."""
-    q0, q1 = quaternions[:-1], quaternions[1:]
+    arcs = _arcs(quaternions[:-1], quaternions[1:])
+    return _along(quaternions[:-1][index], *(a[index] for a in arcs), t)
+
+
+def _arcs(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per pair (m, 4): q1 on q0's hemisphere, whether the pair is nearly equal (the nlerp
+    branch), the angle between them and its sine (1 where nearly equal), each (m, 1) or
+    (m, 4)."""
     q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
     chord_sq = np.sum(np.square(q0 - q1), axis=-1, keepdims=True)
     near = chord_sq < 1e-10
     angle = 2.0 * np.arctan2(np.sqrt(chord_sq), np.linalg.norm(q0 + q1, axis=-1, keepdims=True))
-    sin_angle = np.where(near, 1.0, np.sin(angle))
-    near, angle, sin_angle = near[index], angle[index], sin_angle[index]
+    return q1, near, angle, np.where(near, 1.0, np.sin(angle))
+
+
+def _along(q0, q1, near, angle, sin_angle, t):
+    """The point a share t (m,) along each arc of `_arcs`, normalised."""
     t = t[:, None]
     w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * angle) / sin_angle)
     w1 = np.where(near, t, np.sin(t * angle) / sin_angle)
-    q = w0 * q0[index] + w1 * q1[index]
+    q = w0 * q0 + w1 * q1
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 

@@ -219,6 +219,12 @@ def test_the_sweep_window_covers_both_ends_of_the_pan(base_scenario):
     middle = scanner.steps_per_sweep // 2
     window = first_estimate.sweep_window(quaternions, middle)
     assert 1.4 < (window.stop - window.start) / scanner.steps_per_sweep < 1.6
+    # The pan angle computed once by the caller (as replay does) gives the same window.
+    pan = first_estimate.pan_angle(quaternions)
+    assert first_estimate.sweep_window(quaternions, middle, pan=pan) == window
+    np.testing.assert_array_equal(
+        first_estimate.at_pan_ends(quaternions, pan=pan), first_estimate.at_pan_ends(quaternions)
+    )
     # No pan: no window (one plane of scan lines).
     still = np.tile([1.0, 0.0, 0.0, 0.0], (100, 1))
     assert first_estimate.sweep_window(still, 7) is None
