@@ -571,6 +571,13 @@ def edge_run_place(flags: Bool[Array, " n"]) -> Int[Array, " n"]:
     return jnp.where(flags, steps - last_start + 1, 1).astype(jnp.int32)
 
 
+def _run_factor(place: Float[Array, "*n"]) -> Float[Array, "*n"]:
+    """sqrt(k (k + 1)) of the k-th edge of a run (`edge_run_place`): the sigma factor that
+    gives it the weight 1 / (k (k + 1)), a run's weights summing to at most 1 (data, not
+    differentiated)."""
+    return jax.lax.stop_gradient(jnp.sqrt(place * (place + 1.0)))
+
+
 def edge_rays(
     update_steps: Int[Array, " K"],
     active: Bool[Array, " K"],
@@ -636,7 +643,7 @@ def edge_rays(
             by_revolution = flags.reshape(revolutions, line_step)
             place = jax.vmap(edge_run_place, in_axes=1, out_axes=1)(by_revolution)
             place = place.reshape(-1)[:n][index].astype(directions.dtype)
-            run_scales.append(jax.lax.stop_gradient(jnp.sqrt(place * (place + 1.0))))
+            run_scales.append(_run_factor(place))
     if line_step > 0:
         # Chord |d_ii - d_prev| over the mirror step's chord 2 sin(pi / n_scans): the gap's
         # angle over one step's (data, not differentiated).
@@ -650,7 +657,7 @@ def edge_rays(
         # The run needs every step's flag (all n), the presence only the update rays'.
         across = edge_flags(is_target, in_view, returned, -line_step)
         place = edge_run_place(across)[index].astype(directions.dtype)
-        run_scale = jax.lax.stop_gradient(jnp.sqrt(place * (place + 1.0)))
+        run_scale = _run_factor(place)
         scales.append(jax.lax.stop_gradient(jnp.maximum(1.0, chord / step_chord)) * run_scale)
         run_scales.append(run_scale)
     return EdgeRays(
