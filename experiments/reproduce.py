@@ -146,7 +146,7 @@ def run_cases(
         config = case.config if transform is None else transform(case.config)
         config = effective_config(config, quick)
         scenario, gains = config_lib.build(config)
-        scenario = batch.with_noise_model(scenario)
+        scenario = batch.with_noise_model(scenario, config.observer.bias_compensation)
         groups[_structure_key(scenario, config.run.save_every)].append((case, scenario, gains))
     _log(f"{len(cases)} cases in {len(groups)} batch(es) on {jax.device_count()} device(s)")
     runs: dict[str, CaseRun] = {}

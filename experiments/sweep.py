@@ -287,7 +287,7 @@ def run_sweep(
     scenario, gains = config_lib.build(config)
     # A noise-free sweep gets the noise model that adds exactly nothing: same results, and
     # the compile is shared with noisy sweeps of the same shape.
-    scenario = batch.with_noise_model(scenario)
+    scenario = batch.with_noise_model(scenario, config.observer.bias_compensation)
     errors = initial_errors(spec, config)
     n_cells = spec.shape[0] * spec.shape[1]
     state = {"max_updates": batch.default_max_updates(scenario.duration)}

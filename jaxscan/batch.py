@@ -522,13 +522,25 @@ def assemble_chunks(directory: str | Path, n_chunks: int) -> dict[str, np.ndarra
     return _concatenate([_load_chunk(directory, index) for index in range(n_chunks)])
 
 
-def with_noise_model(scenario: sim.Scenario) -> sim.Scenario:
+# The variants that read only the mean of `ObserverConfig.bias_model` (`compensate_bias`):
+# a zero model leaves their ranges as measured, bit for bit. gauss_newton also weighs its
+# rows by the model's sigma, which a zero model would change.
+_BIAS_MEAN_ONLY = ("thesis", "recursive", "robust", "ekf")
+
+
+def with_noise_model(scenario: sim.Scenario, bias_compensation: bool = False) -> sim.Scenario:
     """The scenario with `noise=None` replaced by a noise model that adds exactly nothing.
 
     Mean and standard deviation polynomials zero, no surface walk, no drop-outs, the
     scanner's [r_min, r_max]: measured = r + 0 + 0 z + 0 = r bit for bit, so the measured
     ranges (and everything after them) equal the noise-free run's. Noise-free and noisy
     scenarios then share one pytree structure, and one compile (`simulate_cases`).
+
+    `bias_compensation`: the configuration asks for it (`[observer] bias_compensation`),
+    which a noise-free one builds as no bias model: the observer then gets the same zero
+    model, whose compensation leaves every range as measured (bit for bit), so that it
+    shares the noisy cases' compile too. Only for the variants that read nothing but the
+    model's mean (`_BIAS_MEAN_ONLY`; not gauss_newton, whose row weights are its sigma).
     """
     if scenario.noise is not None:
         return scenario
@@ -544,4 +556,9 @@ def with_noise_model(scenario: sim.Scenario) -> sim.Scenario:
         r_max=scenario.scanner.r_max,
     )
     zero = jax.tree.map(lambda x: jnp.asarray(x, dtype), zero)
-    return eqx.tree_at(lambda s: s.noise, scenario, zero, is_leaf=lambda x: x is None)
+    scenario = eqx.tree_at(lambda s: s.noise, scenario, zero, is_leaf=lambda x: x is None)
+    observer = scenario.observer
+    if bias_compensation and observer.bias_model is None and observer.variant in _BIAS_MEAN_ONLY:
+        observer = eqx.tree_at(lambda o: o.bias_model, observer, zero, is_leaf=lambda x: x is None)
+        scenario = eqx.tree_at(lambda s: s.observer, scenario, observer)
+    return scenario

@@ -1,6 +1,7 @@
 """jaxscan.batch: device sharding (2 forced CPU devices against 1), the zero noise model,
 chunked resumable runs."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -38,6 +39,53 @@ def test_zero_noise_model_measures_exactly_the_true_ranges():
     np.testing.assert_array_equal(np.asarray(c1), np.asarray(c2))
     noisy, _ = config_lib.build(config_lib.config_from_dict({**TINY, "noise": {}}))
     assert batch.with_noise_model(noisy) is noisy
+
+
+def test_zero_bias_model_compensates_nothing_and_shares_the_noisy_structure():
+    """A noise-free configuration with bias compensation (the default observer's) gets the
+    zero model as its observer's bias model too: compensation leaves every range as
+    measured, bit for bit (NaN and missed predictions included), and the scenario has the
+    noisy configuration's pytree structure (one compile for both in reproduce and sweeps)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxscan import observer as obs
+
+    data = {"noise": {"model": "none"}, "observer": {"variant": "recursive"}, "run": TINY["run"]}
+    config = config_lib.config_from_dict(data)
+    assert config.observer.bias_compensation
+    scenario, _ = config_lib.build(config)
+    assert scenario.observer.bias_model is None
+    zero = batch.with_noise_model(scenario, config.observer.bias_compensation)
+    for a, b in zip(
+        jax.tree.leaves(zero.observer.bias_model), jax.tree.leaves(zero.noise), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert batch.with_noise_model(scenario).observer.bias_model is None
+    noisy, _ = config_lib.build(config_lib.config_from_dict({**data, "noise": {}}))
+    assert noisy.observer.bias_model is not None
+
+    def structure(s):
+        leaves, treedef = jax.tree.flatten(s)
+        return treedef, [(np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves]
+
+    assert structure(zero) == structure(noisy)
+    rng = np.random.default_rng(0)
+    measured = rng.uniform(0.05, 4.0, 1000)
+    incidence = rng.uniform(0.0, np.pi / 2, 1000)
+    measured[::7], incidence[::11] = np.nan, np.nan
+    compensated = obs.compensate_bias(
+        jnp.asarray(measured), jnp.asarray(incidence), zero.observer.bias_model
+    )
+    np.testing.assert_array_equal(np.asarray(compensated), measured)
+    # gauss_newton weighs its rows by the model's sigma: it keeps no bias model.
+    windowed = dataclasses.replace(
+        scenario,
+        observer=dataclasses.replace(
+            scenario.observer, variant="gauss_newton", options=None, window_size=64
+        ),
+    )
+    assert batch.with_noise_model(windowed, True).observer.bias_model is None
 
 
 _TWO_DEVICES = textwrap.dedent(
