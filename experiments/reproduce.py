@@ -16,7 +16,9 @@
 
 Cases with one static structure (duration, scanner, observer settings, target mesh) run as
 one batch split across all devices (`jaxscan.batch.simulate_cases`); noise-free cases get a
-noise model that adds exactly nothing so that they batch with the noisy ones. `--quick` caps
+noise model that adds exactly nothing (and, where their observer compensates the bias, the
+same zero model as its bias model, `batch.with_noise_model`) so that they batch with the
+noisy ones. `--quick` caps
 every duration at 4 s (1 s for a case that runs a windowed observer, "robust" or
 "gauss_newton") and the sweep at 4 x 4 cells (CI); the verdicts then come from those shorter
 runs. Every case and sweep also runs with the default observer of `jaxscan simulate`

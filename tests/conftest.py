@@ -10,6 +10,8 @@ keeps JAX's persistent compilation cache in one folder that its pytest-xdist wor
 modules (after `jax.clear_caches()` below) and the `jaxscan` subprocesses it starts all
 share. The folder is new for every run (it starts cold, as on a clean machine) and is removed
 at the end; `JAXSCAN_TEST_COMPILATION_CACHE=DIR` keeps one across runs, `=off` turns it off.
+Each module runs whole on one worker, the slowest first (`pytest_collection_modifyitems`
+below), so that its tests' shared programs are compiled once, in one process.
 The suite compiles with XLA:CPU's elemental emitters, as `import jaxscan` sets for every
 user (`jaxscan._compiler`), which halves most compiles.
 """
@@ -69,3 +71,43 @@ def _release_compiled_programs():
 
     jax.clear_caches()
     gc.collect()
+
+
+_COSTS = os.path.join(
+    os.path.dirname(__file__), "..", "benchmarks", "results", "test_compiles.json"
+)
+
+
+def _module_costs() -> dict[str, float]:
+    """Each test module's measured seconds (its tests' wall times summed), from the last
+    `benchmarks/bench_test_compiles.py` run; empty when the file is missing or unreadable."""
+    import json
+
+    try:
+        with open(_COSTS) as file:
+            tests = json.load(file)["tests"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    costs: dict[str, float] = {}
+    for test in tests:
+        module = str(test.get("test", "")).split("::")[0]
+        costs[module] = costs.get(module, 0.0) + float(test.get("wall_s") or 0.0)
+    return costs
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The slowest modules first, each module's tests in their order.
+
+    The suite runs whole modules on one worker each (`--dist loadscope` in pyproject.toml),
+    so that the tests of a module that share a compiled program compile it once, in one
+    process; handing the longest modules out first lets the workers finish together.
+    """
+    costs = _module_costs()
+    if not costs:
+        return
+
+    def module_cost(item) -> float:
+        path = os.path.relpath(str(item.path), os.path.join(os.path.dirname(__file__), ".."))
+        return costs.get(path.replace(os.sep, "/"), 0.0)
+
+    items.sort(key=lambda item: -module_cost(item))  # stable: a module's order is kept

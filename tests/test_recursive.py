@@ -122,7 +122,6 @@ def twenty_degrees():
     return scenario, errors, sim.simulate_batch(scenario, keys=keys, initial_errors=errors)
 
 
-@pytest.mark.xdist_group("recursive_twenty_degrees")  # one fixture computation
 def test_converges_from_20_degrees_and_30_percent_without_noise(twenty_degrees):
     summary = twenty_degrees[2].summary
     # Measured at 1.2 s with the default gains and options: 0.06, 0.06, 0.07, 0.09 deg,
@@ -135,7 +134,6 @@ def test_converges_from_20_degrees_and_30_percent_without_noise(twenty_degrees):
     assert np.all(np.abs(np.asarray(summary.final_size_error)) < 0.01)
 
 
-@pytest.mark.xdist_group("recursive_twenty_degrees")  # one fixture computation
 def test_vmap_over_a_batch_equals_single_runs(twenty_degrees):
     # The batch above against a Python loop of single runs (the batch's compiled program is
     # shared with the test above; its runs are nonlinear ones: 20-deg starts, trust region

@@ -8,9 +8,8 @@ from jaxscan import cli, io, replay
 from jaxscan import simulate as sim
 from jaxscan.observer import Gains
 
-# The module fixture below is expensive: all of this module's tests run on one
-# pytest-xdist worker (`--dist loadgroup`), so that it is computed once, not once a worker.
-pytestmark = pytest.mark.xdist_group("replay")
+# The module fixture below is expensive: the suite runs each module's tests on one
+# pytest-xdist worker (`--dist loadscope`), so that it is computed once, not once a worker.
 
 GAINS = Gains(R=0.01, s=0.003, p=0.0003)
 # `jaxscan replay --config`: the thesis observer, the gains and the initial estimate of the

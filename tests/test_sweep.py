@@ -13,9 +13,8 @@ from jaxscan import batch
 from jaxscan import config as config_lib
 from jaxscan import simulate as sim
 
-# The module fixture below is expensive: all of this module's tests run on one
-# pytest-xdist worker (`--dist loadgroup`), so that it is computed once, not once a worker.
-pytestmark = pytest.mark.xdist_group("sweep")
+# The module fixture below is expensive: the suite runs each module's tests on one
+# pytest-xdist worker (`--dist loadscope`), so that it is computed once, not once a worker.
 
 DATA = {
     "sweep": {"angles_deg": [10.0, 25.0, 40.0], "size_errors": [-0.2, 0.3], "chunk_size": 2},

@@ -33,9 +33,8 @@ from tuning.cli import PEERS, REPORT_KEYS
 from tuning.config import load_tuning_config, tuning_config_from_dict
 from tuning.problem import build_problem, loss
 
-# The module fixture below is expensive: all of this module's tests run on one
-# pytest-xdist worker (`--dist loadgroup`), so that it is computed once, not once a worker.
-pytestmark = pytest.mark.xdist_group("tuning")
+# The module fixture below is expensive: the suite runs each module's tests on one
+# pytest-xdist worker (`--dist loadscope`), so that it is computed once, not once a worker.
 
 TINY = {
     "simulation": {
